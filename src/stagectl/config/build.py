@@ -1,0 +1,256 @@
+"""Turn a validated RunConfig into the core's and the simulator's parameters.
+
+Also the checks that need the models themselves: Γ positive definite (eq 21),
+the ILC convergence condition (eq 16), and whether the servo model can run at
+the configured rates.
+"""
+
+from __future__ import annotations
+
+import math
+import numpy as np
+
+from stagectl.config.schema import EnvironmentSection, ProfileSection, RunConfig
+from stagectl.core.controller import ControllerParams, StageSettings
+from stagectl.core.convergence import ConvergenceReport, ServoModel, ilc_margin
+from stagectl.core.generators import GENERATOR_NAMES, AdaptiveGains, check_gain_matrix
+from stagectl.core.ilc import design_ilc
+from stagectl.core.schedule import Schedule
+from stagectl.core.impedance import design_impedance
+from stagectl.sim.environment import Environment
+from stagectl.sim.sensor import SensorParams
+from stagectl.sim.servo import ServoParams, reflected_mass_n_s2_per_mm
+from stagectl.sim.stage import StageParams
+
+
+class FieldError(ValueError):
+    """A semantic config error attributed to one dotted field path."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+def period_s(cfg: RunConfig) -> float:
+    return 1.0 / cfg.run.rate_hz
+
+
+def controller_params(cfg: RunConfig) -> ControllerParams:
+    ts = period_s(cfg)
+    imp = cfg.impedance
+    ad = cfg.generator.adaptive
+    try:
+        check_gain_matrix(ad.lambda1, ad.lambda2, ad.lambda3)
+    except ValueError as exc:
+        raise FieldError("generator.adaptive.lambda2", str(exc)) from None
+    il = cfg.ilc
+    return ControllerParams(
+        design_impedance(imp.mass_n_s2_per_mm, imp.damping_n_s_per_mm, imp.stiffness_n_per_mm, ts),
+        AdaptiveGains(
+            ad.lambda1,
+            ad.lambda2,
+            ad.lambda3,
+            ad.stiffness_initial_n_per_mm,
+            ad.stiffness_min_n_per_mm,
+            ad.stiffness_max_n_per_mm,
+            ad.location_min_mm,
+            ad.location_max_mm,
+            ts,
+        ),
+        design_ilc(
+            il.gain_k0_mm_per_n,
+            il.cycle_period_s,
+            il.lead_s,
+            il.q_cutoff_hz,
+            il.saturation_mm,
+            il.settle_s,
+            il.fade_s,
+            ts,
+        ),
+        cfg.generator.fixed.reference_mm,
+        cfg.run.contact_threshold_n,
+        0.5 * cfg.run.contact_threshold_n,
+        cfg.run.force_ramp_n_per_s * ts,
+        math.exp(-ts / cfg.run.blend_time_s),
+    )
+
+
+def first_settings(cfg: RunConfig) -> StageSettings:
+    s = cfg.stages[0]
+    return StageSettings(s.force_desired_n, GENERATOR_NAMES.index(s.generator), s.ilc)
+
+
+def schedule(cfg: RunConfig) -> Schedule:
+    """The run's stages as arrays indexed by stage number (end ticks exclusive)."""
+    ts = period_s(cfg)
+    ends = np.cumsum([round(s.duration_s / ts) for s in cfg.stages]).astype(np.int64)
+    return Schedule(
+        ends,
+        np.array([s.force_desired_n for s in cfg.stages]),
+        np.array([GENERATOR_NAMES.index(s.generator) for s in cfg.stages], dtype=np.int64),
+        np.array([s.ilc for s in cfg.stages], dtype=np.bool_),
+        np.array([s.feed_velocity_mm_per_s for s in cfg.stages]),
+    )
+
+
+def _table(profile: ProfileSection | None, default: float) -> tuple[np.ndarray, np.ndarray]:
+    if profile is None:
+        return np.array([0.0]), np.array([default])
+    return np.array(profile.x_mm, dtype=float), np.array(profile.value, dtype=float)
+
+
+def environment(env: EnvironmentSection) -> Environment:
+    times, stiff, loc = [0.0], [env.stiffness_n_per_mm], [env.location_mm]
+    for step in env.steps:
+        times.append(step.t_s)
+        stiff.append(step.stiffness_n_per_mm if step.stiffness_n_per_mm is not None else stiff[-1])
+        loc.append(step.location_mm if step.location_mm is not None else loc[-1])
+    px, pv = _table(env.surface_profile_mm, 0.0)
+    mx, mv = _table(env.stiffness_factor, 1.0)
+    return Environment(
+        np.array(times),
+        np.array(stiff),
+        np.array(loc),
+        px,
+        pv,
+        mx,
+        mv,
+        env.waviness_amplitude_mm,
+        env.waviness_wavelength_mm,
+    )
+
+
+def stiffness_range(cfg: RunConfig) -> tuple[float, float]:
+    """The k_e range the ILC must converge over: configured, else the environment's."""
+    if cfg.ilc.stiffness_range_n_per_mm is not None:
+        lo, hi = cfg.ilc.stiffness_range_n_per_mm
+        return float(lo), float(hi)
+    env = cfg.environment
+    values = [env.stiffness_n_per_mm] + [
+        s.stiffness_n_per_mm for s in env.steps if s.stiffness_n_per_mm is not None
+    ]
+    factors = [1.0] if env.stiffness_factor is None else env.stiffness_factor.value
+    return min(values) * min(factors), max(values) * max(factors)
+
+
+def _substeps(cfg: RunConfig, rate_hz: float, field: str) -> int:
+    ratio = rate_hz / cfg.run.rate_hz
+    n = round(ratio)
+    if n < 1 or abs(ratio - n) > 1e-9 * ratio:
+        raise FieldError(
+            field, f"{rate_hz:g} Hz is not a whole multiple of run.rate_hz = {cfg.run.rate_hz:g} Hz"
+        )
+    return n
+
+
+def servo_params(cfg: RunConfig) -> ServoParams:
+    sv = cfg.servo
+    n = _substeps(cfg, sv.rate_hz, "servo.rate_hz")
+    return ServoParams(
+        sv.ideal,
+        n,
+        1.0 / sv.rate_hz,
+        sv.kp_n_per_mm,
+        sv.kd_n_s_per_mm,
+        sv.ki_n_per_mm_s,
+        sv.integral_limit_mm_s,
+        sv.force_limit_n,
+        reflected_mass_n_s2_per_mm(sv.moving_mass_kg, sv.rotor_inertia_kg_m2, sv.lead_mm_per_rev),
+        sv.friction_n_s_per_mm,
+        sv.velocity_limit_mm_per_s,
+        sv.travel_min_mm,
+        sv.travel_max_mm,
+    )
+
+
+def servo_model(cfg: RunConfig) -> ServoModel:
+    sp = servo_params(cfg)
+    return ServoModel(
+        sp.ideal, sp.mass_n_s2_per_mm, sp.friction_n_s_per_mm, sp.kp_n_per_mm,
+        sp.kd_n_s_per_mm, sp.ki_n_per_mm_s,
+    )
+
+
+def check_servo_rate(cfg: RunConfig) -> float:
+    """Spectral radius of the drive loop discretised at servo.rate_hz, at the stiffest contact.
+
+    The drive's PID and the semi-implicit Euler mechanics form a linear map per
+    substep; if its spectral radius reaches 1 the model cannot run at that rate.
+    """
+    sp = servo_params(cfg)
+    if sp.ideal:
+        return 0.0
+    h, m = sp.dt_s, sp.mass_n_s2_per_mm
+    ke = stiffness_range(cfg)[1]
+    kp, kd, ki, c = sp.kp_n_per_mm, sp.kd_n_s_per_mm, sp.ki_n_per_mm_s, sp.friction_n_s_per_mm
+    # state [x, v, integral]; v' = v + h/m·(−kp·x + ki·(I + h·(−x)) − kd·v − ke·x − c·v)
+    a_v = np.array([-(kp + ke + ki * h), -(kd + c), ki]) * (h / m)
+    a_v[1] += 1.0
+    a = np.array([a_v * h + np.array([1.0, 0.0, 0.0]), a_v, [-h, 0.0, 1.0]])
+    if ki == 0.0:
+        a = a[:2, :2]  # without integral action the integrator state is not in the loop
+    radius = float(np.max(np.abs(np.linalg.eigvals(a))))
+    if radius >= 1.0:
+        raise FieldError(
+            "servo.rate_hz",
+            f"the servo model is unstable at {sp.dt_s**-1:g} Hz with k_e = {ke:g} N/mm "
+            f"(spectral radius {radius:.4f}); raise servo.rate_hz or lower the gains",
+        )
+    return radius
+
+
+def sensor_params(cfg: RunConfig) -> SensorParams:
+    se = cfg.sensor
+    if se.rate_hz > cfg.servo.rate_hz:
+        raise FieldError("sensor.rate_hz", "must not exceed servo.rate_hz (the physics rate)")
+    return SensorParams(
+        max(1, round(cfg.servo.rate_hz / se.rate_hz)),
+        round(se.latency_s * cfg.servo.rate_hz),
+        se.noise_std_n,
+        se.bias_n,
+        se.resolution_n,
+    )
+
+
+def stage_params(cfg: RunConfig) -> StageParams:
+    return StageParams(
+        servo_params(cfg),
+        environment(cfg.environment),
+        sensor_params(cfg),
+        cfg.feed.acceleration_mm_per_s2,
+        period_s(cfg),
+    )
+
+
+def convergence(cfg: RunConfig) -> ConvergenceReport:
+    il = cfg.ilc
+    params = controller_params(cfg)
+    imp = cfg.impedance
+    return ilc_margin(
+        servo_model(cfg),
+        (imp.mass_n_s2_per_mm, imp.damping_n_s_per_mm, imp.stiffness_n_per_mm),
+        il.gain_k0_mm_per_n,
+        params.ilc.cycle_samples,
+        il.lead_s,
+        params.ilc.q_alpha,
+        period_s(cfg),
+        cfg.sensor.latency_s,
+        stiffness_range(cfg),
+    )
+
+
+def check_convergence(cfg: RunConfig) -> ConvergenceReport:
+    report = convergence(cfg)
+    uses_ilc = any(s.ilc for s in cfg.stages)
+    if uses_ilc and not report.converges and not cfg.ilc.allow_nonconvergent:
+        what = (
+            f"eq 16 margin {report.eq16_margin:.4f} ≥ 1 at {report.worst_frequency_hz:.1f} Hz"
+            if report.cycle_samples > 1
+            else f"integral-loop gain margin {report.integral_gain_margin:.3f} ≤ 1"
+        )
+        raise FieldError(
+            "ilc.gain_k0_mm_per_n",
+            f"learning does not converge ({what}, k_e = {report.worst_stiffness_n_per_mm:g} N/mm);"
+            " set ilc.allow_nonconvergent = true to run anyway",
+        )
+    return report

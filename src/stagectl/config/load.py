@@ -1,0 +1,77 @@
+"""Load a TOML run config and report the first error as one line naming the field."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from stagectl.config.build import (
+    FieldError,
+    check_convergence,
+    check_servo_rate,
+    controller_params,
+    stage_params,
+)
+from stagectl.config.schema import RunConfig
+
+
+class ConfigError(ValueError):
+    """Invalid config. ``str(err)`` is one line: ``<file>: <field>: <problem>``."""
+
+
+def _dotted(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out or "(top level)"
+
+
+def _describe(err: dict[str, Any]) -> str:
+    kind = err.get("type", "")
+    if kind == "extra_forbidden":
+        return "unknown key"
+    if kind == "missing":
+        return "missing field"
+    msg = str(err.get("msg", "invalid"))
+    return msg.removeprefix("Value error, ")
+
+
+def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
+    """Validate a parsed TOML document, including the model-based checks."""
+    try:
+        cfg = RunConfig.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = tuple(p for p in first.get("loc", ()) if p not in ("function-after",))
+        raise ConfigError(f"{source}: {_dotted(loc)}: {_describe(dict(first))}") from None
+    try:
+        controller_params(cfg)
+        stage_params(cfg)
+        check_servo_rate(cfg)
+        check_convergence(cfg)
+    except FieldError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    except ValueError as exc:  # a design function refused a value the schema let through
+        raise ConfigError(f"{source}: {exc}") from None
+    return cfg
+
+
+def load_config(path: str | Path) -> RunConfig:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not UTF-8 text") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return parse_config(data, str(p))

@@ -1,0 +1,185 @@
+"""Pydantic models of a run config. Units are in the field names."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class RunSection(Strict):
+    name: str = Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.\-]+$")
+    rate_hz: Annotated[float, Field(ge=10, le=20000)] = 1000.0
+    seed: Annotated[int, Field(ge=0)] = 0
+    force_ramp_n_per_s: Positive = 200.0
+    blend_time_s: Positive = 0.2
+    contact_threshold_n: Positive = 1.0
+    start_position_mm: float = 0.09
+
+
+class ImpedanceSection(Strict):
+    mass_n_s2_per_mm: Positive
+    damping_n_s_per_mm: Positive
+    stiffness_n_per_mm: NonNegative
+
+
+class FixedGeneratorSection(Strict):
+    reference_mm: float
+
+
+class AdaptiveGeneratorSection(Strict):
+    lambda1: Positive
+    lambda2: NonNegative
+    lambda3: Positive
+    stiffness_initial_n_per_mm: Positive = 1000.0
+    stiffness_min_n_per_mm: Positive = 10.0
+    stiffness_max_n_per_mm: Positive = 1.0e6
+    location_min_mm: float = -100.0
+    location_max_mm: float = 100.0
+
+    @model_validator(mode="after")
+    def _bounds(self) -> AdaptiveGeneratorSection:
+        if self.stiffness_min_n_per_mm >= self.stiffness_max_n_per_mm:
+            raise ValueError("stiffness_min_n_per_mm must be below stiffness_max_n_per_mm")
+        if self.location_min_mm >= self.location_max_mm:
+            raise ValueError("location_min_mm must be below location_max_mm")
+        if not (
+            self.stiffness_min_n_per_mm
+            <= self.stiffness_initial_n_per_mm
+            <= self.stiffness_max_n_per_mm
+        ):
+            raise ValueError("stiffness_initial_n_per_mm must lie within the stiffness bounds")
+        return self
+
+
+class GeneratorSection(Strict):
+    fixed: FixedGeneratorSection
+    adaptive: AdaptiveGeneratorSection
+
+
+class IlcSection(Strict):
+    gain_k0_mm_per_n: Positive
+    cycle_period_s: Positive = 0.001
+    lead_s: NonNegative = 0.001
+    q_cutoff_hz: NonNegative = 0.0
+    saturation_mm: Positive = 0.1
+    settle_s: NonNegative = 0.5
+    fade_s: NonNegative = 0.5
+    stiffness_range_n_per_mm: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None
+    allow_nonconvergent: bool = False
+
+    @model_validator(mode="after")
+    def _lead(self) -> IlcSection:
+        if self.lead_s > self.cycle_period_s + 1e-12:
+            raise ValueError("lead_s must not exceed cycle_period_s")
+        r = self.stiffness_range_n_per_mm
+        if r is not None and r[0] > r[1]:
+            raise ValueError("stiffness_range_n_per_mm must be [low, high]")
+        return self
+
+
+class ServoSection(Strict):
+    ideal: bool = False
+    rate_hz: Annotated[float, Field(ge=10, le=200000)] = 8000.0
+    kp_n_per_mm: Positive = 15000.0
+    kd_n_s_per_mm: NonNegative = 30.0
+    ki_n_per_mm_s: NonNegative = 0.0
+    integral_limit_mm_s: Positive = 1.0
+    force_limit_n: Positive = 2000.0
+    moving_mass_kg: Positive = 5.0
+    rotor_inertia_kg_m2: NonNegative = 6.4e-5
+    lead_mm_per_rev: Positive = 10.0
+    friction_n_s_per_mm: NonNegative = 0.5
+    velocity_limit_mm_per_s: Positive = 50.0
+    travel_min_mm: float = -5.0
+    travel_max_mm: float = 50.0
+
+    @model_validator(mode="after")
+    def _travel(self) -> ServoSection:
+        if self.travel_min_mm >= self.travel_max_mm:
+            raise ValueError("travel_min_mm must be below travel_max_mm")
+        return self
+
+
+class FeedSection(Strict):
+    acceleration_mm_per_s2: Positive = 50.0
+
+
+class StiffnessStep(Strict):
+    t_s: Positive
+    stiffness_n_per_mm: Positive | None = None
+    location_mm: float | None = None
+
+
+class ProfileSection(Strict):
+    """Piecewise-linear table along X; outside the table the end values hold."""
+
+    x_mm: list[float] = Field(min_length=1)
+    value: list[float] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _table(self) -> ProfileSection:
+        if len(self.x_mm) != len(self.value):
+            raise ValueError("x_mm and value must have the same length")
+        if any(b <= a for a, b in zip(self.x_mm, self.x_mm[1:], strict=False)):
+            raise ValueError("x_mm must be strictly increasing")
+        return self
+
+
+class EnvironmentSection(Strict):
+    stiffness_n_per_mm: Positive
+    location_mm: float
+    steps: list[StiffnessStep] = []
+    surface_profile_mm: ProfileSection | None = None
+    stiffness_factor: ProfileSection | None = None
+    waviness_amplitude_mm: NonNegative = 0.0
+    waviness_wavelength_mm: Positive = 10.0
+
+    @model_validator(mode="after")
+    def _steps(self) -> EnvironmentSection:
+        times = [s.t_s for s in self.steps]
+        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+            raise ValueError("steps must be in increasing t_s")
+        if self.stiffness_factor is not None and min(self.stiffness_factor.value) <= 0:
+            raise ValueError("stiffness_factor values must be > 0")
+        return self
+
+
+class SensorSection(Strict):
+    rate_hz: Annotated[float, Field(gt=0, le=200000)] = 1000.0
+    latency_s: NonNegative = 0.0
+    noise_std_n: NonNegative = 0.0
+    bias_n: float = 0.0
+    resolution_n: NonNegative = 0.0
+
+
+class StageSection(Strict):
+    name: str = Field(min_length=1, max_length=80)
+    duration_s: Positive
+    force_desired_n: Positive
+    generator: Literal["fixed", "adaptive"]
+    ilc: bool = False
+    feed_velocity_mm_per_s: float = 0.0
+
+
+class RunConfig(Strict):
+    run: RunSection
+    impedance: ImpedanceSection
+    generator: GeneratorSection
+    ilc: IlcSection
+    servo: ServoSection = ServoSection()
+    feed: FeedSection = FeedSection()
+    environment: EnvironmentSection
+    sensor: SensorSection = SensorSection()
+    stages: list[StageSection] = Field(min_length=1, max_length=100)
+
+    @property
+    def duration_s(self) -> float:
+        return sum(s.duration_s for s in self.stages)

@@ -1,0 +1,70 @@
+"""One switch between interpreted and compiled numerics.
+
+The control core and the simulator are written as plain functions over
+NamedTuples and numpy arrays. Decorated with :func:`jitable` they stay plain
+Python when called from Python (so they are testable and readable alone), and
+they can be compiled by numba when a compiled caller uses them: the headless
+runner compiles its tick loop once and runs it hundreds of times faster than
+real time. Setting ``STAGECTL_NO_JIT=1`` keeps every caller interpreted, which
+is the baseline the benchmark compares against.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+JIT_DISABLED = os.environ.get("STAGECTL_NO_JIT", "") not in ("", "0")
+
+try:  # numba is a dependency, but the pure functions must not need it to import.
+    from numba.extending import register_jitable as _register_jitable
+except ImportError:  # pragma: no cover - exercised only on broken installs
+    _register_jitable = None
+
+
+def jitable(func: F) -> F:
+    """Mark a pure numeric function as usable from compiled code.
+
+    The function object returned is the original one, so interpreted callers
+    see no difference.
+    """
+    if _register_jitable is None:
+        return func
+    result: F = _register_jitable(func)
+    return result
+
+
+def compile_loop(func: F) -> F:
+    """Compile a tick loop with numba, or return it unchanged when disabled.
+
+    ``cache=True`` keeps the machine code beside the module so that only the
+    first run on a machine pays the compile time.
+    """
+    if JIT_DISABLED or _register_jitable is None:
+        return func
+    import numba
+
+    numba.config.CACHE_DIR = str(_cache_dir())
+    compiled: F = numba.njit(cache=True, nogil=True)(func)
+    return compiled
+
+
+def _cache_dir() -> Path:
+    """A cache folder keyed by the hash of every numeric source file.
+
+    numba invalidates its cache only when the compiled function's own file
+    changes, not when a jitable function it calls (in another module) does.
+    Keying the folder on all of them makes a stale kernel impossible.
+    """
+    root = Path(__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return base / "stagectl" / "numba" / digest.hexdigest()[:16]

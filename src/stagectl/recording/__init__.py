@@ -1,0 +1,1 @@
+"""Recording runs to MCAP and reading them back (also from cut files)."""

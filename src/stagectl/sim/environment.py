@@ -1,0 +1,64 @@
+"""Contact environment: a spring f = k_e·(x − x_e) in contact, 0 out of contact.
+
+k_e and x_e change in time (steps, as eq 28) and along the feed axis X (a
+surface profile, a waviness, and a stiffness map), so a moving plate presents
+a sloped or wavy surface of varying hardness.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from stagectl.jit import jitable
+
+
+class Environment(NamedTuple):
+    step_times_s: np.ndarray  # ascending, first entry 0
+    step_stiffness_n_per_mm: np.ndarray
+    step_location_mm: np.ndarray
+    profile_x_mm: np.ndarray  # surface offset along X, added to x_e
+    profile_offset_mm: np.ndarray
+    map_x_mm: np.ndarray  # stiffness factor along X, multiplies k_e
+    map_factor: np.ndarray
+    waviness_amplitude_mm: float
+    waviness_wavelength_mm: float
+
+
+def flat_environment(stiffness_n_per_mm: float, location_mm: float) -> Environment:
+    """A still, flat plate of one stiffness (convenient for tests)."""
+    one = np.array([0.0])
+    return Environment(
+        one.copy(),
+        np.array([float(stiffness_n_per_mm)]),
+        np.array([float(location_mm)]),
+        one.copy(),
+        one.copy(),
+        one.copy(),
+        np.array([1.0]),
+        0.0,
+        1.0,
+    )
+
+
+@jitable
+def environment_at(env: Environment, time_s: float, feed_mm: float) -> tuple[float, float]:
+    """(k_e, x_e) under the tool at ``time_s`` with the plate at feed position X."""
+    i = np.searchsorted(env.step_times_s, time_s, side="right") - 1
+    i = max(i, 0)
+    stiffness = env.step_stiffness_n_per_mm[i] * np.interp(feed_mm, env.map_x_mm, env.map_factor)
+    location = env.step_location_mm[i] + np.interp(
+        feed_mm, env.profile_x_mm, env.profile_offset_mm
+    )
+    if env.waviness_amplitude_mm != 0.0:
+        phase = 2.0 * math.pi * feed_mm / env.waviness_wavelength_mm
+        location += env.waviness_amplitude_mm * math.sin(phase)
+    return stiffness, location
+
+
+@jitable
+def contact_force_n(stiffness_n_per_mm: float, location_mm: float, position_mm: float) -> float:
+    depth = position_mm - location_mm
+    return stiffness_n_per_mm * depth if depth > 0.0 else 0.0

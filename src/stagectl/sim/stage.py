@@ -1,0 +1,81 @@
+"""The whole simulated stage advanced one control period at a time.
+
+Z servo axis against the contact environment, X feed axis moving the plate,
+the force sensor reading the contact. One call of :func:`stage_step` is what
+happens on a real rig between two control ticks.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from stagectl.jit import jitable
+from stagectl.sim.environment import Environment, environment_at
+from stagectl.sim.sensor import SensorParams, sensor_read
+from stagectl.sim.servo import AxisState, ServoParams, axis_at_rest, servo_substep
+
+
+class StageParams(NamedTuple):
+    servo: ServoParams
+    environment: Environment
+    sensor: SensorParams
+    feed_acceleration_mm_per_s2: float
+    period_s: float
+
+
+class StageState(NamedTuple):
+    z: AxisState
+    feed_mm: float  # X position of the plate
+    feed_velocity_mm_per_s: float
+    substep: int  # drive-loop substeps since the start
+    contact_force_n: float  # true force at the end of the period
+    stiffness_n_per_mm: float  # environment under the tool (truth, for logs)
+    location_mm: float
+
+
+def stage_at_rest(params: StageParams, z_mm: float, feed_mm: float = 0.0) -> StageState:
+    stiffness, location = environment_at(params.environment, 0.0, feed_mm)
+    return StageState(axis_at_rest(z_mm), feed_mm, 0.0, 0, 0.0, float(stiffness), float(location))
+
+
+@jitable
+def stage_step(
+    p: StageParams,
+    st: StageState,
+    ring: np.ndarray,
+    target_mm: float,
+    feed_velocity_mm_per_s: float,
+    time_s: float,
+) -> StageState:
+    """Advance one control period with the Z target and X velocity held."""
+    # X axis: ramp the feed velocity within the acceleration limit
+    dv = p.feed_acceleration_mm_per_s2 * p.period_s
+    v_feed = min(max(feed_velocity_mm_per_s, st.feed_velocity_mm_per_s - dv),
+                 st.feed_velocity_mm_per_s + dv)
+    feed = st.feed_mm + 0.5 * (v_feed + st.feed_velocity_mm_per_s) * p.period_s
+    stiffness, location = environment_at(p.environment, time_s, feed)
+    # Z axis: the drive interpolates from the previous target to the new one
+    z = AxisState(st.z.position_mm, st.z.velocity_mm_per_s, st.z.integral_mm_s,
+                  st.z.command_mm, target_mm)
+    start = st.z.target_mm
+    n = p.servo.substeps
+    force = st.contact_force_n
+    substep = st.substep
+    size = ring.shape[0]
+    for j in range(n):
+        goal = start + (target_mm - start) * (j + 1) / n
+        z, force = servo_substep(p.servo, z, goal, stiffness, location)
+        substep += 1
+        ring[substep % size] = force
+    return StageState(z, feed, v_feed, substep, force, stiffness, location)
+
+
+@jitable
+def stage_read(
+    p: StageParams, st: StageState, ring: np.ndarray, noise: np.ndarray
+) -> tuple[float, float]:
+    """What the controller sees: (measured force, encoder position)."""
+    force, _ = sensor_read(p.sensor, ring, st.substep, noise)
+    return force, st.z.position_mm
