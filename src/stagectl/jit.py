@@ -19,6 +19,9 @@ from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+#: Packages whose functions compiled loops may call (their sources key the cache).
+NUMERIC_PACKAGES = ("core", "sim", "headless")
+
 JIT_DISABLED = os.environ.get("STAGECTL_NO_JIT", "") not in ("", "0")
 
 try:  # numba is a dependency, but the pure functions must not need it to import.
@@ -63,7 +66,8 @@ def _cache_dir() -> Path:
     """
     root = Path(__file__).parent
     digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
+    numeric = [root / "jit.py", *[p for d in NUMERIC_PACKAGES for p in (root / d).rglob("*.py")]]
+    for path in sorted(numeric):
         digest.update(path.relative_to(root).as_posix().encode())
         digest.update(path.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))

@@ -55,7 +55,9 @@ def _decode_fast(blobs: list[bytes]) -> dict[str, np.ndarray] | None:
         return None
     block = np.frombuffer(b"".join(blobs), dtype=STATE_WIRE_DTYPE)
     for f in STATE_FIELDS:
-        if not np.all(block[f"k_{f.name}"] == STATE_KEYS[f.name]):
+        key = np.frombuffer(STATE_KEYS[f.name], dtype=np.uint8)
+        found = np.ascontiguousarray(block[f"k_{f.name}"]).view(np.uint8).reshape(-1, key.size)
+        if not np.array_equal(found, np.broadcast_to(key, found.shape)):
             return None
     return {f.name: block[f.name].astype(np.float64) for f in STATE_FIELDS}
 

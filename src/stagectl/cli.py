@@ -1,0 +1,166 @@
+"""Command line: ``stagectl sim`` and ``stagectl report``.
+
+Bad input never produces a traceback: config errors print one line naming the
+field and exit 2; unreadable recordings print one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+from stagectl import __version__
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+
+
+def _default_out(name: str) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path("runs") / f"{stamp}-{name}.mcap"
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from stagectl.config import load_config
+    from stagectl.config.build import convergence
+    from stagectl.headless.run import simulate
+
+    cfg = load_config(args.config)
+    out = Path(args.out) if args.out else _default_out(cfg.run.name)
+    err = Console(stderr=True)
+    conv = convergence(cfg)
+    with Progress(
+        TextColumn(f"[bold]{cfg.run.name}[/]"),
+        BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} ticks"),
+        TimeRemainingColumn(),
+        console=err,
+        disable=args.quiet,
+        transient=False,
+    ) as bar:
+        task = bar.add_task("sim", total=round(cfg.duration_s * cfg.run.rate_hz))
+        result = simulate(
+            cfg,
+            out,
+            compiled=not args.interpreted,
+            progress=lambda done, _total: bar.update(task, completed=done),
+        )
+    judged = "eq16" if conv.cycle_samples > 1 else "integral loop"
+    print(
+        f"{cfg.run.name}: {result.ticks} ticks ({cfg.duration_s:g} s) in {result.wall_s:.2f} s"
+        f" = {result.real_time_factor:,.0f}x real time -> {out}\n"
+        f"ILC convergence ({judged}): eq16 margin {conv.eq16_margin:.4f}, "
+        f"integral gain margin {conv.integral_gain_margin:.1f}, "
+        f"{'converges' if conv.converges else 'DOES NOT CONVERGE'}"
+    )
+    return EXIT_OK
+
+
+def _fmt(value: object, digits: int = 4) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from stagectl.recording.reader import read_run
+    from stagectl.report.metrics import run_metrics
+
+    log = read_run(args.run)
+    report = run_metrics(log)
+    if not log.complete:
+        print(
+            f"warning: {args.run} was cut ({log.problem}); reporting the "
+            f"{report['ticks']} ticks that could be read",
+            file=sys.stderr,
+        )
+    if args.plots:
+        from stagectl.report.plots import write_plots
+
+        report["plots"] = [str(p) for p in write_plots(log, report, args.plots)]
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return EXIT_OK
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{report['run']}: contact at {_fmt(report['contact_time_s'])} s")
+    cols = [
+        ("stage", "name"),
+        ("gen", "generator"),
+        ("ILC", "ilc"),
+        ("t0 s", "t_start_s"),
+        ("t1 s", "t_end_s"),
+        ("mean f N", "mean_force_n"),
+        ("ss err N", "ss_error_n"),
+        ("rms err N", "rms_error_n"),
+        ("max f N", "max_force_n"),
+        ("overshoot %", "overshoot_pct"),
+        ("settle s", "settling_time_s"),
+    ]
+    for title, _ in cols:
+        table.add_column(title, justify="right")
+    for stage in report["stages"]:
+        table.add_row(*(_fmt(stage[key]) for _, key in cols))
+    Console(width=max(Console().width, 150)).print(table)
+    for path in report.get("plots", []):
+        print(f"wrote {path}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stagectl", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"stagectl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("sim", help="run a config on the simulated stage, as fast as possible")
+    sim.add_argument("config", help="run config (TOML)")
+    sim.add_argument("--out", help="MCAP file to write (default runs/<UTC>-<name>.mcap)")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.add_argument(
+        "--interpreted", action="store_true", help="run the tick loop without compiling it"
+    )
+    sim.set_defaults(func=cmd_sim)
+
+    rep = sub.add_parser("report", help="per-stage metrics and figures of a recorded run")
+    rep.add_argument("run", help="MCAP file")
+    rep.add_argument("--json", action="store_true", help="print one JSON object")
+    rep.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    rep.set_defaults(func=cmd_report)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from stagectl.config import ConfigError
+    from stagectl.recording.reader import RecordingError
+
+    try:
+        code: int = args.func(args)
+    except (ConfigError, RecordingError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if os.environ.get("STAGECTL_DEBUG"):
+            raise
+        print(f"internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

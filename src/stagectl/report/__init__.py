@@ -1,0 +1,1 @@
+"""Per-stage metrics and paper-style figures from a recorded run."""

@@ -1,0 +1,122 @@
+"""Per-stage force-tracking metrics of a recorded run.
+
+The JSON keys produced here are a public interface (issue #2): keep them
+stable, add new ones rather than renaming.
+
+Definitions, per stage, with f the measured force and f_d the stage's target:
+
+* ``mean_force_n``: mean f over the stage.
+* ``ss_error_n``: mean |f_d − f| over the stage's last 20 %.
+* ``rms_error_n``: RMS of f_d − f from the stage's start, or from first
+  contact if that happens inside the stage (the approach is not an error).
+* ``max_force_n``: the largest f in the stage.
+* ``overshoot_pct``: max(0, max f − f_d)/f_d · 100.
+* ``settling_time_s``: from the same start as the RMS, the time after which
+  f stays within ±2 % of f_d until the stage ends; null if it never does.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from stagectl.recording.reader import RunLog
+
+SETTLING_BAND = 0.02
+STEADY_FRACTION = 0.2
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def stage_metrics(
+    t: np.ndarray, f: np.ndarray, f_d: float, period_s: float, contact_t: float | None
+) -> dict[str, Any]:
+    n = t.shape[0]
+    start_t = float(t[0])
+    t_end = float(t[-1]) + period_s
+    tail = f[int(math.floor(n * (1.0 - STEADY_FRACTION))) :]
+    begin = 0
+    if contact_t is not None and start_t <= contact_t <= t_end:
+        begin = int(np.searchsorted(t, contact_t))
+    err = f_d - f[begin:]
+    outside = np.nonzero(np.abs(err) > SETTLING_BAND * f_d)[0]
+    settling: float | None
+    if err.size == 0:
+        settling = None
+    elif outside.size == 0:
+        settling = 0.0
+    elif outside[-1] == err.size - 1:
+        settling = None
+    else:
+        settling = float(t[begin + outside[-1] + 1] - t[begin])
+    peak = float(np.max(f))
+    return {
+        "t_start_s": start_t,
+        "t_end_s": t_end,
+        "mean_force_n": float(np.mean(f)),
+        "ss_error_n": float(np.mean(np.abs(f_d - tail))),
+        "rms_error_n": float(np.sqrt(np.mean(err**2))) if err.size else None,
+        "max_force_n": peak,
+        "overshoot_pct": max(0.0, (peak - f_d) / f_d * 100.0),
+        "settling_time_s": settling,
+    }
+
+
+def run_metrics(log: RunLog) -> dict[str, Any]:
+    """The report object: ``contact_time_s`` and ``stages`` in run order."""
+    st = log.states
+    t = st["t_s"]
+    stages_cfg = log.config.get("stages", [])
+    rate = float(log.config.get("run", {}).get("rate_hz", 0.0)) or None
+    period = 1.0 / rate if rate else (float(np.median(np.diff(t))) if t.size > 1 else 0.0)
+    contact_idx = np.nonzero(st["in_contact"] > 0.5)[0]
+    contact_t = float(t[contact_idx[0]]) if contact_idx.size else None
+    stages: list[dict[str, Any]] = []
+    index = st["stage_index"].astype(np.int64)
+    if t.size:
+        bounds = np.nonzero(np.diff(index))[0] + 1
+        starts = np.concatenate(([0], bounds))
+        ends = np.concatenate((bounds, [t.size]))
+        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+            k = int(index[a])
+            cfg = stages_cfg[k] if k < len(stages_cfg) else {}
+            f_d = float(cfg.get("force_desired_n", st["force_desired_n"][b - 1]))
+            entry: dict[str, Any] = {
+                "name": str(cfg.get("name", f"stage{k}")),
+                "generator": str(cfg.get("generator", "adaptive")),
+                "ilc": bool(cfg.get("ilc", False)),
+                "index": k,
+                "force_desired_n": f_d,
+            }
+            entry.update(stage_metrics(t[a:b], st["force_n"][a:b], f_d, period, contact_t))
+            stages.append(entry)
+    report: dict[str, Any] = {
+        "run": str(log.config.get("run", {}).get("name", log.path.stem)),
+        "contact_time_s": contact_t,
+        "duration_s": float(t[-1] + period) if t.size else 0.0,
+        "ticks": int(t.size),
+        "complete": log.complete,
+        "problem": log.problem,
+        "stages": stages,
+    }
+    summary = log.metadata.get("summary", {})
+    if "ilc_convergence" in summary:
+        import json
+
+        report["ilc_convergence"] = json.loads(summary["ilc_convergence"])
+    return _clean(report)
+
+
+def _clean(obj: Any) -> Any:
+    """Replace non-finite floats by None so the JSON is standard."""
+    if isinstance(obj, float):
+        return _finite(obj)
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_clean(v) for v in obj]
+    return obj

@@ -1,0 +1,91 @@
+"""Figures in the paper's style: position (x, x_c, x_r) above, force (f, f_d) below."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from stagectl.recording.reader import RunLog  # noqa: E402
+
+MAX_POINTS = 20000
+
+
+def _stride(n: int) -> int:
+    return max(1, n // MAX_POINTS)
+
+
+def _stage_lines(ax: Any, report: dict[str, Any], label: bool) -> None:
+    for stage in report["stages"]:
+        ax.axvline(stage["t_start_s"], color="0.7", lw=0.8, ls="--")
+        if label:
+            ax.annotate(
+                stage["name"],
+                (stage["t_start_s"], 1.0),
+                xycoords=("data", "axes fraction"),
+                xytext=(3, -12),
+                textcoords="offset points",
+                fontsize=8,
+                color="0.35",
+            )
+
+
+def write_plots(log: RunLog, report: dict[str, Any], folder: str | Path) -> list[Path]:
+    """Write the run's figures as PNG into ``folder``; return their paths."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    st = log.states
+    k = _stride(st["t_s"].size)
+    t = st["t_s"][::k]
+    name = report.get("run") or log.path.stem
+    paths: list[Path] = []
+
+    fig, (ax_x, ax_f) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax_x.plot(t, st["position_mm"][::k], label="x", lw=1.2)
+    ax_x.plot(t, st["position_command_mm"][::k], label="x_c", lw=1.0, ls="--")
+    ax_x.plot(t, st["position_reference_mm"][::k], label="x_r", lw=1.0, ls=":")
+    ax_x.set_ylabel("position / mm")
+    ax_x.legend(loc="lower right", fontsize=8)
+    ax_f.plot(t, st["force_n"][::k], label="f", lw=1.0)
+    ax_f.plot(t, st["force_desired_n"][::k], label="f_d", lw=1.0, ls="--", color="k")
+    ax_f.set_ylabel("force / N")
+    ax_f.set_xlabel("time / s")
+    ax_f.legend(loc="lower right", fontsize=8)
+    for ax in (ax_x, ax_f):
+        ax.grid(True, alpha=0.3)
+        _stage_lines(ax, report, label=ax is ax_x)
+    fig.suptitle(f"{name}: position tracking (upper) and contact force (lower)")
+    fig.tight_layout()
+    path = out / f"{name}-tracking.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    paths.append(path)
+
+    fig, (ax_k, ax_e) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    ax_k.plot(t, st["stiffness_estimate_n_per_mm"][::k], label="k̂_e")
+    if np.any(np.isfinite(st["stiffness_true_n_per_mm"])):
+        ax_k.plot(t, st["stiffness_true_n_per_mm"][::k], label="k_e (true)", ls="--")
+    ax_k.set_ylabel("stiffness / N/mm")
+    ax_k.legend(fontsize=8)
+    ax_e.plot(t, st["location_estimate_mm"][::k], label="x̂_e")
+    if np.any(np.isfinite(st["location_true_mm"])):
+        ax_e.plot(t, st["location_true_mm"][::k], label="x_e (true)", ls="--")
+    ax_e.plot(t, st["ilc_correction_mm"][::k], label="u_f (ILC)")
+    ax_e.set_ylabel("position / mm")
+    ax_e.set_xlabel("time / s")
+    ax_e.legend(fontsize=8)
+    for ax in (ax_k, ax_e):
+        ax.grid(True, alpha=0.3)
+        _stage_lines(ax, report, label=ax is ax_k)
+    fig.suptitle(f"{name}: environment estimates and learned correction")
+    fig.tight_layout()
+    path = out / f"{name}-estimates.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    paths.append(path)
+    return paths
