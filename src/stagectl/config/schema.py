@@ -36,7 +36,7 @@ class FixedGeneratorSection(Strict):
 
 class AdaptiveGeneratorSection(Strict):
     lambda1: Positive
-    lambda2: NonNegative
+    lambda2: float  # any sign: only λ1·λ3 > λ2² matters (see generators.py)
     lambda3: Positive
     stiffness_initial_n_per_mm: Positive = 1000.0
     stiffness_min_n_per_mm: Positive = 10.0

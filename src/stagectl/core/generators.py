@@ -20,6 +20,12 @@ Two engineering choices the paper leaves open:
   that exact decay (θ̂ −= P·r·ε·(1 − exp(−sT))/s), which reduces to forward
   Euler for small sT and never overshoots for large gains or slow rates.
 
+Identifiability. At a still contact r barely changes, so only f̂ = f is
+learned, not k_e and x_e apart; eq 10-12 show that is enough for f → f_d.
+With excitation both converge at rates set by P·E[r·rᵀ]. For x > 0 that
+matrix's inverse has a *positive* off-diagonal, so the paper's λ2 > 0 makes
+the slow direction slower still; λ2 may therefore take either sign here.
+
 First contact (NOTES.md item 7): before contact f = 0 and there is nothing to
 learn, so the estimator idles. At the first sample above the contact
 threshold it sets k̂_e to its configured initial value and x̂_e = x − f/k̂_e, so

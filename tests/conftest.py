@@ -1,0 +1,99 @@
+"""Shared helpers: configs from the repo, edited copies, and the CLI as a subprocess."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from stagectl.config import RunConfig, parse_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+
+
+def config_dict(name: str) -> dict[str, Any]:
+    with open(CONFIGS / f"{name}.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+def edited(name: str, **sections: dict[str, Any]) -> dict[str, Any]:
+    """A copy of configs/<name>.toml with keys of some sections replaced."""
+    data = copy.deepcopy(config_dict(name))
+    for section, values in sections.items():
+        target = data.setdefault(section, {})
+        target.update(values)
+    return data
+
+
+def config(name: str, **sections: dict[str, Any]) -> RunConfig:
+    return parse_config(edited(name, **sections), name)
+
+
+def short(data: dict[str, Any], seconds: float) -> dict[str, Any]:
+    """Cut a config's stages to ``seconds`` each (keeps every stage)."""
+    out = copy.deepcopy(data)
+    for stage in out["stages"]:
+        stage["duration_s"] = seconds
+    return out
+
+
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "stagectl", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def write_toml(path: Path, data: dict[str, Any]) -> Path:
+    """Minimal TOML writer for the config shapes used in tests."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        return repr(v)
+
+    lines: list[str] = []
+
+    def table(prefix: str, d: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in d.items() if not (isinstance(v, dict) and k != "_inline")}
+        lines.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {value(v)}")
+        for k, v in d.items():
+            if isinstance(v, dict) and k not in scalars:
+                table(f"{prefix}.{k}", v)
+
+    for key, val in data.items():
+        if key == "stages":
+            continue
+        if isinstance(val, dict):
+            table(key, val)
+        else:
+            lines.insert(0, f"{key} = {value(val)}")
+    for stage in data.get("stages", []):
+        lines.append("[[stages]]")
+        for k, v in stage.items():
+            lines.append(f"{k} = {value(v)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def fig6() -> dict[str, Any]:
+    return config_dict("paper-fig6")
