@@ -43,7 +43,9 @@ def short(data: dict[str, Any], seconds: float) -> dict[str, Any]:
     return out
 
 
-def run_cli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+def run_cli(
+    *args: str, cwd: Path | None = None, timeout: float = 300
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "stagectl", *args],
         capture_output=True,

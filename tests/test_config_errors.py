@@ -32,12 +32,42 @@ _DELETE = object()
 
 CASES = [
     ("unknown key", "run.bogus", 1, "run.bogus", "unknown key"),
-    ("missing field", "impedance.mass_n_s2_per_mm", _DELETE, "impedance.mass_n_s2_per_mm", "missing"),
-    ("wrong type", "impedance.damping_n_s_per_mm", "fast", "impedance.damping_n_s_per_mm", "number"),
+    (
+        "missing field",
+        "impedance.mass_n_s2_per_mm",
+        _DELETE,
+        "impedance.mass_n_s2_per_mm",
+        "missing",
+    ),
+    (
+        "wrong type",
+        "impedance.damping_n_s_per_mm",
+        "fast",
+        "impedance.damping_n_s_per_mm",
+        "number",
+    ),
     ("zero mass", "impedance.mass_n_s2_per_mm", 0, "impedance.mass_n_s2_per_mm", "greater than 0"),
-    ("negative damping", "impedance.damping_n_s_per_mm", -3.0, "impedance.damping_n_s_per_mm", "greater"),
-    ("inverted bounds", "generator.adaptive.stiffness_min_n_per_mm", 1e7, "generator.adaptive", "below"),
-    ("Γ not PD", "generator.adaptive.lambda2", 100.0, "generator.adaptive.lambda2", "positive definite"),
+    (
+        "negative damping",
+        "impedance.damping_n_s_per_mm",
+        -3.0,
+        "impedance.damping_n_s_per_mm",
+        "greater",
+    ),
+    (
+        "inverted bounds",
+        "generator.adaptive.stiffness_min_n_per_mm",
+        1e7,
+        "generator.adaptive",
+        "below",
+    ),
+    (
+        "Γ not PD",
+        "generator.adaptive.lambda2",
+        100.0,
+        "generator.adaptive.lambda2",
+        "positive definite",
+    ),
     ("ILC fails eq 16", "ilc.gain_k0_mm_per_n", 0.01, "ilc.gain_k0_mm_per_n", "does not converge"),
     ("zero duration", "stages.1.duration_s", 0, "stages[1].duration_s", "greater than 0"),
     ("servo rate not a multiple", "servo.rate_hz", 1500.0, "servo.rate_hz", "multiple"),
@@ -48,8 +78,12 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize(("what", "path", "value", "field", "phrase"), CASES, ids=[c[0] for c in CASES])
-def test_config_error_names_the_field(what: str, path: str, value: Any, field: str, phrase: str) -> None:
+@pytest.mark.parametrize(
+    ("what", "path", "value", "field", "phrase"), CASES, ids=[c[0] for c in CASES]
+)
+def test_config_error_names_the_field(
+    what: str, path: str, value: Any, field: str, phrase: str
+) -> None:
     data = _set(config_dict("paper-fig6"), path, value)
     with pytest.raises(ConfigError) as info:
         parse_config(data, "cfg.toml")
@@ -65,7 +99,9 @@ def test_override_lets_a_nonconvergent_ilc_run() -> None:
     assert parse_config(data).ilc.gain_k0_mm_per_n == 0.01
 
 
-@pytest.mark.parametrize(("what", "path", "value", "field", "phrase"), CASES[:4], ids=[c[0] for c in CASES[:4]])
+@pytest.mark.parametrize(
+    ("what", "path", "value", "field", "phrase"), CASES[:4], ids=[c[0] for c in CASES[:4]]
+)
 def test_cli_exits_2_with_one_line(
     tmp_path: Path, what: str, path: str, value: Any, field: str, phrase: str
 ) -> None:
@@ -80,7 +116,9 @@ def test_cli_exits_2_with_one_line(
 
 
 @pytest.mark.parametrize(
-    "text", ["this is = = not toml", "[run]\nname = 'x'\n", "\xff\xfe garbage"], ids=["syntax", "incomplete", "binary"]
+    "text",
+    ["this is = = not toml", "[run]\nname = 'x'\n", "\xff\xfe garbage"],
+    ids=["syntax", "incomplete", "binary"],
 )
 def test_cli_rejects_unparseable_files(tmp_path: Path, text: str) -> None:
     cfg = tmp_path / "bad.toml"

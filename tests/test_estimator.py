@@ -62,8 +62,13 @@ def test_first_contact_initialises_so_that_prediction_matches() -> None:
 
 @pytest.mark.parametrize(
     ("lambdas", "ok"),
-    [((1.0, 15.0, 1.0), False), ((0.5, 0.1, 0.6), True), ((16.0, 15.0, 15.0), True),
-     ((1.0, 1.0, 1.0), False), ((0.0, 0.0, 1.0), False)],
+    [
+        ((1.0, 15.0, 1.0), False),
+        ((0.5, 0.1, 0.6), True),
+        ((16.0, 15.0, 15.0), True),
+        ((1.0, 1.0, 1.0), False),
+        ((0.0, 0.0, 1.0), False),
+    ],
 )
 def test_gain_matrix_positive_definite_check(lambdas: tuple[float, float, float], ok: bool) -> None:
     if ok:
@@ -89,7 +94,9 @@ def test_estimates_always_stay_within_bounds(
     est = EstimatorState(start_k, start_x, True, False)
     for x, f, contact in inputs:
         est = estimator_step(GAINS, est, x, f, contact)
-        assert GAINS.stiffness_min_n_per_mm <= est.stiffness_n_per_mm <= GAINS.stiffness_max_n_per_mm
+        assert (
+            GAINS.stiffness_min_n_per_mm <= est.stiffness_n_per_mm <= GAINS.stiffness_max_n_per_mm
+        )
         assert GAINS.location_min_mm <= est.location_mm <= GAINS.location_max_mm
         assert math.isfinite(adaptive_reference_mm(est, 20.0))
 

@@ -13,10 +13,16 @@ from stagectl.core.ilc import design_ilc, ilc_memory, ilc_reset, ilc_step, initi
 
 
 def params(**kw: float):  # type: ignore[no-untyped-def]
-    base = dict(
-        gain_mm_per_n=0.2, cycle_period_s=1e-3, lead_s=1e-3, q_cutoff_hz=0.0,
-        saturation_mm=10.0, settle_s=0.0, fade_s=0.0, period_s=1e-3,
-    )
+    base = {
+        "gain_mm_per_n": 0.2,
+        "cycle_period_s": 1e-3,
+        "lead_s": 1e-3,
+        "q_cutoff_hz": 0.0,
+        "saturation_mm": 10.0,
+        "settle_s": 0.0,
+        "fade_s": 0.0,
+        "period_s": 1e-3,
+    }
     base.update(kw)
     return design_ilc(**base)
 

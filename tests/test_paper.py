@@ -28,7 +28,9 @@ def per_stage_ss_error(s: np.ndarray) -> list[float]:
     for k in range(int(stage.max()) + 1):
         idx = np.nonzero(stage == k)[0]
         tail = idx[int(len(idx) * 0.8) :]
-        out.append(float(np.mean(np.abs(s[tail, COLUMN["force_desired_n"]] - s[tail, COLUMN["force_n"]]))))
+        out.append(
+            float(np.mean(np.abs(s[tail, COLUMN["force_desired_n"]] - s[tail, COLUMN["force_n"]])))
+        )
     return out
 
 
@@ -40,8 +42,11 @@ def test_fixed_reference_on_an_ideal_servo_matches_eq5_within_1_percent() -> Non
     measured = per_stage_ss_error(s)
     for ke, got in zip(stiffness, measured, strict=True):
         want = steady_state_force_error_n(
-            cfg["impedance"]["stiffness_n_per_mm"], ke, 20.0,
-            cfg["generator"]["fixed"]["reference_mm"], env["location_mm"],
+            cfg["impedance"]["stiffness_n_per_mm"],
+            ke,
+            20.0,
+            cfg["generator"]["fixed"]["reference_mm"],
+            env["location_mm"],
         )
         assert got == pytest.approx(want, rel=0.01), (ke, got, want)
 
@@ -63,7 +68,9 @@ def test_fig6_learns_the_position_tracking_error() -> None:
     last = s[-1]
     shortfall = last[COLUMN["position_command_mm"]] - last[COLUMN["position_mm"]]
     assert last[COLUMN["ilc_correction_mm"]] == pytest.approx(shortfall, rel=0.02)
-    assert last[COLUMN["position_mm"]] == pytest.approx(last[COLUMN["position_reference_mm"]], abs=2e-6)
+    assert last[COLUMN["position_mm"]] == pytest.approx(
+        last[COLUMN["position_reference_mm"]], abs=2e-6
+    )
 
 
 def test_fig8_stages_behave_as_in_the_experiment() -> None:

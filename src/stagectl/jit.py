@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import os
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -26,8 +26,10 @@ JIT_DISABLED = os.environ.get("STAGECTL_NO_JIT", "") not in ("", "0")
 
 try:  # numba is a dependency, but the pure functions must not need it to import.
     from numba.extending import register_jitable as _register_jitable
+
+    HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only on broken installs
-    _register_jitable = None
+    HAVE_NUMBA = False
 
 
 def jitable(func: F) -> F:
@@ -36,7 +38,7 @@ def jitable(func: F) -> F:
     The function object returned is the original one, so interpreted callers
     see no difference.
     """
-    if _register_jitable is None:
+    if not HAVE_NUMBA:
         return func
     result: F = _register_jitable(func)
     return result
@@ -48,12 +50,12 @@ def compile_loop(func: F) -> F:
     ``cache=True`` keeps the machine code beside the module so that only the
     first run on a machine pays the compile time.
     """
-    if JIT_DISABLED or _register_jitable is None:
+    if JIT_DISABLED or not HAVE_NUMBA:
         return func
     import numba
 
-    numba.config.CACHE_DIR = str(_cache_dir())
-    compiled: F = numba.njit(cache=True, nogil=True)(func)
+    numba.config.CACHE_DIR = str(_cache_dir())  # type: ignore[attr-defined]
+    compiled: F = numba.njit(cache=True, nogil=True)(func)  # type: ignore[assignment]
     return compiled
 
 

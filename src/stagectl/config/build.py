@@ -8,6 +8,7 @@ the configured rates.
 from __future__ import annotations
 
 import math
+
 import numpy as np
 
 from stagectl.config.schema import EnvironmentSection, ProfileSection, RunConfig
@@ -15,8 +16,8 @@ from stagectl.core.controller import ControllerParams, StageSettings
 from stagectl.core.convergence import ConvergenceReport, ServoModel, ilc_margin
 from stagectl.core.generators import GENERATOR_NAMES, AdaptiveGains, check_gain_matrix
 from stagectl.core.ilc import design_ilc
-from stagectl.core.schedule import Schedule
 from stagectl.core.impedance import design_impedance
+from stagectl.core.schedule import Schedule
 from stagectl.sim.environment import Environment
 from stagectl.sim.sensor import SensorParams
 from stagectl.sim.servo import ServoParams, reflected_mass_n_s2_per_mm
@@ -166,8 +167,12 @@ def servo_params(cfg: RunConfig) -> ServoParams:
 def servo_model(cfg: RunConfig) -> ServoModel:
     sp = servo_params(cfg)
     return ServoModel(
-        sp.ideal, sp.mass_n_s2_per_mm, sp.friction_n_s_per_mm, sp.kp_n_per_mm,
-        sp.kd_n_s_per_mm, sp.ki_n_per_mm_s,
+        sp.ideal,
+        sp.mass_n_s2_per_mm,
+        sp.friction_n_s_per_mm,
+        sp.kp_n_per_mm,
+        sp.kd_n_s_per_mm,
+        sp.ki_n_per_mm_s,
     )
 
 

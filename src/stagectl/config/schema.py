@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from itertools import pairwise
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -72,7 +73,9 @@ class IlcSection(Strict):
     saturation_mm: Positive = 0.1
     settle_s: NonNegative = 0.5
     fade_s: NonNegative = 0.5
-    stiffness_range_n_per_mm: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None
+    stiffness_range_n_per_mm: (
+        Annotated[list[Positive], Field(min_length=2, max_length=2)] | None
+    ) = None
     allow_nonconvergent: bool = False
 
     @model_validator(mode="after")
@@ -128,7 +131,7 @@ class ProfileSection(Strict):
     def _table(self) -> ProfileSection:
         if len(self.x_mm) != len(self.value):
             raise ValueError("x_mm and value must have the same length")
-        if any(b <= a for a, b in zip(self.x_mm, self.x_mm[1:], strict=False)):
+        if any(b <= a for a, b in pairwise(self.x_mm)):
             raise ValueError("x_mm must be strictly increasing")
         return self
 
@@ -145,7 +148,7 @@ class EnvironmentSection(Strict):
     @model_validator(mode="after")
     def _steps(self) -> EnvironmentSection:
         times = [s.t_s for s in self.steps]
-        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+        if any(b <= a for a, b in pairwise(times)):
             raise ValueError("steps must be in increasing t_s")
         if self.stiffness_factor is not None and min(self.stiffness_factor.value) <= 0:
             raise ValueError("stiffness_factor values must be > 0")

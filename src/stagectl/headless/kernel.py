@@ -76,7 +76,9 @@ def _run_ticks(
         row[13] = ss.feed_mm
         row[14] = ss.stiffness_n_per_mm
         row[15] = ss.location_mm
-        ss = stage_step(sp, ss, ring, cs.command_mm, sched.feed_velocity_mm_per_s[stage], t + period)
+        ss = stage_step(
+            sp, ss, ring, cs.command_mm, sched.feed_velocity_mm_per_s[stage], t + period
+        )
     return cs, ss, stage
 
 

@@ -103,7 +103,8 @@ def state_descriptor_set() -> bytes:
         field.number = number
         field.type = _PROTO_TYPE[f.kind]
         field.label = descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL
-    return fds.SerializeToString()
+    data: bytes = fds.SerializeToString()
+    return data
 
 
 def encode_states(columns: np.ndarray) -> np.ndarray:

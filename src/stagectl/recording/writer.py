@@ -56,9 +56,7 @@ class RunWriter:
         self._flush_every_ns = int(flush_every_s * 1e9)
         self._next_flush_ns = self._flush_every_ns
         self._closed = False
-        self._writer.add_metadata(
-            "software", {"name": "stagectl", "version": __version__}
-        )
+        self._writer.add_metadata("software", {"name": "stagectl", "version": __version__})
         self._writer.add_metadata("config", {"json": json.dumps(config, sort_keys=True)})
 
     def __enter__(self) -> RunWriter:
@@ -84,7 +82,7 @@ class RunWriter:
             add(channel, t, encoded[i * size : (i + 1) * size], t, seq + i)
         self._sequence = seq + len(times)
         if times and times[-1] >= self._next_flush_ns:
-            self._writer.flush()
+            self._writer.flush()  # type: ignore[no-untyped-call]
             self._next_flush_ns = times[-1] + self._flush_every_ns
 
     def write_event(
@@ -124,6 +122,6 @@ class RunWriter:
             return
         self._closed = True
         try:
-            self._writer.finish()
+            self._writer.finish()  # type: ignore[no-untyped-call]
         finally:
             self._stream.close()

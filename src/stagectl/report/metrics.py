@@ -38,7 +38,7 @@ def stage_metrics(
     n = t.shape[0]
     start_t = float(t[0])
     t_end = float(t[-1]) + period_s
-    tail = f[int(math.floor(n * (1.0 - STEADY_FRACTION))) :]
+    tail = f[math.floor(n * (1.0 - STEADY_FRACTION)) :]
     begin = 0
     if contact_t is not None and start_t <= contact_t <= t_end:
         begin = int(np.searchsorted(t, contact_t))
@@ -108,7 +108,8 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
         import json
 
         report["ilc_convergence"] = json.loads(summary["ilc_convergence"])
-    return _clean(report)
+    cleaned: dict[str, Any] = _clean(report)
+    return cleaned
 
 
 def _clean(obj: Any) -> Any:

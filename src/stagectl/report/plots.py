@@ -8,10 +8,10 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from stagectl.recording.reader import RunLog  # noqa: E402
+from stagectl.recording.reader import RunLog
 
 MAX_POINTS = 20000
 

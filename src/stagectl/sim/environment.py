@@ -46,12 +46,9 @@ def flat_environment(stiffness_n_per_mm: float, location_mm: float) -> Environme
 @jitable
 def environment_at(env: Environment, time_s: float, feed_mm: float) -> tuple[float, float]:
     """(k_e, x_e) under the tool at ``time_s`` with the plate at feed position X."""
-    i = np.searchsorted(env.step_times_s, time_s, side="right") - 1
-    i = max(i, 0)
+    i = max(int(np.searchsorted(env.step_times_s, time_s, side="right")) - 1, 0)
     stiffness = env.step_stiffness_n_per_mm[i] * np.interp(feed_mm, env.map_x_mm, env.map_factor)
-    location = env.step_location_mm[i] + np.interp(
-        feed_mm, env.profile_x_mm, env.profile_offset_mm
-    )
+    location = env.step_location_mm[i] + np.interp(feed_mm, env.profile_x_mm, env.profile_offset_mm)
     if env.waviness_amplitude_mm != 0.0:
         phase = 2.0 * math.pi * feed_mm / env.waviness_wavelength_mm
         location += env.waviness_amplitude_mm * math.sin(phase)

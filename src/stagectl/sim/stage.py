@@ -52,13 +52,15 @@ def stage_step(
     """Advance one control period with the Z target and X velocity held."""
     # X axis: ramp the feed velocity within the acceleration limit
     dv = p.feed_acceleration_mm_per_s2 * p.period_s
-    v_feed = min(max(feed_velocity_mm_per_s, st.feed_velocity_mm_per_s - dv),
-                 st.feed_velocity_mm_per_s + dv)
+    v_feed = min(
+        max(feed_velocity_mm_per_s, st.feed_velocity_mm_per_s - dv), st.feed_velocity_mm_per_s + dv
+    )
     feed = st.feed_mm + 0.5 * (v_feed + st.feed_velocity_mm_per_s) * p.period_s
     stiffness, location = environment_at(p.environment, time_s, feed)
     # Z axis: the drive interpolates from the previous target to the new one
-    z = AxisState(st.z.position_mm, st.z.velocity_mm_per_s, st.z.integral_mm_s,
-                  st.z.command_mm, target_mm)
+    z = AxisState(
+        st.z.position_mm, st.z.velocity_mm_per_s, st.z.integral_mm_s, st.z.command_mm, target_mm
+    )
     start = st.z.target_mm
     n = p.servo.substeps
     force = st.contact_force_n
