@@ -95,6 +95,9 @@ def simulate(
     period_ns = 1e9 / cfg.run.rate_hz
     prev = (-1.0, 0.0)
     stage = 0
+    # Compile (or load the cached machine code) before the clock starts: a
+    # zero-tick call types and builds the loop without advancing anything.
+    cs, ss, stage = loop(cp, cs, memory, sp, ss, ring, noise, sched, stage, 0, 0, buffer)
     started = time.perf_counter()
     try:
         if writer is not None:
