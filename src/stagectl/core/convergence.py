@@ -20,8 +20,10 @@ cancels the loop's phase lag there; that is the role the paper gives t_f.
 A cycle of one sample (the paper's likely reading) makes the law an integral
 controller, u(n) = u(n−1) + k0·Δf(n): iterations overlap the plant's transient
 and the iteration-domain argument of eq 16 does not apply. For that case we
-also check the loop it really is, L = k_e·k0·G_eff·e^{jωt_f}/(1 − e^{−jωT}),
-by its gain margin, and judge the config on that.
+also check the loop it really is, L = k_e·k0·G_eff·e^{jω(t_f − T)}/(1 − e^{−jωT}),
+by its gain margin, and judge the config on that. The adaptive generator's own
+loop is left out of G_eff; in simulation the stability limit in k0 it predicts
+holds within 20 % with the generator adaptive or fixed (test_convergence.py).
 """
 
 from __future__ import annotations
@@ -121,6 +123,9 @@ def ilc_margin(
         if margin[i] > worst[0]:
             worst = (float(margin[i]), float(freqs[i]), float(ke))
         if cycle_samples == 1:
-            gain_margin = min(gain_margin, _gain_margin(learn * q / (1.0 - z_inv)))
+            # u(n) = u(n−1) + k0·Δf(n − 1 + L): the lead is only an index here, a delay
+            # of 1 − L samples, and D already holds the loop's one-sample delay.
+            integral = ke * gain_mm_per_n * g_eff * q * np.exp(s * (lead_s - period_s))
+            gain_margin = min(gain_margin, _gain_margin(integral / (1.0 - z_inv)))
     converges = worst[0] < 1.0 if cycle_samples > 1 else gain_margin > 1.0
     return ConvergenceReport(worst[0], worst[1], worst[2], gain_margin, cycle_samples, converges)
