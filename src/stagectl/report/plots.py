@@ -35,6 +35,20 @@ def _stage_lines(ax: Any, report: dict[str, Any], label: bool) -> None:
             )
 
 
+def _finish(
+    fig: Any, axes: tuple[Any, ...], report: dict[str, Any], title: str, path: Path
+) -> Path:
+    """Grid, stage boundaries (named on the top axis), title, save, close."""
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        _stage_lines(ax, report, label=ax is axes[0])
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def write_plots(log: RunLog, report: dict[str, Any], folder: str | Path) -> list[Path]:
     """Write the run's figures as PNG into ``folder``; return their paths."""
     out = Path(folder)
@@ -56,15 +70,8 @@ def write_plots(log: RunLog, report: dict[str, Any], folder: str | Path) -> list
     ax_f.set_ylabel("force / N")
     ax_f.set_xlabel("time / s")
     ax_f.legend(loc="lower right", fontsize=8)
-    for ax in (ax_x, ax_f):
-        ax.grid(True, alpha=0.3)
-        _stage_lines(ax, report, label=ax is ax_x)
-    fig.suptitle(f"{name}: position tracking (upper) and contact force (lower)")
-    fig.tight_layout()
-    path = out / f"{name}-tracking.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    paths.append(path)
+    title = f"{name}: position tracking (upper) and contact force (lower)"
+    paths.append(_finish(fig, (ax_x, ax_f), report, title, out / f"{name}-tracking.png"))
 
     fig, (ax_k, ax_e) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     ax_k.plot(t, st["stiffness_estimate_n_per_mm"][::k], label="k̂_e")
@@ -79,13 +86,6 @@ def write_plots(log: RunLog, report: dict[str, Any], folder: str | Path) -> list
     ax_e.set_ylabel("position / mm")
     ax_e.set_xlabel("time / s")
     ax_e.legend(fontsize=8)
-    for ax in (ax_k, ax_e):
-        ax.grid(True, alpha=0.3)
-        _stage_lines(ax, report, label=ax is ax_k)
-    fig.suptitle(f"{name}: environment estimates and learned correction")
-    fig.tight_layout()
-    path = out / f"{name}-estimates.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    paths.append(path)
+    title = f"{name}: environment estimates and learned correction"
+    paths.append(_finish(fig, (ax_k, ax_e), report, title, out / f"{name}-estimates.png"))
     return paths
