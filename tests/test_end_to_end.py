@@ -64,8 +64,9 @@ def test_mcap_holds_every_tick_with_a_protobuf_schema(recorded: Path) -> None:
     # an independent protobuf parser agrees with our vectorised decoder, message by message
     for i in (0, 1234, 5999):
         msg = cls.FromString(messages[i].data)
-        for name in STATE_NAMES:
-            assert getattr(msg, name) == pytest.approx(log.states[name][i], rel=0, abs=0), name
+        ours = [log.states[name][i] for name in STATE_NAMES]
+        theirs = [float(getattr(msg, name)) for name in STATE_NAMES]
+        np.testing.assert_array_equal(theirs, ours)  # exact, NaN == NaN
     assert log.complete and log.problem is None
     assert np.all(np.diff(log.log_time_ns) == 1_000_000)
 

@@ -114,6 +114,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     for stage in report["stages"]:
         table.add_row(*(_fmt(stage[key]) for _, key in cols))
     Console(width=max(Console().width, 150)).print(table)
+    conv = report.get("ilc_convergence")
+    if conv:
+        print(
+            f"ILC convergence ({conv['judged_by']}): eq16 margin {_fmt(conv['eq16_margin'])}, "
+            f"integral gain margin {_fmt(conv['integral_gain_margin'])}, "
+            f"{'converges' if conv['converges'] else 'does NOT converge'}"
+        )
+    if not report["complete"]:
+        print(f"incomplete recording: {report['problem']}")
     for path in report.get("plots", []):
         print(f"wrote {path}")
     return EXIT_OK

@@ -68,7 +68,7 @@ def _run_ticks(
         row[5] = cs.reference_mm
         row[6] = cs.impedance.offset_mm
         row[7] = cs.estimator.stiffness_n_per_mm
-        row[8] = cs.estimator.location_mm
+        row[8] = cs.estimator.location_mm if cs.estimator.ready else np.nan  # none before contact
         row[9] = cs.ilc.correction_mm
         row[10] = stage
         row[11] = 1.0 if cs.in_contact else 0.0

@@ -40,7 +40,7 @@ STATE_FIELDS: tuple[StateField, ...] = (
     StateField("position_reference_mm", "double", "x_r"),
     StateField("impedance_offset_mm", "double", "e"),
     StateField("stiffness_estimate_n_per_mm", "double", "k̂_e"),
-    StateField("location_estimate_mm", "double", "x̂_e"),
+    StateField("location_estimate_mm", "double", "x̂_e (NaN until first contact)"),
     StateField("ilc_correction_mm", "double", "u_f"),
     StateField("stage_index", "fixed32", "index of the active stage"),
     StateField("in_contact", "bool", "contact detected by the controller"),
