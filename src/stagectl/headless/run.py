@@ -8,6 +8,7 @@ one block whatever the run's length.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,7 +32,8 @@ from stagectl.recording.writer import RunWriter
 from stagectl.sim.sensor import force_ring
 from stagectl.sim.stage import stage_at_rest
 
-assert SIGNALS == STATE_NAMES, "kernel columns and the recorded State schema must agree"
+if SIGNALS != STATE_NAMES:  # pragma: no cover - a programming error, caught at import
+    raise ImportError("kernel columns and the recorded State schema must agree")
 
 ProgressHook = Callable[[int, int], None]
 
@@ -123,7 +125,7 @@ def simulate(
             writer.write_metadata(
                 "summary",
                 {
-                    "ilc_convergence": _json(conv.as_dict()),
+                    "ilc_convergence": json.dumps(conv.as_dict()),
                     "ticks": str(total),
                     "wall_s": f"{wall:.6f}",
                 },
@@ -142,7 +144,3 @@ def simulate(
     )
 
 
-def _json(obj: dict[str, Any]) -> str:
-    import json
-
-    return json.dumps(obj, allow_nan=True)
