@@ -128,6 +128,25 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from stagectl.daemon.serve import main as serve_main
+
+    return serve_main(args.config)
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from stagectl.recording.recover import recover
+
+    out = Path(args.out) if args.out else Path(args.run).with_suffix(".recovered.mcap")
+    result = recover(args.run, out)
+    print(
+        f"{out}: {result.messages} messages recovered"
+        f" ({result.state_messages} state, last at {result.last_time_s:.3f} s)"
+        + ("; the input was complete" if result.complete else f"; input was cut: {result.problem}")
+    )
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stagectl", description=__doc__)
     parser.add_argument("--version", action="version", version=f"stagectl {__version__}")
@@ -147,6 +166,15 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true", help="print one JSON object")
     rep.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     rep.set_defaults(func=cmd_report)
+
+    srv = sub.add_parser("serve", help="run the daemon: the stage in real time, recorded")
+    srv.add_argument("--config", help="config (TOML); default: the embedded simulator demo")
+    srv.set_defaults(func=cmd_serve)
+
+    rec = sub.add_parser("recover", help="rewrite a cut MCAP into a valid one")
+    rec.add_argument("run", help="cut MCAP file")
+    rec.add_argument("--out", help="output (default RUN.recovered.mcap)")
+    rec.set_defaults(func=cmd_recover)
     return parser
 
 

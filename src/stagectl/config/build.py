@@ -118,6 +118,8 @@ def environment(env: EnvironmentSection) -> Environment:
         mv,
         env.waviness_amplitude_mm,
         env.waviness_wavelength_mm,
+        -math.inf if env.plate_x_min_mm is None else env.plate_x_min_mm,
+        math.inf if env.plate_x_max_mm is None else env.plate_x_max_mm,
     )
 
 

@@ -144,6 +144,8 @@ class EnvironmentSection(Strict):
     stiffness_factor: ProfileSection | None = None
     waviness_amplitude_mm: NonNegative = 0.0
     waviness_wavelength_mm: Positive = 10.0
+    plate_x_min_mm: float | None = None  # the plate's edges; off the plate: no contact
+    plate_x_max_mm: float | None = None
 
     @model_validator(mode="after")
     def _steps(self) -> EnvironmentSection:
@@ -172,6 +174,59 @@ class StageSection(Strict):
     feed_velocity_mm_per_s: float = 0.0
 
 
+class DriverSection(Strict):
+    backend: Literal["sim"] = "sim"
+
+
+class SafetySection(Strict):
+    """Limits the supervisor enforces every tick; any breach stops or retracts the stage."""
+
+    force_max_n: Positive = 100.0
+    position_min_mm: float = -5.0
+    position_max_mm: float = 50.0
+    velocity_max_mm_per_s: Positive = 5.0
+    acceleration_max_mm_per_s2: Positive = 1000.0
+    tracking_error_max_mm: Positive = 0.05
+    sensor_timeout_ticks: Annotated[int, Field(ge=1, le=10000)] = 10
+    overrun_streak_max: Annotated[int, Field(ge=1, le=100000)] = 10
+    contact_lost_s: Positive = 0.05
+    retract_position_mm: float = 0.0
+    retract_velocity_mm_per_s: Positive = 2.0
+
+    @model_validator(mode="after")
+    def _limits(self) -> SafetySection:
+        if self.position_min_mm >= self.position_max_mm:
+            raise ValueError("position_min_mm must be below position_max_mm")
+        if not self.position_min_mm <= self.retract_position_mm <= self.position_max_mm:
+            raise ValueError("retract_position_mm must lie within the soft position limits")
+        if self.retract_velocity_mm_per_s > self.velocity_max_mm_per_s:
+            raise ValueError("retract_velocity_mm_per_s must not exceed velocity_max_mm_per_s")
+        return self
+
+
+class DaemonSection(Strict):
+    runs_dir: str = "runs"
+    autostart: bool = False  # start the recipe at once (only allowed on the simulator)
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 50  # SCHED_FIFO; 0 = do not ask
+    cpu: int | None = -1  # pin the control process: a core index, -1 = the last, None = no
+    flush_interval_s: Annotated[float, Field(gt=0, le=0.25)] = 0.1
+
+
+class FaultInjection(Strict):
+    """A fault the simulated stage injects at ``at_s`` of run time (for tests and demos)."""
+
+    at_s: NonNegative
+    kind: Literal[
+        "sensor_dropout", "drive_fault", "force_spike", "sensor_nan", "stiffness_step", "loop_stall"
+    ]
+    duration_s: NonNegative = 0.0
+    value: float = 0.0  # spike force in N, stiffness factor
+
+
+class SimSection(Strict):
+    faults: list[FaultInjection] = []
+
+
 class RunConfig(Strict):
     run: RunSection
     impedance: ImpedanceSection
@@ -182,6 +237,28 @@ class RunConfig(Strict):
     environment: EnvironmentSection
     sensor: SensorSection = SensorSection()
     stages: list[StageSection] = Field(min_length=1, max_length=100)
+    driver: DriverSection = DriverSection()
+    safety: SafetySection = SafetySection()
+    daemon: DaemonSection = DaemonSection()
+    sim: SimSection = SimSection()
+
+    @model_validator(mode="after")
+    def _start_at_the_reference(self) -> RunConfig:
+        if abs(self.run.start_position_mm - self.generator.fixed.reference_mm) > 1e-9:
+            raise ValueError(
+                "run.start_position_mm must equal generator.fixed.reference_mm: it is where the"
+                " controller's first command puts the tool"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _hardware_never_autostarts(self) -> RunConfig:
+        if self.daemon.autostart and self.driver.backend != "sim":
+            raise ValueError(
+                "daemon.autostart is only allowed on the simulator: a hardware config never"
+                " starts motion without an operator command"
+            )
+        return self
 
     @property
     def duration_s(self) -> float:

@@ -60,7 +60,7 @@ class EstimatorState(NamedTuple):
     stiffness_n_per_mm: float  # k̂_e
     location_mm: float  # x̂_e
     ready: bool  # initialised at first contact
-    frozen: bool  # an estimate went non-finite: adaptation stops
+    frozen: bool  # an update went non-finite or out of bounds: adaptation stops
 
 
 def check_gain_matrix(lambda1: float, lambda2: float, lambda3: float) -> None:
@@ -110,8 +110,11 @@ def estimator_step(
     c_new = c_hat - pr2 * predicted_error_n * step
     if not (math.isfinite(k_new) and math.isfinite(c_new)):
         return EstimatorState(k_hat, est.location_mm, True, True)
-    k_new = _clamp(k_new, gains.stiffness_min_n_per_mm, gains.stiffness_max_n_per_mm)
-    x_new = _clamp(c_new / k_new, gains.location_min_mm, gains.location_max_mm)
+    if not gains.stiffness_min_n_per_mm <= k_new <= gains.stiffness_max_n_per_mm:
+        return EstimatorState(k_hat, est.location_mm, True, True)
+    x_new = c_new / k_new
+    if not gains.location_min_mm <= x_new <= gains.location_max_mm:
+        return EstimatorState(k_hat, est.location_mm, True, True)
     return EstimatorState(k_new, x_new, True, False)
 
 

@@ -33,6 +33,7 @@ SIGNALS: tuple[str, ...] = (
     "feed_position_mm",
     "stiffness_true_n_per_mm",
     "location_true_mm",
+    "run_state",  # RunState: APPROACH (2) until contact, then IN_CONTACT (3)
 )
 COLUMN = {name: i for i, name in enumerate(SIGNALS)}
 
@@ -76,6 +77,7 @@ def _run_ticks(
         row[13] = ss.feed_mm
         row[14] = ss.stiffness_n_per_mm
         row[15] = ss.location_mm
+        row[16] = 3.0 if cs.in_contact else 2.0
         ss = stage_step(
             sp, ss, ring, cs.command_mm, sched.feed_velocity_mm_per_s[stage], t + period
         )

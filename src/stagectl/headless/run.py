@@ -142,5 +142,3 @@ def simulate(
         duration / wall if wall > 0 else float("inf"),
         np.concatenate(kept) if keep else None,
     )
-
-

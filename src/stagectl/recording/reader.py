@@ -127,7 +127,7 @@ def read_run(path: str | Path) -> RunLog:
                 complete = True
     except (McapError, EOFError, struct.error, zlib.error, ValueError, OSError) as exc:
         problem = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
-    except Exception as exc:  # a decompressor's own error types, among others
+    except Exception as exc:  # noqa: BLE001 - a decompressor's own error types, among others
         problem = f"{type(exc).__name__}: {exc}"
     finally:
         stream.close()

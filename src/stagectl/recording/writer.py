@@ -85,6 +85,11 @@ class RunWriter:
             self._writer.flush()  # type: ignore[no-untyped-call]
             self._next_flush_ns = times[-1] + self._flush_every_ns
 
+    def flush(self) -> None:
+        """Close the current chunk and push it to the file (bounds the loss on a kill)."""
+        self._writer.flush()  # type: ignore[no-untyped-call]
+        self._stream.flush()
+
     def write_event(
         self,
         log_time_ns: int,
@@ -93,9 +98,11 @@ class RunWriter:
         *,
         source: str = "run",
         detail: dict[str, Any] | None = None,
+        t_s: float | None = None,
     ) -> None:
+        """An event; ``t_s`` is run time (defaults to the log time, as in headless runs)."""
         body = {
-            "t_s": log_time_ns / 1e9,
+            "t_s": log_time_ns / 1e9 if t_s is None else t_s,
             "kind": kind,
             "name": name,
             "source": source,

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from stagectl.core.run_state import CONTROLLING
 from stagectl.recording.reader import RunLog
 
 SETTLING_BAND = 0.02
@@ -66,9 +67,18 @@ def stage_metrics(
     }
 
 
+#: States in which the controller runs the stage.
+CONTROLLED_STATES = [int(s) for s in CONTROLLING]
+
+
 def run_metrics(log: RunLog) -> dict[str, Any]:
-    """The report object: ``contact_time_s`` and ``stages`` in run order."""
-    st = log.states
+    """The report object: ``contact_time_s`` and ``stages`` in run order.
+
+    Only ticks in which the controller ran count: a daemon's recording also
+    holds the positioning before and the retract after the stages.
+    """
+    controlled = np.isin(log.states["run_state"], CONTROLLED_STATES)
+    st = {name: col[controlled] for name, col in log.states.items()}
     t = st["t_s"]
     stages_cfg = log.config.get("stages", [])
     rate = float(log.config.get("run", {}).get("rate_hz", 0.0)) or None

@@ -25,6 +25,12 @@ class Environment(NamedTuple):
     map_factor: np.ndarray
     waviness_amplitude_mm: float
     waviness_wavelength_mm: float
+    plate_x_min_mm: float  # the plate's edges along X: off the plate there is no contact
+    plate_x_max_mm: float
+
+
+#: x_e reported off the plate: far below any tool position, so nothing touches.
+NO_SURFACE_MM = 1.0e9
 
 
 def flat_environment(stiffness_n_per_mm: float, location_mm: float) -> Environment:
@@ -40,12 +46,16 @@ def flat_environment(stiffness_n_per_mm: float, location_mm: float) -> Environme
         np.array([1.0]),
         0.0,
         1.0,
+        -math.inf,
+        math.inf,
     )
 
 
 @jitable
 def environment_at(env: Environment, time_s: float, feed_mm: float) -> tuple[float, float]:
     """(k_e, x_e) under the tool at ``time_s`` with the plate at feed position X."""
+    if feed_mm < env.plate_x_min_mm or feed_mm > env.plate_x_max_mm:
+        return env.step_stiffness_n_per_mm[0], NO_SURFACE_MM
     i = max(int(np.searchsorted(env.step_times_s, time_s, side="right")) - 1, 0)
     stiffness = env.step_stiffness_n_per_mm[i] * np.interp(feed_mm, env.map_x_mm, env.map_factor)
     location = env.step_location_mm[i] + np.interp(feed_mm, env.profile_x_mm, env.profile_offset_mm)

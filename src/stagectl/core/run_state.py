@@ -1,0 +1,28 @@
+"""Run states of the supervisor's state machine, shared by every layer that logs them.
+
+IDLE → ARMED → APPROACH → IN_CONTACT (stage k) → RETRACT → DONE, with FAULT and
+ESTOP reachable from every state. The numbers are recorded in the MCAP state
+topic: never renumber, only append.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class RunState(IntEnum):
+    IDLE = 0
+    ARMED = 1
+    APPROACH = 2
+    IN_CONTACT = 3
+    RETRACT = 4
+    DONE = 5
+    FAULT = 6
+    ESTOP = 7
+    PAUSED = 8
+
+
+#: States in which the controller commands the axis.
+CONTROLLING = frozenset({RunState.APPROACH, RunState.IN_CONTACT, RunState.PAUSED})
+#: States from which a new run may start.
+STARTABLE = frozenset({RunState.IDLE, RunState.DONE})

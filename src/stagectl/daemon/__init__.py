@@ -1,0 +1,1 @@
+"""The daemon: a timed control process, its supervisor, recording, and the bridge."""

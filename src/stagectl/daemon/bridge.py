@@ -1,0 +1,172 @@
+"""The narrow bridge: the one object through which anything outside the control
+process (the CLI, the HTTP API, the dashboard) commands the stage or reads it.
+
+Commands are checked against the latest status first, so an invalid one is
+refused at once with the reason (the HTTP layer maps that to 409); the control
+process checks again when it applies it at the next tick, and records it with
+its source and time.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from stagectl.config.schema import RunConfig
+from stagectl.core.generators import GENERATOR_NAMES
+from stagectl.core.run_state import RunState
+from stagectl.daemon.events import INJECTIONS, Fault, Op, Source
+from stagectl.daemon.recorder import Recorder, lateness_stats
+from stagectl.daemon.supervisor import Command, reject_reason
+from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
+
+
+class CommandRejected(Exception):  # noqa: N818 - reads better at the call site
+    """The command is not valid in the stage's present state (or is malformed)."""
+
+
+class StageBridge:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        commands: Connection,
+        ring: Ring,
+        status: StatusBlock,
+        recorder: Recorder | None,
+    ) -> None:
+        self.cfg = cfg
+        self._commands = commands
+        self._lock = threading.Lock()
+        self.ring = ring
+        self.status_block = status
+        self.recorder = recorder
+        self.shutting_down = False
+
+    # -- commands ------------------------------------------------------------
+    def _send(self, cmd: Command) -> None:
+        state = RunState(int(self.status_block.field("run_state")))
+        reason = reject_reason(
+            cmd, state, len(self.cfg.stages), self.cfg.safety.force_max_n, self.shutting_down
+        )
+        if reason is not None:
+            raise CommandRejected(reason)
+        with self._lock:
+            self._commands.send(cmd)
+
+    def start(self, recipe: str | None = None, source: Source = Source.API) -> None:
+        if recipe is not None and recipe != self.cfg.run.name:
+            raise CommandRejected(
+                f"unknown recipe {recipe!r}; this daemon has {self.cfg.run.name!r}"
+            )
+        self._send(Command(Op.START, source))
+
+    def pause(self, source: Source = Source.API) -> None:
+        self._send(Command(Op.PAUSE, source))
+
+    def resume(self, source: Source = Source.API) -> None:
+        self._send(Command(Op.RESUME, source))
+
+    def stop(self, source: Source = Source.API) -> None:
+        self._send(Command(Op.STOP, source))
+
+    def estop(self, source: Source = Source.API) -> None:
+        self._send(Command(Op.ESTOP, source))
+
+    def reset_fault(self, source: Source = Source.API) -> None:
+        self._send(Command(Op.RESET, source))
+
+    def set_ilc(self, stage: int, enabled: bool, source: Source = Source.API) -> None:
+        self._send(Command(Op.SET_ILC, source, stage, 1.0 if enabled else 0.0))
+
+    def set_generator(self, stage: int, generator: str, source: Source = Source.API) -> None:
+        if generator not in GENERATOR_NAMES:
+            raise CommandRejected(f"generator must be one of {list(GENERATOR_NAMES)}")
+        self._send(
+            Command(Op.SET_GENERATOR, source, stage, float(GENERATOR_NAMES.index(generator)))
+        )
+
+    def set_force(self, stage: int, force_desired_n: float, source: Source = Source.API) -> None:
+        if not math.isfinite(force_desired_n):
+            raise CommandRejected("f_d must be a finite number")
+        self._send(Command(Op.SET_FORCE, source, stage, float(force_desired_n)))
+
+    def inject(self, kind: str, source: Source = Source.API, **params: float) -> None:
+        if self.cfg.driver.backend != "sim":
+            raise CommandRejected("fault injection exists only on the simulated stage")
+        if kind not in INJECTIONS:
+            raise CommandRejected(f"unknown fault {kind!r}; known: {list(INJECTIONS)}")
+        with self._lock:
+            self._commands.send(("inject", kind, params, int(source)))
+
+    def shutdown(self, source: Source = Source.API) -> None:
+        """Retract if a run is in progress, then let the control process exit."""
+        if self.shutting_down:
+            return
+        self.shutting_down = True
+        with self._lock:
+            self._commands.send(Command(Op.SHUTDOWN, source))
+
+    def report_fault(self, fault: Fault) -> None:
+        """A fault found outside the control process (the recorder's)."""
+        with self._lock:
+            self._commands.send(("fault", int(fault)))
+
+    # -- reads ---------------------------------------------------------------
+    def telemetry(self, since: int) -> Block:
+        return self.ring.read(since)
+
+    def status(self) -> dict[str, Any]:
+        sb = self.status_block
+        state = RunState(int(sb.field("run_state")))
+        fault = Fault(int(sb.field("fault")))
+        table = sb.stage_table()
+        latest = self.ring.latest()
+        recent = self.ring.read(self.ring.written - int(self.cfg.run.rate_hz)).rows
+        stats: dict[str, Any] = (
+            lateness_stats(recent[:, ROW["lateness_ns"]]) if recent.size else {"ticks": 0}
+        )
+        stats["overruns"] = int(sb.field("overruns"))
+        stats["overrun_streak_max"] = int(sb.field("overrun_streak_max"))
+        stats["rate_hz_configured"] = self.cfg.run.rate_hz
+        out: dict[str, Any] = {
+            "recipe": self.cfg.run.name,
+            "backend": self.cfg.driver.backend,
+            "state": state.name,
+            "fault": None if fault is Fault.NONE else fault.label,
+            "stage": int(sb.field("stage")),
+            "run_active": bool(sb.field("run_active")),
+            "ticks": int(sb.field("ticks")),
+            "stages": [
+                {
+                    "index": i,
+                    "name": st.name,
+                    "duration_s": st.duration_s,
+                    "force_desired_n": float(table[0, i]),
+                    "generator": GENERATOR_NAMES[int(table[1, i])],
+                    "ilc": bool(table[2, i]),
+                    "feed_velocity_mm_per_s": float(table[3, i]),
+                }
+                for i, st in enumerate(self.cfg.stages)
+            ],
+            "loop": stats,
+            "telemetry": None
+            if latest is None
+            else {name: _plain(latest[i]) for i, name in enumerate(ROW_FIELDS)},
+        }
+        if self.recorder is not None:
+            out["recording"] = {
+                "current": None if self.recorder.current is None else str(self.recorder.current),
+                "runs": [str(p) for p in self.recorder.paths],
+                "error": self.recorder.error,
+                "lost_rows": self.recorder.lost_rows,
+            }
+        return out
+
+
+def _plain(value: float) -> float | None:
+    v = float(value)
+    return v if np.isfinite(v) else None

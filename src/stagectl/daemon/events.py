@@ -1,0 +1,92 @@
+"""Names and numeric codes of faults, operator commands and events.
+
+The control process publishes events as numbers (no strings or encoding on
+the timed path); everything else turns them back into these names.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class Fault(IntEnum):
+    NONE = 0
+    FORCE_LIMIT = 1
+    POSITION_LIMIT = 2
+    VELOCITY_LIMIT = 3
+    ACCELERATION_LIMIT = 4
+    TRACKING_ERROR = 5
+    SENSOR_TIMEOUT = 6
+    SENSOR_INVALID = 7
+    DRIVE_FAULT = 8
+    ESTIMATOR = 9
+    OVERRUN = 10
+    CONTACT_LOST = 11
+    RECORDING = 12
+    CONTROL_PROCESS = 13  # the control process died or stopped answering
+    DRIVER_ERROR = 14  # the backend raised
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+#: Faults after which the axis cannot be trusted to move: stop where it is.
+STOP_IN_PLACE = frozenset({Fault.DRIVE_FAULT, Fault.DRIVER_ERROR, Fault.POSITION_LIMIT})
+
+
+class EventKind(IntEnum):
+    RUN = 0  # value: RunEvent
+    STAGE = 1  # stage index
+    CONTACT = 2  # value 1 contact, 0 lift-off
+    FAULT = 3  # code: Fault
+    OPERATOR = 4  # code: Op
+    REJECTED = 5  # code: Op
+    STATE = 6  # code: RunState
+
+
+class RunEvent(IntEnum):
+    START = 0
+    END = 1
+
+
+class Op(IntEnum):
+    START = 0
+    PAUSE = 1
+    RESUME = 2
+    STOP = 3
+    ESTOP = 4
+    RESET = 5
+    SET_ILC = 6
+    SET_GENERATOR = 7
+    SET_FORCE = 8
+    INJECT = 9
+    SHUTDOWN = 10
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+class Source(IntEnum):
+    RUN = 0
+    CLI = 1
+    API = 2
+    DASHBOARD = 3
+    SIGNAL = 4
+    DAEMON = 5
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+#: Fault injections the simulator knows (issue #3's list), by code for the wire.
+INJECTIONS = (
+    "sensor_dropout",
+    "drive_fault",
+    "force_spike",
+    "sensor_nan",
+    "stiffness_step",
+    "loop_stall",
+)

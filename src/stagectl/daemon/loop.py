@@ -1,0 +1,222 @@
+"""The control process: read → update → write on absolute deadlines.
+
+Everything this process does per tick is in :func:`run_loop`: wait for the
+deadline, poll the command pipe without blocking, read the driver, step the
+supervisor, write the driver, and append one row to the shared-memory ring.
+No encoding, no file or socket I/O, no logging on that path.
+
+One shutdown path (:class:`Shutdown`) runs at most once, whatever ended the
+loop: a finished run after a shutdown command, the parent dying, or an
+exception. It stops the axes and closes the driver; each step is isolated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+import traceback
+from multiprocessing.connection import Connection
+from typing import Any
+
+from stagectl.config import parse_config
+from stagectl.config.schema import RunConfig
+from stagectl.daemon.events import Fault, Op, Source
+from stagectl.daemon.supervisor import Command, Supervisor
+from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.timing import Overruns, make_realtime, wait_until
+from stagectl.hardware.interface import Driver, StageReading
+from stagectl.hardware.registry import create_driver
+
+PARENT_CHECK_TICKS = 50
+
+
+class Shutdown:
+    """Klipper's invoke_shutdown: returns early if it already ran; each step isolated."""
+
+    def __init__(self, driver: Driver) -> None:
+        self.driver = driver
+        self.done = False
+        self.errors: list[str] = []
+
+    def __call__(self) -> None:
+        if self.done:
+            return
+        self.done = True
+        for step in (self.driver.safe_stop, self.driver.close):
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - keep going down
+                self.errors.append(f"{step.__name__}: {exc}")
+
+
+def _status(status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int) -> None:
+    v = status.values
+    v[0] = sup.state
+    v[1] = sup.fault
+    v[2] = sup.stage
+    v[3] = 1.0 if sup.run_active else 0.0
+    v[4] = overruns.total
+    v[5] = overruns.longest
+    v[6] = 1.0 if sup.finished else 0.0
+    v[7] = ticks
+    base = len(StatusBlock.FIELDS)
+    n = status.stages
+    t = sup.table
+    v[base : base + n] = t.force_desired_n
+    v[base + n : base + 2 * n] = t.generator
+    v[base + 2 * n : base + 3 * n] = t.ilc
+    v[base + 3 * n : base + 4 * n] = t.feed_velocity_mm_per_s
+
+
+def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
+    """A message from the parent: a Command, or ("inject", kind, params) / ("fault", code)."""
+    if isinstance(msg, Command):
+        sup.submit(msg)
+    elif isinstance(msg, tuple) and msg and msg[0] == "inject":
+        _, kind, params, source = msg
+        try:
+            driver.inject(kind, **params)
+            sup.submit(Command(Op.INJECT, Source(source), -1, 0.0))
+        except Exception:  # noqa: BLE001 - a bad injection request is not a crash
+            sup.submit(Command(Op.INJECT, Source(source), -2, 0.0))
+    elif isinstance(msg, tuple) and msg and msg[0] == "fault":
+        sup.raise_fault(Fault(int(msg[1])))
+
+
+def run_loop(
+    cfg: RunConfig,
+    driver: Driver,
+    sup: Supervisor,
+    ring: Ring,
+    events: Ring,
+    status: StatusBlock,
+    commands: Connection,
+    parent_pid: int | None,
+    max_ticks: int | None = None,
+) -> None:
+    period_ns = round(1e9 / cfg.run.rate_hz)
+    overruns = Overruns()
+    deadline = time.monotonic_ns() + period_ns
+    ticks = 0
+    nan = math.nan
+    while True:
+        woke = wait_until(deadline)
+        lateness = woke - deadline
+        missed = lateness // period_ns  # whole periods lost before we woke
+        overruns.tick(missed)
+        if missed:
+            deadline += missed * period_ns  # skip, do not burst to catch up
+        while commands.poll(0):
+            try:
+                _handle(commands.recv(), sup, driver)
+            except (EOFError, OSError):
+                sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
+                break
+        try:
+            reading = driver.read(deadline)
+        except Exception:  # noqa: BLE001 - a backend error is a fault, not a crash
+            sup.raise_fault(Fault.DRIVER_ERROR)
+            reading = StageReading(deadline, nan, -1, nan, nan, 1)
+        out = sup.step(reading, overruns.streak)
+        try:
+            if out.reactivate:
+                driver.reset_fault()
+                driver.deactivate()
+                driver.activate()
+            if out.safe_stop:
+                driver.safe_stop()
+            driver.write(deadline, out.command)
+        except Exception:  # noqa: BLE001
+            sup.raise_fault(Fault.DRIVER_ERROR)
+            driver.safe_stop()
+        c = sup.ctrl
+        ring.push(
+            (
+                sup.tick_time_s,
+                reading.force_n,
+                c.force_desired_n,
+                reading.position_mm,
+                out.command.z_target_mm,
+                c.reference_mm,
+                c.impedance.offset_mm,
+                c.estimator.stiffness_n_per_mm,
+                c.estimator.location_mm if c.estimator.ready else nan,
+                c.ilc.correction_mm,
+                sup.stage,
+                1.0 if c.in_contact else 0.0,
+                reading.force_true_n,
+                reading.feed_position_mm,
+                reading.stiffness_true_n_per_mm,
+                reading.location_true_mm,
+                int(sup.state),
+                deadline,
+                lateness,
+                overruns.total,
+                overruns.streak,
+                int(sup.fault),
+                reading.force_sample,
+                sup.run_id,
+                1.0 if sup.run_active else 0.0,
+            )
+        )
+        for e in sup.events:
+            events.push((e.time_ns, e.kind, e.code, e.stage, e.value, e.source))
+        sup.events.clear()
+        ticks += 1
+        _status(status, sup, overruns, ticks)
+        if sup.finished or (max_ticks is not None and ticks >= max_ticks):
+            return
+        if (
+            ticks % PARENT_CHECK_TICKS == 0
+            and parent_pid is not None
+            and os.getppid() != parent_pid
+        ):
+            sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))  # orphaned: retract and stop
+        deadline += period_ns
+
+
+def control_main(
+    cfg_json: str,
+    ring_name: str,
+    event_name: str,
+    status_name: str,
+    capacity: int,
+    event_capacity: int,
+    commands: Connection,
+    replies: Connection,
+) -> None:
+    """Entry point of the control process (spawned by `stagectl serve`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    parent = os.getppid()
+    cfg = parse_config(json.loads(cfg_json), "config")
+    ring = Ring(ring_name, capacity, len(ROW_FIELDS), create=False)
+    events = Ring(event_name, event_capacity, 6, create=False)
+    status = StatusBlock(status_name, len(cfg.stages), create=False)
+    driver: Driver | None = None
+    shutdown: Shutdown | None = None
+    try:
+        driver = create_driver(cfg)
+        shutdown = Shutdown(driver)
+        driver.configure()
+        driver.activate()
+        sup = Supervisor(cfg)
+        if cfg.daemon.autostart:
+            sup.submit(Command(Op.START, Source.DAEMON))
+        rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu)
+        replies.send({"ok": True, "warnings": rt.warnings, "fifo": rt.fifo_priority, "cpu": rt.cpu})
+        run_loop(cfg, driver, sup, ring, events, status, commands, parent)
+        replies.send({"ok": True, "faults": [f.label for f in sup.faults_seen]})
+    except Exception as exc:  # noqa: BLE001 - report, then the shutdown path
+        replies.send(
+            {"ok": False, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()}
+        )
+    finally:
+        if shutdown is not None:
+            shutdown()
+        ring.close()
+        events.close()
+        status.close()

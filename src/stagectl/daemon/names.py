@@ -1,0 +1,54 @@
+"""Numeric events back into the names that logs, status and messages use."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from stagectl.config.schema import RunConfig
+from stagectl.core.generators import GENERATOR_NAMES
+from stagectl.core.run_state import RunState
+from stagectl.daemon.events import EventKind, Fault, Op, RunEvent, Source
+
+
+def describe_event(row: tuple[float, ...], cfg: RunConfig) -> tuple[str, str, str, dict[str, Any]]:
+    """(kind, name, source, detail) of an event ring row."""
+    _, kind_f, code_f, stage_f, value, source_f = row
+    kind = EventKind(int(kind_f))
+    code = int(code_f)
+    stage = int(stage_f)
+    source = Source(int(source_f)).label
+    detail: dict[str, Any] = {"stage": stage}
+    if kind is EventKind.RUN:
+        name = "start" if code == RunEvent.START else "end"
+        if code == RunEvent.END:
+            detail["fault"] = Fault(int(value)).label if int(value) else None
+        return "run", name, source, detail
+    if kind is EventKind.STAGE:
+        names = [s.name for s in cfg.stages]
+        return (
+            "stage",
+            names[code] if 0 <= code < len(names) else f"stage{code}",
+            source,
+            {"index": code},
+        )
+    if kind is EventKind.CONTACT:
+        return "contact", "contact" if code else "lift-off", source, {"force_n": value, **detail}
+    if kind is EventKind.FAULT:
+        return "fault", Fault(code).label, source, detail
+    if kind is EventKind.STATE:
+        return "state", RunState(code).name, source, detail
+    op = Op(code)
+    detail.update(_operator_detail(op, stage, value))
+    return ("operator" if kind is EventKind.OPERATOR else "rejected"), op.label, source, detail
+
+
+def _operator_detail(op: Op, stage: int, value: float) -> dict[str, Any]:
+    if op is Op.SET_ILC:
+        return {"ilc": bool(value)}
+    if op is Op.SET_GENERATOR:
+        return {"generator": GENERATOR_NAMES[int(value)] if int(value) in (0, 1) else value}
+    if op is Op.SET_FORCE:
+        return {"force_desired_n": value}
+    if op is Op.INJECT:
+        return {"accepted": stage != -2}
+    return {}

@@ -1,0 +1,223 @@
+"""The recorder: telemetry ring → one MCAP per run, in the daemon's main process.
+
+It polls the rings every ``poll_s``, writes every row of a run (rows carry the
+run's id and an active flag, so the file holds exactly the run), turns the
+numeric events into named ones, computes loop statistics at 10 Hz from the
+rows' lateness column, and flushes at least every ``flush_interval_s`` of wall
+time so that a kill -9 loses no more than that (plus one poll).
+
+Any OSError while writing (disk full, folder gone, file too large) is a
+recording fault: the callback tells the control process, which retracts, and
+the error is kept for the status and the exit message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stagectl import __version__
+from stagectl.config.schema import RunConfig
+from stagectl.daemon.names import describe_event
+from stagectl.daemon.telemetry import ROW, Ring
+from stagectl.recording.schema import STATE_NAMES
+from stagectl.recording.writer import RunWriter
+
+STATS_TOPIC = "/loop/stats"
+STATS_PERIOD_NS = 100_000_000  # 10 Hz
+LATENESS_BINS_US = (10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
+
+
+def lateness_stats(lateness_ns: np.ndarray) -> dict[str, Any]:
+    """p50/p99/max in µs and a histogram (counts per bin, last bin open-ended)."""
+    if lateness_ns.size == 0:
+        return {"ticks": 0}
+    us = lateness_ns / 1e3
+    hist = np.histogram(us, bins=(-np.inf, *LATENESS_BINS_US, np.inf))[0]
+    return {
+        "ticks": int(us.size),
+        "lateness_p50_us": float(np.percentile(us, 50)),
+        "lateness_p99_us": float(np.percentile(us, 99)),
+        "lateness_max_us": float(np.max(us)),
+        "histogram_bins_us": list(LATENESS_BINS_US),
+        "histogram": hist.tolist(),
+    }
+
+
+class Recorder(threading.Thread):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        ring: Ring,
+        events: Ring,
+        runs_dir: Path,
+        on_error: Callable[[str], None],
+        *,
+        poll_s: float = 0.05,
+    ) -> None:
+        super().__init__(name="recorder", daemon=True)
+        self.cfg = cfg
+        self.ring = ring
+        self.events = events
+        self.runs_dir = runs_dir
+        self.on_error = on_error
+        self.poll_s = poll_s
+        self.flush_s = cfg.daemon.flush_interval_s
+        self._config = cfg.model_dump(mode="json")
+        self._stop_event = threading.Event()
+        self._row_seen = 0
+        self._event_seen = 0
+        self._pending_events: list[tuple[float, ...]] = []
+        self._writer: RunWriter | None = None
+        self._run_id = 0
+        self._run_start_ns = 0.0
+        self._last_flush = time.monotonic()
+        self._stats_rows: list[np.ndarray] = []
+        self._stats_start_ns = 0
+        self._overruns_at_start = 0.0
+        self.paths: list[Path] = []
+        self.error: str | None = None
+        self.lost_rows = 0
+        self.rows_written = 0
+
+    @property
+    def current(self) -> Path | None:
+        return None if self._writer is None else self._writer.path
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def run(self) -> None:
+        while True:
+            stopping = self._stop_event.is_set()
+            self.poll()
+            if stopping:
+                self._close()
+                return
+            self._stop_event.wait(self.poll_s)
+
+    # -- one poll ------------------------------------------------------------
+    def poll(self) -> None:
+        ev = self.events.read(self._event_seen)
+        self._event_seen = ev.first + ev.rows.shape[0]
+        self._pending_events.extend(tuple(r) for r in ev.rows)
+        block = self.ring.read(self._row_seen)
+        self._row_seen = block.first + block.rows.shape[0]
+        self.lost_rows += block.lost
+        if self.error is None:
+            try:
+                if self._stop_event.is_set():
+                    self._write_events(upto_ns=float("inf"))
+                self._consume(block.rows)
+                if self._writer is not None and time.monotonic() - self._last_flush >= self.flush_s:
+                    self._writer.flush()
+                    self._last_flush = time.monotonic()
+            except OSError as exc:
+                self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        where = self._writer.path if self._writer is not None else self.runs_dir
+        self.error = f"recording failed at {where}: {exc.strerror or exc}"
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            with contextlib.suppress(OSError):
+                writer.close()
+        self.on_error(self.error)
+
+    def _consume(self, rows: np.ndarray) -> None:
+        if rows.shape[0] == 0:
+            return
+        active = rows[:, ROW["run_active"]] > 0.5
+        run_ids = rows[:, ROW["run_id"]]
+        # split where the run changes, so each piece goes to one file or none
+        change = np.nonzero((np.diff(active.astype(int)) != 0) | (np.diff(run_ids) != 0))[0] + 1
+        for piece in np.split(np.arange(rows.shape[0]), change):
+            part = rows[piece]
+            if active[piece[0]]:
+                run_id = int(run_ids[piece[0]])
+                if self._writer is None or run_id != self._run_id:
+                    self._close()
+                    self._open(run_id)
+                self._write(part)
+            else:
+                self._write_events(upto_ns=float(part[0, ROW["time_ns"]]))  # the run's end event
+                self._close()
+
+    def _open(self, run_id: int) -> None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z"
+        path = self.runs_dir / f"{stamp}-{self.cfg.run.name}.mcap"
+        self._writer = RunWriter(path, self._config, flush_every_s=1e9)
+        self._writer.write_metadata("daemon", {"run_id": str(run_id), "version": __version__})
+        self._run_id = run_id
+        self._run_start_ns = 0.0
+        self.paths.append(path)
+        self._last_flush = time.monotonic()
+        self._stats_rows = []
+
+    def _write(self, part: np.ndarray) -> None:
+        assert self._writer is not None
+        times = part[:, ROW["time_ns"]].astype(np.int64)
+        if self._run_start_ns == 0.0:
+            self._run_start_ns = float(times[0])
+        self._writer.write_states(part[:, : len(STATE_NAMES)], times)
+        self.rows_written += part.shape[0]
+        self._write_events(upto_ns=float(times[-1]))
+        self._stats(part)
+
+    def _write_events(self, upto_ns: float) -> None:
+        """Write buffered events up to ``upto_ns`` into the open file; keep later ones.
+
+        Events from between runs (an operator changing a stage while IDLE) wait
+        for the next run's file, so every operator action lands in a recording.
+        """
+        if self._writer is None:
+            return
+        keep: list[tuple[float, ...]] = []
+        for row in self._pending_events:
+            if row[0] <= upto_ns:
+                kind, name, source, detail = describe_event(row, self.cfg)
+                t_s = (row[0] - self._run_start_ns) / 1e9
+                self._writer.write_event(
+                    int(row[0]), kind, name, source=source, detail=detail, t_s=t_s
+                )
+            else:
+                keep.append(row)
+        self._pending_events = keep
+
+    def _stats(self, part: np.ndarray) -> None:
+        assert self._writer is not None
+        self._stats_rows.append(part)
+        t_first = float(self._stats_rows[0][0, ROW["time_ns"]])
+        t_last = float(part[-1, ROW["time_ns"]])
+        if t_last - t_first < STATS_PERIOD_NS:
+            return
+        rows = np.concatenate(self._stats_rows)
+        self._stats_rows = []
+        body = lateness_stats(rows[:, ROW["lateness_ns"]])
+        span_s = (t_last - t_first) / 1e9
+        body.update(
+            {
+                "t_s": float(rows[-1, ROW["t_s"]]),
+                "rate_hz": (rows.shape[0] - 1) / span_s if span_s > 0 else 0.0,
+                "overruns": int(rows[-1, ROW["overruns"]]),
+                "overrun_streak_max": int(np.max(rows[:, ROW["overrun_streak"]])),
+                "lost_rows": self.lost_rows,
+            }
+        )
+        self._writer.write_json(STATS_TOPIC, int(t_last), body)
+
+    def _close(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.close()
+        except OSError as exc:
+            self._fail(exc)

@@ -1,0 +1,219 @@
+"""`stagectl serve`: start the control process, record, and stop cleanly.
+
+The main process owns the shared memory, the recorder thread and the bridge
+(and, with issue #4, the web server). The control process owns the driver and
+the clock. SIGINT/SIGTERM ask for a shutdown: the stage retracts, the log is
+finished, and the exit status is 0. If the control process dies, the stage's
+own safe stop (the driver's close in that process, or the drive's watchdog on
+hardware) is what remains; the exit status then says so.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import signal
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+from stagectl.config import ConfigError, RunConfig, load_config, parse_config
+from stagectl.daemon.bridge import StageBridge
+from stagectl.daemon.events import Fault, Source
+from stagectl.daemon.loop import control_main
+from stagectl.daemon.recorder import Recorder
+from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
+
+RING_SECONDS = 10.0
+EVENT_CAPACITY = 4096
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 8.0
+
+
+class AlreadyRunning(Exception):  # noqa: N818
+    pass
+
+
+def embedded_default() -> tuple[RunConfig, str]:
+    text = resources.files("stagectl.defaults").joinpath("sim.toml").read_text(encoding="utf-8")
+    import tomllib
+
+    return parse_config(tomllib.loads(text), "embedded default (stagectl/defaults/sim.toml)"), text
+
+
+def _lock(identity: str) -> IO[str]:
+    digest = hashlib.sha256(identity.encode()).hexdigest()[:16]
+    path = Path(tempfile.gettempdir()) / f"stagectl-{digest}.lock"
+    fh = open(path, "a+")  # noqa: SIM115 - held for the daemon's life
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        other = fh.read().strip() or "?"
+        fh.close()
+        raise AlreadyRunning(
+            f"another `stagectl serve` (pid {other}) is already running on {identity}"
+        ) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(str(os.getpid()))
+    fh.flush()
+    return fh
+
+
+def _check_runs_dir(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(
+            f"daemon.runs_dir: cannot write to {folder}: {exc.strerror or exc}"
+        ) from None
+
+
+def serve(config_path: str | None, say: Callable[[str], None] = print) -> int:
+    if config_path is None:
+        cfg, _ = embedded_default()
+        identity = "the embedded default config"
+    else:
+        cfg = load_config(config_path)
+        identity = str(Path(config_path).resolve())
+    runs_dir = Path(cfg.daemon.runs_dir)
+    _check_runs_dir(runs_dir)
+    lock = _lock(identity)
+    # A file-size limit or a full disk makes writes fail with an OSError instead of a signal.
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    capacity = int(RING_SECONDS * cfg.run.rate_hz)
+    ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
+    events = Ring(None, EVENT_CAPACITY, 6, create=True)
+    status = StatusBlock(None, len(cfg.stages), create=True)
+    ctx = mp.get_context("spawn")
+    cmd_recv, cmd_send = ctx.Pipe(duplex=False)
+    reply_recv, reply_send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(
+        target=control_main,
+        name="stagectl-control",
+        args=(
+            json.dumps(cfg.model_dump(mode="json")),
+            ring.name,
+            events.name,
+            status.name,
+            capacity,
+            EVENT_CAPACITY,
+            cmd_recv,
+            reply_send,
+        ),
+    )
+    bridge_ref: list[StageBridge] = []
+
+    def recording_failed(message: str) -> None:
+        say(f"error: {message}; stopping the stage")
+        if bridge_ref:
+            bridge_ref[0].report_fault(Fault.RECORDING)
+
+    recorder = Recorder(cfg, ring, events, runs_dir, recording_failed)
+    bridge = StageBridge(cfg, cmd_send, ring, status, recorder)
+    bridge_ref.append(bridge)
+    exit_code = 0
+    previous: dict[signal.Signals, Any] = {}
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        say(f"{signal.Signals(signum).name}: retracting and stopping")
+        bridge.shutdown(Source.SIGNAL)
+
+    try:
+        proc.start()
+        if not reply_recv.poll(START_TIMEOUT_S):
+            raise RuntimeError("the control process did not start")
+        hello = reply_recv.recv()
+        if not hello.get("ok"):
+            raise RuntimeError(f"the control process failed to start: {hello.get('error')}")
+        for warning in hello.get("warnings", []):
+            say(f"warning: {warning}")
+        recorder.start()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+        say(
+            f"stagectl serve: {cfg.run.name} on the {cfg.driver.backend} backend at "
+            f"{cfg.run.rate_hz:g} Hz (pid {os.getpid()}, control pid {proc.pid});"
+            f" runs -> {runs_dir}/"
+        )
+        if cfg.daemon.autostart:
+            say(f"starting recipe {cfg.run.name} (daemon.autostart)")
+        exit_code = _supervise(proc, bridge, say)
+    except Exception as exc:  # noqa: BLE001 - whatever failed, stop the stage first
+        say(f"error: {type(exc).__name__}: {exc}")
+        exit_code = 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if proc.is_alive():
+            bridge.shutdown(Source.DAEMON)
+            proc.join(STOP_TIMEOUT_S)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(2.0)
+        final: dict[str, Any] = {}
+        with contextlib.suppress(EOFError, OSError):
+            while reply_recv.poll(0.2):
+                final = reply_recv.recv()
+        recorder.stop()
+        if recorder.is_alive():
+            recorder.join(10.0)
+        faults = final.get("faults", [])
+        for path in recorder.paths:
+            say(f"recorded {path}")
+        if recorder.error:
+            say(f"error: {recorder.error}")
+            exit_code = exit_code or 1
+        if final.get("ok") is False:
+            say(f"error: control process: {final.get('error')}")
+            exit_code = exit_code or 1
+        say(f"stopped{': faults ' + ', '.join(faults) if faults else ''}")
+        for shm in (ring, events, status):
+            shm.close()
+            shm.unlink()
+        lock.close()
+    return exit_code
+
+
+def _supervise(proc: Any, bridge: StageBridge, say: Callable[[str], None]) -> int:
+    """Wait for the control process; report faults as they appear."""
+    reported: str | None = None
+    stop_asked_at: float | None = None
+    while proc.is_alive():
+        proc.join(0.1)
+        fault = bridge.status_block.field("fault")
+        name = None if fault == 0 else Fault(int(fault)).label
+        if name != reported and name is not None:
+            say(f"fault: {name}")
+        reported = name
+        if bridge.shutting_down:
+            stop_asked_at = stop_asked_at or time.monotonic()
+            if time.monotonic() - stop_asked_at > STOP_TIMEOUT_S:
+                say("error: the control process did not stop in time")
+                return 1
+    if proc.exitcode != 0:
+        say(f"error: the control process exited with status {proc.exitcode}")
+        return 1
+    return 0
+
+
+def main(config_path: str | None) -> int:
+    try:
+        return serve(config_path)
+    except AlreadyRunning as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1

@@ -1,0 +1,148 @@
+"""Shared-memory rings: telemetry leaves the control process without encoding or I/O.
+
+One producer (the control process) appends fixed-width float64 rows; any
+number of consumers (the recorder, the dashboard bridge) each keep their own
+read count. The producer writes the row, then advances the count; a consumer
+copies what it has not seen and checks afterwards that the producer has not
+lapped it meanwhile, so a slow consumer loses rows (and knows how many) but
+never reads a torn one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from multiprocessing import shared_memory
+from typing import NamedTuple
+
+import numpy as np
+
+from stagectl.recording.schema import STATE_NAMES
+
+#: Columns of a state row: the recorded State fields, then the loop's own.
+LOOP_FIELDS = (
+    "time_ns",  # monotonic time of the tick's deadline
+    "lateness_ns",  # wake-up time minus deadline
+    "overruns",  # deadlines missed so far
+    "overrun_streak",  # consecutive deadlines missed, now
+    "fault",  # latched Fault code
+    "force_sample",
+    "run_id",  # counts runs since the daemon started; rows of one run share it
+    "run_active",  # 1 while the row belongs to a recorded run
+)
+ROW_FIELDS = STATE_NAMES + LOOP_FIELDS
+ROW = {name: i for i, name in enumerate(ROW_FIELDS)}
+EVENT_FIELDS = ("time_ns", "kind", "code", "stage", "value", "source")
+_HEADER = 8  # int64 slots: [0] rows written
+
+
+class Block(NamedTuple):
+    rows: np.ndarray  # (n, cols) copy
+    first: int  # sequence number of rows[0]
+    lost: int  # rows overwritten before this consumer read them
+
+
+class Ring:
+    """A ring of ``capacity`` rows of ``cols`` float64 in shared memory."""
+
+    def __init__(self, name: str | None, capacity: int, cols: int, *, create: bool) -> None:
+        size = 8 * (_HEADER + capacity * cols)
+        self.shm = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
+        self.capacity = capacity
+        self.cols = cols
+        self._count = np.ndarray((_HEADER,), dtype=np.int64, buffer=self.shm.buf)
+        self._rows = np.ndarray(
+            (capacity, cols), dtype=np.float64, buffer=self.shm.buf, offset=8 * _HEADER
+        )
+        if create:
+            self._count[:] = 0
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    @property
+    def written(self) -> int:
+        return int(self._count[0])
+
+    def push(self, row: tuple[float, ...] | list[float] | np.ndarray) -> None:
+        n = int(self._count[0])
+        self._rows[n % self.capacity] = row
+        self._count[0] = n + 1
+
+    def read(self, since: int) -> Block:
+        """Rows with sequence numbers ≥ ``since`` that are still in the ring."""
+        end = int(self._count[0])
+        start = max(since, end - self.capacity)
+        lost = start - since if since < start else 0
+        if end <= start:
+            return Block(np.empty((0, self.cols)), end, lost)
+        idx = np.arange(start, end) % self.capacity
+        rows = self._rows[idx].copy()
+        after = int(self._count[0])
+        overwritten = max(0, after - self.capacity - start)  # lapped while copying
+        if overwritten:
+            rows = rows[overwritten:]
+            lost += overwritten
+            start += overwritten
+        return Block(rows, start, lost)
+
+    def latest(self) -> np.ndarray | None:
+        n = int(self._count[0])
+        return None if n == 0 else self._rows[(n - 1) % self.capacity].copy()
+
+    def close(self) -> None:
+        # numpy views must go before the mapping can close
+        del self._count, self._rows
+        with contextlib.suppress(Exception):
+            self.shm.close()
+
+    def unlink(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.shm.unlink()
+
+
+class StatusBlock:
+    """A small shared float64 array of the supervisor's status, rewritten every tick."""
+
+    FIELDS = (
+        "run_state",
+        "fault",
+        "stage",
+        "run_active",
+        "overruns",
+        "overrun_streak_max",
+        "finished",
+        "ticks",
+        "lost_rows",
+        "rejected",
+    )
+
+    def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
+        self.stages = stages
+        self.n = len(self.FIELDS) + 4 * stages
+        self.shm = shared_memory.SharedMemory(
+            name=name, create=create, size=8 * self.n if create else 0
+        )
+        self.values = np.ndarray((self.n,), dtype=np.float64, buffer=self.shm.buf)
+        if create:
+            self.values[:] = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def field(self, name: str) -> float:
+        return float(self.values[self.FIELDS.index(name)])
+
+    def stage_table(self) -> np.ndarray:
+        """(4, stages): f_d, generator, ilc, feed velocity."""
+        return self.values[len(self.FIELDS) :].reshape(4, self.stages).copy()
+
+    def close(self) -> None:
+        del self.values
+        with contextlib.suppress(Exception):
+            self.shm.close()
+
+    def unlink(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.shm.unlink()

@@ -1,0 +1,80 @@
+"""Absolute-deadline scheduling for the control process.
+
+The hybrid wait sleeps until ``spin_ns`` before the deadline and then spins on
+the monotonic clock (MEASURED.md: p50 0.1 µs, p99 66-161 µs in its own
+process on this class of machine, versus ~350 µs p99 for sleep alone).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+from typing import NamedTuple
+
+SPIN_NS = 200_000
+
+
+class RealtimeSetup(NamedTuple):
+    fifo_priority: int | None  # None: not granted
+    cpu: int | None  # None: not pinned
+    warnings: list[str]
+
+
+def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
+    """Ask for SCHED_FIFO and a CPU; fall back with a warning where not permitted."""
+    warnings: list[str] = []
+    pinned: int | None = None
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            target = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else None
+            if target is None:
+                warnings.append(f"cpu {cpu} does not exist here; not pinned")
+            else:
+                os.sched_setaffinity(0, {target})
+                pinned = target
+        except OSError as exc:
+            warnings.append(f"could not pin the control process to cpu {cpu}: {exc.strerror}")
+    granted: int | None = None
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            granted = priority
+        except (OSError, AttributeError) as exc:
+            reason = getattr(exc, "strerror", None) or str(exc)
+            warnings.append(f"SCHED_FIFO {priority} not permitted ({reason}); running SCHED_OTHER")
+    # No collector pauses on the timed path: everything allocated per tick is acyclic.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    return RealtimeSetup(granted, pinned, warnings)
+
+
+def wait_until(deadline_ns: int, spin_ns: int = SPIN_NS) -> int:
+    """Block until the monotonic clock reaches ``deadline_ns``; return the wake time."""
+    now = time.monotonic_ns()
+    remaining = deadline_ns - now - spin_ns
+    if remaining > 0:
+        time.sleep(remaining / 1e9)
+    now = time.monotonic_ns()
+    while now < deadline_ns:
+        now = time.monotonic_ns()
+    return now
+
+
+class Overruns:
+    """Missed deadlines: a total and the current/longest consecutive streak."""
+
+    def __init__(self) -> None:
+        self.total = 0
+        self.streak = 0
+        self.longest = 0
+
+    def tick(self, missed: int) -> None:
+        if missed > 0:
+            self.total += missed
+            self.streak += missed
+            self.longest = max(self.longest, self.streak)
+        else:
+            self.streak = 0

@@ -1,0 +1,159 @@
+"""The driver interface: the only way control touches hardware.
+
+Lifecycle (as ros2_control's hardware components): configure → activate →
+per tick read(t) then write(t, command) → deactivate → close. ``safe_stop()``
+can be called at any time, any number of times, from any state: it brings the
+axes to rest by the backend's own means (a CiA 402 quick stop on a drive,
+freezing the target in the simulator) and never raises.
+
+Backends subclass :class:`Driver` and implement the underscore hooks; the
+public methods add the state checks and idempotence once, for all of them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from abc import ABC, abstractmethod
+from enum import Enum
+from typing import Any, NamedTuple
+
+
+class DriverError(Exception):
+    """A backend could not do what was asked (bring-up, a bus, a device)."""
+
+
+class Lifecycle(Enum):
+    NEW = "new"
+    CONFIGURED = "configured"
+    ACTIVE = "active"
+    INACTIVE = "inactive"
+    CLOSED = "closed"
+
+
+class StageReading(NamedTuple):
+    """What the stage's sensors said at one tick. Units in the names."""
+
+    time_ns: int  # monotonic time the tick was scheduled for
+    force_n: float  # contact force, positive pressing; NaN if the sensor gave garbage
+    force_sample: int  # sequence number of the sensor sample; must advance
+    position_mm: float  # Z, measured
+    feed_position_mm: float  # X, measured
+    drive_fault: int  # 0 = healthy; otherwise the backend's fault code (see status())
+    # Truth the simulator knows and hardware does not (NaN on hardware).
+    force_true_n: float = math.nan
+    stiffness_true_n_per_mm: float = math.nan
+    location_true_mm: float = math.nan
+
+
+class StageCommand(NamedTuple):
+    z_target_mm: float
+    feed_velocity_mm_per_s: float
+
+
+class DriverStatus(NamedTuple):
+    backend: str
+    lifecycle: str
+    fault: str | None  # the drive's own fault description, if any
+    health: dict[str, Any]  # backend-specific counters for the dashboard
+
+
+class Driver(ABC):
+    """Base class of every backend."""
+
+    backend: str = "abstract"
+
+    def __init__(self) -> None:
+        self._lifecycle = Lifecycle.NEW
+        self._stopped = False
+
+    @property
+    def lifecycle(self) -> Lifecycle:
+        return self._lifecycle
+
+    def configure(self) -> None:
+        """Open buses, check devices, load parameters. Nothing moves."""
+        self._require(Lifecycle.NEW, Lifecycle.INACTIVE)
+        self._configure()
+        self._lifecycle = Lifecycle.CONFIGURED
+
+    def activate(self) -> None:
+        """Enable the axes, holding their present position."""
+        self._require(Lifecycle.CONFIGURED, Lifecycle.INACTIVE)
+        self._stopped = False
+        self._activate()
+        self._lifecycle = Lifecycle.ACTIVE
+
+    def read(self, time_ns: int) -> StageReading:
+        return self._read(time_ns)
+
+    def write(self, time_ns: int, command: StageCommand) -> None:
+        if self._lifecycle is Lifecycle.ACTIVE and not self._stopped:
+            self._write(time_ns, command)
+
+    def deactivate(self) -> None:
+        if self._lifecycle is Lifecycle.ACTIVE:
+            self._deactivate()
+            self._lifecycle = Lifecycle.INACTIVE
+
+    def close(self) -> None:
+        """Release everything. Safe to call twice and from any state."""
+        if self._lifecycle is Lifecycle.CLOSED:
+            return
+        self.safe_stop()
+        try:
+            self.deactivate()
+        finally:
+            self._close()
+            self._lifecycle = Lifecycle.CLOSED
+
+    def safe_stop(self) -> None:
+        """Bring the axes to rest now. Idempotent; never raises."""
+        if self._stopped:
+            return
+        self._stopped = True
+        with contextlib.suppress(Exception):  # a stop must not throw on the way down
+            self._safe_stop()
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped
+
+    @abstractmethod
+    def status(self) -> DriverStatus: ...
+
+    def reset_fault(self) -> None:
+        """Clear a latched drive fault (CiA 402 fault reset), if the cause is gone."""
+        self._reset_fault()
+
+    def _reset_fault(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+    def inject(self, kind: str, **params: float) -> None:
+        """Fault injection, where a backend supports it (the simulator does)."""
+        raise DriverError(f"backend {self.backend!r} does not support fault injection")
+
+    def _require(self, *allowed: Lifecycle) -> None:
+        if self._lifecycle not in allowed:
+            raise DriverError(f"{self.backend}: cannot do that while {self._lifecycle.value}")
+
+    @abstractmethod
+    def _configure(self) -> None: ...
+
+    @abstractmethod
+    def _activate(self) -> None: ...
+
+    @abstractmethod
+    def _read(self, time_ns: int) -> StageReading: ...
+
+    @abstractmethod
+    def _write(self, time_ns: int, command: StageCommand) -> None: ...
+
+    @abstractmethod
+    def _deactivate(self) -> None: ...
+
+    @abstractmethod
+    def _safe_stop(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...

@@ -1,0 +1,196 @@
+"""The simulated backend: issue #2's stage physics, advanced in real time.
+
+``read(t)`` first advances the physics to time t with the last target held
+(one control period per elapsed tick, so a stalled loop finds the stage has
+moved on, as a real one would), then samples the sensors. ``write`` only
+stores the target. The tick sequence is therefore the headless kernel's, and
+a run without disturbances gives the same numbers as ``stagectl sim``.
+
+Fault injection (config ``[[sim.faults]]`` or :meth:`inject`): sensor
+dropout (the sample number stops advancing), sensor NaN, a force spike, a
+latched drive fault, a stiffness step, and a loop stall (read blocks).
+Contact loss comes from the environment's plate edges.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from stagectl.config.build import stage_params
+from stagectl.config.schema import FaultInjection, RunConfig
+from stagectl.hardware.interface import (
+    Driver,
+    DriverStatus,
+    StageCommand,
+    StageReading,
+)
+from stagectl.sim.sensor import force_ring, sensor_read
+from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
+
+DRIVE_FAULT_INJECTED = 0x7300  # CiA 402 style: "sensor/position feedback" class
+
+
+def _with_stiffness_steps(p: StageParams, faults: list[FaultInjection]) -> StageParams:
+    """Fold injected stiffness steps into the environment's time steps."""
+    steps = [f for f in faults if f.kind == "stiffness_step"]
+    if not steps:
+        return p
+    env = p.environment
+    times = list(env.step_times_s)
+    stiff = list(env.step_stiffness_n_per_mm)
+    loc = list(env.step_location_mm)
+    for f in sorted(steps, key=lambda f: f.at_s):
+        i = int(np.searchsorted(times, f.at_s, side="right"))
+        times.insert(i, f.at_s)
+        stiff.insert(i, stiff[i - 1] * f.value)
+        loc.insert(i, loc[i - 1])
+        for j in range(i + 1, len(stiff)):
+            stiff[j] *= f.value
+    env = env._replace(
+        step_times_s=np.array(times),
+        step_stiffness_n_per_mm=np.array(stiff),
+        step_location_mm=np.array(loc),
+    )
+    return p._replace(environment=env)
+
+
+class SimDriver(Driver):
+    backend = "sim"
+
+    def __init__(self, cfg: RunConfig) -> None:
+        super().__init__()
+        self._cfg = cfg
+        self._faults: list[FaultInjection] = list(cfg.sim.faults)
+        self._stalled: set[int] = set()
+        self._t0_ns: int | None = None
+        self._last_ns = 0
+        self._tick = 0
+        self._target_mm = cfg.run.start_position_mm
+        self._feed_mm_per_s = 0.0
+        self._drive_fault = 0
+        self._last_force = 0.0
+        self._last_sample = -1
+
+    # -- lifecycle -------------------------------------------------------
+    def _configure(self) -> None:
+        cfg = self._cfg
+        self._p = _with_stiffness_steps(stage_params(cfg), self._faults)
+        self._ring = force_ring(self._p.sensor)
+        per_tick = self._p.servo.substeps / self._p.sensor.period_substeps
+        headless = int(cfg.duration_s * cfg.run.rate_hz * per_tick) + 2
+        # The same generator stream as `stagectl sim`, longer, wrapped for long runs.
+        samples = max(headless, 1 << 20)
+        self._noise = np.random.default_rng(cfg.run.seed).standard_normal(samples)
+        self._state: StageState = stage_at_rest(self._p, cfg.run.start_position_mm)
+        self._period_ns = round(1e9 / cfg.run.rate_hz)
+
+    def _activate(self) -> None:
+        self._target_mm = float(self._state.z.position_mm)
+        self._feed_mm_per_s = 0.0
+        self._t0_ns = None
+
+    def _deactivate(self) -> None:
+        self._feed_mm_per_s = 0.0
+
+    def _close(self) -> None:
+        pass
+
+    def _safe_stop(self) -> None:
+        # The drive holds where it is; the feed stops. Physics keeps running.
+        self._target_mm = float(self._state.z.position_mm)
+        self._feed_mm_per_s = 0.0
+
+    # -- per tick --------------------------------------------------------
+    def _run_time_s(self, time_ns: int) -> float:
+        if self._t0_ns is None:
+            self._t0_ns = time_ns
+            self._last_ns = time_ns
+        return (time_ns - self._t0_ns) / 1e9
+
+    def _active(self, kind: str, now_s: float) -> FaultInjection | None:
+        for f in self._faults:
+            if f.kind == kind and f.at_s <= now_s <= f.at_s + max(f.duration_s, 0.0):
+                return f
+        return None
+
+    def _advance_to(self, time_ns: int) -> None:
+        periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
+        p = self._p
+        for _ in range(periods):
+            self._tick += 1
+            self._state = stage_step(
+                p,
+                self._state,
+                self._ring,
+                self._target_mm,
+                self._feed_mm_per_s,
+                self._tick * p.period_s,
+            )
+        self._last_ns += periods * self._period_ns
+
+    def _read(self, time_ns: int) -> StageReading:
+        now_s = self._run_time_s(time_ns)
+        for i, f in enumerate(self._faults):
+            if f.kind == "loop_stall" and i not in self._stalled and now_s >= f.at_s:
+                self._stalled.add(i)
+                time.sleep(f.duration_s)  # the read blocks, as a hung bus would
+        if self._active("drive_fault", now_s) is not None:
+            self._drive_fault = DRIVE_FAULT_INJECTED  # latched, as drives do
+            self.safe_stop()
+        self._advance_to(time_ns)
+        st = self._state
+        force, sample = sensor_read(self._p.sensor, self._ring, st.substep, self._noise)
+        force = float(force)
+        if self._active("sensor_dropout", now_s) is not None:
+            force, sample = self._last_force, self._last_sample  # no fresh sample arrives
+        spike = self._active("force_spike", now_s)
+        if spike is not None:
+            force = spike.value
+        if self._active("sensor_nan", now_s) is not None:
+            force = math.nan
+        self._last_force, self._last_sample = force, int(sample)
+        return StageReading(
+            time_ns,
+            force,
+            int(sample),
+            float(st.z.position_mm),
+            float(st.feed_mm),
+            self._drive_fault,
+            float(st.contact_force_n),
+            float(st.stiffness_n_per_mm),
+            float(st.location_mm),
+        )
+
+    def _write(self, time_ns: int, command: StageCommand) -> None:
+        if self._drive_fault:
+            return
+        self._target_mm = float(command.z_target_mm)
+        self._feed_mm_per_s = float(command.feed_velocity_mm_per_s)
+
+    # -- status and injection ---------------------------------------------
+    def status(self) -> DriverStatus:
+        now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+        active = sorted({f.kind for f in self._faults if self._active(f.kind, now_s)})
+        health: dict[str, Any] = {
+            "sim_time_s": now_s,
+            "injected": [f.model_dump() for f in self._faults],
+            "active_faults": active,
+            "contact_force_n": float(self._state.contact_force_n),
+        }
+        fault = f"injected drive fault 0x{self._drive_fault:04X}" if self._drive_fault else None
+        return DriverStatus(self.backend, self.lifecycle.value, fault, health)
+
+    def inject(self, kind: str, **params: float) -> None:
+        now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+        fault = FaultInjection.model_validate({"at_s": now_s, "kind": kind, **params})
+        if kind == "stiffness_step":
+            self._p = _with_stiffness_steps(self._p, [fault])
+        self._faults.append(fault)
+
+    def _reset_fault(self) -> None:
+        self._faults = [f for f in self._faults if f.kind != "drive_fault"]
+        self._drive_fault = 0
