@@ -185,7 +185,7 @@ class SafetySection(Strict):
     position_min_mm: float = -5.0
     position_max_mm: float = 50.0
     velocity_max_mm_per_s: Positive = 5.0
-    acceleration_max_mm_per_s2: Positive = 1000.0
+    acceleration_max_mm_per_s2: Positive = 5000.0
     tracking_error_max_mm: Positive = 0.05
     sensor_timeout_ticks: Annotated[int, Field(ge=1, le=10000)] = 10
     overrun_streak_max: Annotated[int, Field(ge=1, le=100000)] = 10

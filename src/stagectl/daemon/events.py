@@ -31,8 +31,10 @@ class Fault(IntEnum):
         return self.name.lower()
 
 
-#: Faults after which the axis cannot be trusted to move: stop where it is.
-STOP_IN_PLACE = frozenset({Fault.DRIVE_FAULT, Fault.DRIVER_ERROR, Fault.POSITION_LIMIT})
+#: Faults after which the axis cannot be trusted to move: stop where it is. Every
+#: other fault retracts toward safety.retract_position_mm, which the config keeps
+#: inside the soft limits, so a retract also moves back from a breached limit.
+STOP_IN_PLACE = frozenset({Fault.DRIVE_FAULT, Fault.DRIVER_ERROR})
 
 
 class EventKind(IntEnum):

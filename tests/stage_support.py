@@ -1,0 +1,98 @@
+"""Run the supervisor against the simulated backend on simulated time (no processes).
+
+The same read → step → write sequence as the control process, minus the
+clock: each tick's time is the previous plus one period. Returns the rows the
+control process would publish, so tests can check forces, states and events.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from conftest import config_dict, short
+from stagectl.config import RunConfig, parse_config
+from stagectl.daemon.events import Op, Source
+from stagectl.daemon.supervisor import Command, Event, Supervisor
+from stagectl.hardware.sim import SimDriver
+
+PERIOD_NS = 1_000_000
+
+
+class Trace(NamedTuple):
+    sup: Supervisor
+    driver: SimDriver
+    force_true_n: np.ndarray
+    force_n: np.ndarray
+    position_mm: np.ndarray
+    command_mm: np.ndarray
+    state: np.ndarray
+    stage: np.ndarray
+    events: list[Event]
+
+    def faults(self) -> list[str]:
+        return [f.label for f in self.sup.faults_seen]
+
+
+def demo(seconds_per_stage: float = 2.0, **sections: dict[str, Any]) -> dict[str, Any]:
+    """The embedded demo (paper-fig8 with daemon settings), stages shortened."""
+    import tomllib
+    from importlib import resources
+
+    text = resources.files("stagectl.defaults").joinpath("sim.toml").read_text()
+    data = short(tomllib.loads(text), seconds_per_stage)
+    for name, values in sections.items():
+        target = data.setdefault(name, {})
+        target.update(copy.deepcopy(values))
+    return data
+
+
+def drive(
+    cfg: RunConfig | dict[str, Any],
+    ticks: int,
+    at: dict[int, Command] | None = None,
+    every: Callable[[int, Supervisor], None] | None = None,
+    start: bool = True,
+) -> Trace:
+    if isinstance(cfg, dict):
+        cfg = parse_config(cfg)
+    driver = SimDriver(cfg)
+    driver.configure()
+    driver.activate()
+    sup = Supervisor(cfg)
+    if start:
+        sup.submit(Command(Op.START, Source.CLI))
+    cols: dict[str, list[float]] = {k: [] for k in ("ft", "f", "x", "xc", "s", "k")}
+    events: list[Event] = []
+    t = 0
+    for i in range(ticks):
+        if at and i in at:
+            sup.submit(at[i])
+        if every is not None:
+            every(i, sup)
+        r = driver.read(t)
+        out = sup.step(r)
+        if out.reactivate:
+            driver.reset_fault()
+            driver.deactivate()
+            driver.activate()
+        if out.safe_stop:
+            driver.safe_stop()
+        driver.write(t, out.command)
+        cols["ft"].append(r.force_true_n)
+        cols["f"].append(r.force_n)
+        cols["x"].append(r.position_mm)
+        cols["xc"].append(out.command.z_target_mm)
+        cols["s"].append(int(sup.state))
+        cols["k"].append(sup.stage)
+        events.extend(sup.events)
+        sup.events.clear()
+        t += PERIOD_NS
+    a = {k: np.asarray(v) for k, v in cols.items()}
+    return Trace(sup, driver, a["ft"], a["f"], a["x"], a["xc"], a["s"], a["k"], events)
+
+
+__all__ = ["Trace", "config_dict", "demo", "drive"]
