@@ -50,7 +50,9 @@ def test_a_clean_run_goes_through_every_state_and_ends_done() -> None:
 
 
 def test_sensor_dropout_fires_the_watchdog() -> None:
-    trace, _ = _fault_run(sim={"faults": [{"at_s": 1.0, "kind": "sensor_dropout", "duration_s": 1.0}]})
+    trace, _ = _fault_run(
+        sim={"faults": [{"at_s": 1.0, "kind": "sensor_dropout", "duration_s": 1.0}]}
+    )
     _assert_safe(trace, Fault.SENSOR_TIMEOUT)
     _retracted(trace)
     first_fault = next(e for e in trace.events if e.kind is EventKind.FAULT)
@@ -58,7 +60,7 @@ def test_sensor_dropout_fires_the_watchdog() -> None:
 
 
 def test_drive_fault_stops_in_place() -> None:
-    trace, sup = _fault_run(sim={"faults": [{"at_s": 1.5, "kind": "drive_fault"}]})
+    trace, _ = _fault_run(sim={"faults": [{"at_s": 1.5, "kind": "drive_fault"}]})
     _assert_safe(trace, Fault.DRIVE_FAULT)
     assert trace.driver.stopped
     after = trace.position_mm[1600:]
@@ -90,7 +92,9 @@ def test_tool_running_off_the_plate_edge_is_contact_loss() -> None:
 
 
 def test_four_fold_stiffness_step_is_absorbed() -> None:
-    trace = drive(demo(2.0, sim={"faults": [{"at_s": 3.0, "kind": "stiffness_step", "value": 4.0}]}), 8800)
+    trace = drive(
+        demo(2.0, sim={"faults": [{"at_s": 3.0, "kind": "stiffness_step", "value": 4.0}]}), 8800
+    )
     sup = trace.sup
     assert sup.fault is Fault.NONE and sup.state is RunState.DONE
     assert np.max(trace.force_true_n) <= 1.05 * F_MAX
@@ -173,7 +177,10 @@ def test_pause_freezes_the_stage_clock_and_the_feed() -> None:
 
 
 def test_operator_toggles_apply_at_the_next_tick_and_are_logged() -> None:
-    at = {500: Command(Op.SET_ILC, Source.DASHBOARD, 0, 1.0), 600: Command(Op.SET_FORCE, Source.API, 0, 25.0)}
+    at = {
+        500: Command(Op.SET_ILC, Source.DASHBOARD, 0, 1.0),
+        600: Command(Op.SET_FORCE, Source.API, 0, 25.0),
+    }
     trace = drive(demo(2.0), 1500, at=at)
     assert bool(trace.sup.table.ilc[0]) and trace.sup.table.force_desired_n[0] == 25.0
     ops = [(Op(e.code), e.source, e.time_ns) for e in trace.events if e.kind is EventKind.OPERATOR]
@@ -185,14 +192,18 @@ def test_operator_toggles_apply_at_the_next_tick_and_are_logged() -> None:
     ("state_cmds", "cmd", "phrase"),
     [
         ([], Command(Op.PAUSE), "nothing to pause"),
-        ([Command(Op.ESTOP)], Command(Op.SET_ILC, Source.API, 1, 1.0), "cannot change during ESTOP"),
+        (
+            [Command(Op.ESTOP)],
+            Command(Op.SET_ILC, Source.API, 1, 1.0),
+            "cannot change during ESTOP",
+        ),
         ([], Command(Op.SET_ILC, Source.API, 9, 1.0), "does not exist"),
         ([], Command(Op.SET_FORCE, Source.API, 0, 500.0), "safety.force_max_n"),
         ([], Command(Op.RESET), "no fault to reset"),
     ],
 )
 def test_invalid_commands_are_refused_with_a_reason(state_cmds, cmd, phrase) -> None:  # type: ignore[no-untyped-def]
-    at = {0: c for c in state_cmds}
+    at = dict(enumerate(state_cmds))
     trace = drive(demo(1.0), 10, at=at, start=False)
     reason = trace.sup.reject_reason(cmd)
     assert reason is not None and phrase in reason

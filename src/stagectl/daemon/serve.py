@@ -27,6 +27,7 @@ from types import FrameType
 from typing import IO, Any
 
 from stagectl.config import ConfigError, RunConfig, load_config, parse_config
+from stagectl.core.run_state import RunState
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
 from stagectl.daemon.loop import control_main
@@ -82,7 +83,11 @@ def _check_runs_dir(folder: Path) -> None:
         ) from None
 
 
-def serve(config_path: str | None, say: Callable[[str], None] = print) -> int:
+def _say(message: str) -> None:
+    print(message, flush=True)
+
+
+def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
     if config_path is None:
         cfg, _ = embedded_default()
         identity = "the embedded default config"
@@ -193,8 +198,14 @@ def _supervise(proc: Any, bridge: StageBridge, say: Callable[[str], None]) -> in
     """Wait for the control process; report faults as they appear."""
     reported: str | None = None
     stop_asked_at: float | None = None
+    was_active = False
     while proc.is_alive():
         proc.join(0.1)
+        active = bool(bridge.status_block.field("run_active"))
+        if active != was_active:
+            state = RunState(int(bridge.status_block.field("run_state"))).name
+            say("run started" if active else f"run ended ({state})")
+            was_active = active
         fault = bridge.status_block.field("fault")
         name = None if fault == 0 else Fault(int(fault)).label
         if name != reported and name is not None:

@@ -1,0 +1,197 @@
+"""`stagectl serve` as users start it: a real process tree, real signals, real files."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from conftest import run_cli, write_toml
+from stage_support import demo
+from stagectl.recording.reader import read_run
+from stagectl.recording.schema import STATE_TOPIC
+
+
+class Daemon:
+    def __init__(self, cwd: Path, *args: str) -> None:
+        self.log = cwd / "serve.log"
+        self.fh = open(self.log, "w")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "stagectl", "serve", *args],
+            cwd=cwd,
+            stdout=self.fh,
+            stderr=subprocess.STDOUT,
+        )
+
+    def output(self) -> str:
+        return self.log.read_text()
+
+    def wait_for(self, pattern: str, timeout: float = 60.0) -> re.Match[str]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = re.search(pattern, self.output())
+            if m:
+                return m
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{pattern!r} not seen; output:\n{self.output()}")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
+        self.proc.send_signal(sig)
+        rc = self.proc.wait(timeout)
+        self.fh.close()
+        return rc
+
+
+def _config(tmp_path: Path, seconds: float = 2.5, **sections: dict[str, Any]) -> Path:
+    data = demo(seconds, **sections)
+    data["daemon"]["runs_dir"] = str(tmp_path / "runs")
+    # This VM stalls for several ms now and then under a loaded test run; these tests
+    # are about processes and files, and the overrun fault has tests of its own.
+    data["safety"]["overrun_streak_max"] = 1000
+    return write_toml(tmp_path / "serve.toml", data)
+
+
+def test_serve_runs_the_recipe_in_real_time_and_matches_the_headless_run(tmp_path: Path) -> None:
+    cfg = _config(tmp_path)
+    d = Daemon(tmp_path, "--config", str(cfg))
+    d.wait_for(r"run ended \(DONE\)", timeout=60)
+    assert d.stop() == 0
+    files = sorted((tmp_path / "runs").glob("*.mcap"))
+    assert len(files) == 1 and re.match(r"\d{8}T\d{6}\.\d{3}Z-paper-fig8\.mcap", files[0].name)
+    daemon = json.loads(run_cli("report", str(files[0]), "--json").stdout)
+    head = tmp_path / "headless.mcap"
+    assert run_cli("sim", str(cfg), "--out", str(head), "--quiet").returncode == 0
+    headless = json.loads(run_cli("report", str(head), "--json").stdout)
+    assert [s["name"] for s in daemon["stages"]] == [s["name"] for s in headless["stages"]]
+    for a, b in zip(daemon["stages"], headless["stages"], strict=True):
+        assert a["mean_force_n"] == pytest.approx(b["mean_force_n"], abs=0.05), a["name"]
+        assert a["ss_error_n"] == pytest.approx(
+            b["ss_error_n"], abs=max(0.02, 0.2 * b["ss_error_n"])
+        )
+    log = read_run(files[0])
+    assert log.complete and log.metadata["software"]["name"] == "stagectl"
+    assert log.config["daemon"]["autostart"] is True  # the resolved config is in the file
+    kinds = {(e["kind"], e["name"]) for e in log.events}
+    assert {("run", "start"), ("run", "end"), ("contact", "contact"), ("state", "DONE")} <= kinds
+    stats = log.topics["/loop/stats"]
+    assert 8 * 10 <= len(stats) <= 12 * 10 + 5  # 10 Hz over a ~10 s run
+    rates = sorted(s["rate_hz"] for s in stats[1:-1])
+    assert rates[len(rates) // 2] == pytest.approx(1000, rel=0.01)
+    assert "lateness_p99_us" in stats[-1] and "histogram" in stats[-1]
+    assert "recorded " + str(Path("runs")) in d.output() or str(files[0].name) in d.output()
+
+
+def test_embedded_default_from_any_folder_and_sigint(tmp_path: Path) -> None:
+    d = Daemon(tmp_path)
+    d.wait_for("run started")
+    time.sleep(1.5)
+    assert d.stop(signal.SIGINT) == 0
+    out = d.output()
+    assert "SIGINT: retracting" in out and "run ended (DONE)" in out
+    files = list((tmp_path / "runs").glob("*.mcap"))
+    assert len(files) == 1 and read_run(files[0]).complete
+
+
+def test_a_second_instance_on_the_same_config_refuses(tmp_path: Path) -> None:
+    cfg = _config(tmp_path, 30.0)
+    first = Daemon(tmp_path, "--config", str(cfg))
+    first.wait_for("run started")
+    other = tmp_path / "other"
+    other.mkdir()
+    second = subprocess.run(
+        [sys.executable, "-m", "stagectl", "serve", "--config", str(cfg)],
+        cwd=other,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert second.returncode == 1
+    assert "already running" in second.stderr and "Traceback" not in second.stderr
+    assert first.proc.poll() is None  # the first one is untouched
+    assert first.stop() == 0
+
+
+def test_kill_9_loses_at_most_250_ms_and_recover_repairs_the_file(tmp_path: Path) -> None:
+    cfg = _config(tmp_path, 30.0)
+    d = Daemon(tmp_path, "--config", str(cfg))
+    control_pid = int(d.wait_for(r"control pid (\d+)").group(1))
+    d.wait_for("run started")
+    time.sleep(3.0)
+    assert "run ended" not in d.output()  # still mid-run when killed
+    killed_ns = time.monotonic_ns()
+    d.proc.kill()
+    d.proc.wait(10)
+    d.fh.close()
+    # the orphaned control process notices, retracts and exits by itself
+    for _ in range(100):
+        try:
+            os.kill(control_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        pytest.fail("the control process outlived its parent")
+    cut = next((tmp_path / "runs").glob("*.mcap"))
+    assert not read_run(cut).complete
+    fixed = tmp_path / "fixed.mcap"
+    proc = run_cli("recover", str(cut), "--out", str(fixed))
+    assert proc.returncode == 0, proc.stderr
+    from mcap.reader import make_reader
+
+    with open(fixed, "rb") as fh:
+        reader = make_reader(fh)
+        last = max(m.log_time for _, _, m in reader.iter_messages(topics=[STATE_TOPIC]))
+    assert killed_ns - last <= 250_000_000, (killed_ns - last) / 1e6
+    assert read_run(fixed).complete
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """A real 256 KiB filesystem (tmpfs; the tests run as root, as CI does)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 0, f"cannot mount a tmpfs for the full-disk test: {done.stderr}"
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_full_disk_is_a_recording_fault_not_a_crash(tmp_path: Path, small_disk: Path) -> None:
+    data = demo(30.0)
+    data["daemon"]["runs_dir"] = str(small_disk / "runs")
+    cfg = write_toml(tmp_path / "serve.toml", data)
+    d = Daemon(tmp_path, "--config", str(cfg))
+    d.wait_for(r"recording failed at .*No space left on device", timeout=60)
+    d.wait_for(r"fault: recording")
+    d.wait_for(r"run ended \(FAULT\)")
+    assert d.proc.poll() is None  # still up, the stage safe, waiting for the operator
+    assert d.stop() == 1
+    out = d.output()
+    assert "Traceback" not in out and "error: recording failed" in out
+    assert "stopped: faults recording" in out
+
+
+def test_bad_config_exits_2_with_one_line(tmp_path: Path) -> None:
+    data = demo(1.0)
+    data["daemon"]["autostart"] = True
+    data["driver"] = {"backend": "can"}
+    cfg = write_toml(tmp_path / "bad.toml", data)
+    proc = run_cli("serve", "--config", str(cfg))
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "driver.backend" in proc.stderr

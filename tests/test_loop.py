@@ -1,0 +1,145 @@
+"""The real timed loop (in this process), the shared-memory rings, and the shutdown path."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+
+from stage_support import demo
+from stagectl.config import parse_config
+from stagectl.core.run_state import RunState
+from stagectl.daemon.events import EventKind, Fault, Op, Source
+from stagectl.daemon.loop import Shutdown, run_loop
+from stagectl.daemon.supervisor import Command, Supervisor
+from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.timing import Overruns, make_realtime
+from stagectl.hardware.sim import SimDriver
+
+
+@pytest.fixture
+def rings():  # type: ignore[no-untyped-def]
+    made = [Ring(None, 20000, len(ROW_FIELDS), create=True), Ring(None, 1024, 6, create=True)]
+    yield made
+    for r in made:
+        r.close()
+        r.unlink()
+
+
+def _loop(data: dict, ticks: int, rings) -> tuple:  # type: ignore[no-untyped-def, type-arg]
+    cfg = parse_config(data)
+    ring, events = rings
+    status = StatusBlock(None, len(cfg.stages), create=True)
+    driver = SimDriver(cfg)
+    driver.configure()
+    driver.activate()
+    sup = Supervisor(cfg)
+    sup.submit(Command(Op.START, Source.CLI))
+    recv, _send = mp.Pipe(duplex=False)
+    try:
+        run_loop(cfg, driver, sup, ring, events, status, recv, None, max_ticks=ticks)
+    finally:
+        status.close()
+        status.unlink()
+    rows = ring.read(0).rows
+    ev = events.read(0).rows
+    return sup, driver, rows, ev
+
+
+def test_a_20_ms_stall_is_an_overrun_fault_and_the_stage_retracts(rings) -> None:  # type: ignore[no-untyped-def]
+    data = demo(2.0, sim={"faults": [{"at_s": 1.0, "kind": "loop_stall", "duration_s": 0.02}]})
+    sup, _, rows, ev = _loop(data, 1600, rings)
+    assert sup.fault is Fault.OVERRUN and sup.state is RunState.FAULT
+    assert rows[:, ROW["overruns"]].max() >= 19
+    assert rows[:, ROW["overrun_streak"]].max() >= 19
+    late = rows[:, ROW["lateness_ns"]]
+    assert late.max() > 19e6  # the stall is in the record
+    assert np.nanmax(rows[:, ROW["force_true_n"]]) <= 1.05 * sup.cfg.safety.force_max_n
+    faults = [Fault(int(e[2])) for e in ev if int(e[1]) == EventKind.FAULT]
+    assert faults[0] is Fault.OVERRUN
+    # the simulated stage kept moving during the stall: 20 periods advanced at once
+    times = rows[:, ROW["time_ns"]]
+    assert np.max(np.diff(times)) >= 20e6
+
+
+def test_the_loop_holds_its_rate_and_publishes_every_tick(rings) -> None:  # type: ignore[no-untyped-def]
+    _, _, rows, _ = _loop(demo(0.5), 500, rings)
+    assert rows.shape[0] == 500
+    period = np.diff(rows[:, ROW["time_ns"]])
+    assert np.median(period) == 1_000_000  # absolute deadlines, one period apart
+    assert rows[-1, ROW["run_state"]] in (RunState.APPROACH, RunState.IN_CONTACT)
+
+
+def test_ring_readers_lose_rows_they_were_too_slow_for_and_say_so() -> None:
+    ring = Ring(None, 8, 3, create=True)
+    try:
+        for i in range(5):
+            ring.push((i, i, i))
+        block = ring.read(0)
+        assert block.rows[:, 0].tolist() == [0, 1, 2, 3, 4] and block.lost == 0
+        for i in range(5, 20):
+            ring.push((i, i, i))
+        block = ring.read(5)
+        assert block.lost == 7 and block.first == 12
+        assert block.rows[:, 0].tolist() == list(range(12, 20))
+        other = Ring(ring.name, 8, 3, create=False)  # a second process's view
+        assert other.latest() is not None and other.latest()[0] == 19
+        other.close()
+    finally:
+        ring.close()
+        ring.unlink()
+
+
+def test_shutdown_runs_once_and_survives_a_failing_step() -> None:
+    cfg = parse_config(demo(0.5))
+    driver = SimDriver(cfg)
+    driver.configure()
+    driver.activate()
+    calls = []
+    original = driver.close
+
+    def failing_close() -> None:
+        calls.append("close")
+        original()
+        raise RuntimeError("bus gone")
+
+    driver.close = failing_close  # type: ignore[method-assign]
+    down = Shutdown(driver)
+    down()
+    down()
+    assert calls == ["close"]
+    assert driver.stopped and down.errors and "bus gone" in down.errors[0]
+
+
+def test_safe_stop_is_idempotent_and_close_twice_is_fine() -> None:
+    cfg = parse_config(demo(0.5))
+    driver = SimDriver(cfg)
+    driver.configure()
+    driver.activate()
+    driver.safe_stop()
+    driver.safe_stop()
+    driver.close()
+    driver.close()
+    assert driver.lifecycle.value == "closed"
+
+
+def test_overrun_streaks() -> None:
+    o = Overruns()
+    for missed in (0, 2, 3, 0, 1, 0):
+        o.tick(missed)
+    assert (o.total, o.longest, o.streak) == (6, 5, 0)
+
+
+def test_realtime_setup_warns_instead_of_failing() -> None:
+    import os
+
+    before = os.sched_getaffinity(0)
+    try:
+        setup = make_realtime(0, 999)
+    finally:
+        os.sched_setaffinity(0, before)
+        import gc
+
+        gc.enable()
+    assert setup.cpu is None and any("cpu 999" in w for w in setup.warnings)
