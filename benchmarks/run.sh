@@ -6,3 +6,5 @@ cd "$(dirname "$0")/.."
 py=${PYTHON:-python}
 echo "== real-time factor (issue #2)"
 "$py" benchmarks/realtime_factor.py "$@"
+echo "== control-loop timing, daemon vs bare loop (issue #3); --minutes to shorten"
+"$py" benchmarks/daemon_timing.py --minutes "${MINUTES:-10}"

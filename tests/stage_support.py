@@ -16,6 +16,7 @@ import numpy as np
 from conftest import config_dict, short
 from stagectl.config import RunConfig, parse_config
 from stagectl.daemon.events import Op, Source
+from stagectl.daemon.loop import apply_output
 from stagectl.daemon.supervisor import Command, Event, Supervisor
 from stagectl.hardware.sim import SimDriver
 
@@ -75,13 +76,7 @@ def drive(
             every(i, sup)
         r = driver.read(t)
         out = sup.step(r)
-        if out.reactivate:
-            driver.reset_fault()
-            driver.deactivate()
-            driver.activate()
-        if out.safe_stop:
-            driver.safe_stop()
-        driver.write(t, out.command)
+        apply_output(driver, out, t)
         cols["ft"].append(r.force_true_n)
         cols["f"].append(r.force_n)
         cols["x"].append(r.position_mm)

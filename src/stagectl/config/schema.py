@@ -210,6 +210,7 @@ class DaemonSection(Strict):
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 50  # SCHED_FIFO; 0 = do not ask
     cpu: int | None = -1  # pin the control process: a core index, -1 = the last, None = no
     flush_interval_s: Annotated[float, Field(gt=0, le=0.25)] = 0.1
+    record_lateness: bool = False  # every tick's lateness in /loop/stats (for benchmarks)
 
 
 class FaultInjection(Strict):

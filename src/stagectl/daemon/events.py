@@ -9,7 +9,14 @@ from __future__ import annotations
 from enum import IntEnum
 
 
-class Fault(IntEnum):
+class _Labelled(IntEnum):
+    @property
+    def label(self) -> str:
+        """The lower-case name used in logs, the API and messages."""
+        return self.name.lower()
+
+
+class Fault(_Labelled):
     NONE = 0
     FORCE_LIMIT = 1
     POSITION_LIMIT = 2
@@ -25,10 +32,6 @@ class Fault(IntEnum):
     RECORDING = 12
     CONTROL_PROCESS = 13  # the control process died or stopped answering
     DRIVER_ERROR = 14  # the backend raised
-
-    @property
-    def label(self) -> str:
-        return self.name.lower()
 
 
 #: Faults after which the axis cannot be trusted to move: stop where it is. Every
@@ -52,7 +55,7 @@ class RunEvent(IntEnum):
     END = 1
 
 
-class Op(IntEnum):
+class Op(_Labelled):
     START = 0
     PAUSE = 1
     RESUME = 2
@@ -65,22 +68,14 @@ class Op(IntEnum):
     INJECT = 9
     SHUTDOWN = 10
 
-    @property
-    def label(self) -> str:
-        return self.name.lower()
 
-
-class Source(IntEnum):
+class Source(_Labelled):
     RUN = 0
     CLI = 1
     API = 2
     DASHBOARD = 3
     SIGNAL = 4
     DAEMON = 5
-
-    @property
-    def label(self) -> str:
-        return self.name.lower()
 
 
 #: Fault injections the simulator knows (issue #3's list), by code for the wire.

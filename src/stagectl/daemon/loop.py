@@ -24,7 +24,7 @@ from typing import Any
 from stagectl.config import parse_config
 from stagectl.config.schema import RunConfig
 from stagectl.daemon.events import Fault, Op, Source
-from stagectl.daemon.supervisor import Command, Supervisor
+from stagectl.daemon.supervisor import Command, Supervisor, TickOutput
 from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime, wait_until
 from stagectl.hardware.interface import Driver, StageReading
@@ -50,6 +50,17 @@ class Shutdown:
                 step()
             except Exception as exc:  # noqa: BLE001 - keep going down
                 self.errors.append(f"{step.__name__}: {exc}")
+
+
+def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> None:
+    """What the supervisor asked of the driver this tick, in order."""
+    if out.reactivate:
+        driver.reset_fault()
+        driver.deactivate()
+        driver.activate()
+    if out.safe_stop:
+        driver.safe_stop()
+    driver.write(time_ns, out.command)
 
 
 def _status(status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int) -> None:
@@ -122,13 +133,7 @@ def run_loop(
             reading = StageReading(deadline, nan, -1, nan, nan, 1)
         out = sup.step(reading, overruns.streak)
         try:
-            if out.reactivate:
-                driver.reset_fault()
-                driver.deactivate()
-                driver.activate()
-            if out.safe_stop:
-                driver.safe_stop()
-            driver.write(deadline, out.command)
+            apply_output(driver, out, deadline)
         except Exception:  # noqa: BLE001
             sup.raise_fault(Fault.DRIVER_ERROR)
             driver.safe_stop()

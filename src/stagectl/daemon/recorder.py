@@ -211,6 +211,8 @@ class Recorder(threading.Thread):
                 "lost_rows": self.lost_rows,
             }
         )
+        if self.cfg.daemon.record_lateness:
+            body["lateness_us"] = np.round(rows[:, ROW["lateness_ns"]] / 1e3, 2).tolist()
         self._writer.write_json(STATS_TOPIC, int(t_last), body)
 
     def _close(self) -> None:

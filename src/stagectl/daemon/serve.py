@@ -10,11 +10,8 @@ hardware) is what remains; the exit status then says so.
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import hashlib
-import json
-import multiprocessing as mp
 import os
 import signal
 import sys
@@ -30,14 +27,7 @@ from stagectl.config import ConfigError, RunConfig, load_config, parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
-from stagectl.daemon.loop import control_main
-from stagectl.daemon.recorder import Recorder
-from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
-
-RING_SECONDS = 10.0
-EVENT_CAPACITY = 4096
-START_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 8.0
+from stagectl.daemon.runtime import STOP_TIMEOUT_S, DaemonRuntime
 
 
 class AlreadyRunning(Exception):  # noqa: N818
@@ -97,40 +87,11 @@ def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
     runs_dir = Path(cfg.daemon.runs_dir)
     _check_runs_dir(runs_dir)
     lock = _lock(identity)
-    # A file-size limit or a full disk makes writes fail with an OSError instead of a signal.
+    # A file-size limit makes writes fail with an OSError instead of killing us.
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    capacity = int(RING_SECONDS * cfg.run.rate_hz)
-    ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
-    events = Ring(None, EVENT_CAPACITY, 6, create=True)
-    status = StatusBlock(None, len(cfg.stages), create=True)
-    ctx = mp.get_context("spawn")
-    cmd_recv, cmd_send = ctx.Pipe(duplex=False)
-    reply_recv, reply_send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(
-        target=control_main,
-        name="stagectl-control",
-        args=(
-            json.dumps(cfg.model_dump(mode="json")),
-            ring.name,
-            events.name,
-            status.name,
-            capacity,
-            EVENT_CAPACITY,
-            cmd_recv,
-            reply_send,
-        ),
-    )
-    bridge_ref: list[StageBridge] = []
-
-    def recording_failed(message: str) -> None:
-        say(f"error: {message}; stopping the stage")
-        if bridge_ref:
-            bridge_ref[0].report_fault(Fault.RECORDING)
-
-    recorder = Recorder(cfg, ring, events, runs_dir, recording_failed)
-    bridge = StageBridge(cfg, cmd_send, ring, status, recorder)
-    bridge_ref.append(bridge)
+    runtime = DaemonRuntime(cfg, say)
+    bridge = runtime.bridge
     exit_code = 0
     previous: dict[signal.Signals, Any] = {}
 
@@ -139,57 +100,36 @@ def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
         bridge.shutdown(Source.SIGNAL)
 
     try:
-        proc.start()
-        if not reply_recv.poll(START_TIMEOUT_S):
-            raise RuntimeError("the control process did not start")
-        hello = reply_recv.recv()
-        if not hello.get("ok"):
-            raise RuntimeError(f"the control process failed to start: {hello.get('error')}")
+        hello = runtime.start()
         for warning in hello.get("warnings", []):
             say(f"warning: {warning}")
-        recorder.start()
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
         say(
             f"stagectl serve: {cfg.run.name} on the {cfg.driver.backend} backend at "
-            f"{cfg.run.rate_hz:g} Hz (pid {os.getpid()}, control pid {proc.pid});"
+            f"{cfg.run.rate_hz:g} Hz (pid {os.getpid()}, control pid {runtime.process.pid});"
             f" runs -> {runs_dir}/"
         )
         if cfg.daemon.autostart:
             say(f"starting recipe {cfg.run.name} (daemon.autostart)")
-        exit_code = _supervise(proc, bridge, say)
+        exit_code = _supervise(runtime.process, bridge, say)
     except Exception as exc:  # noqa: BLE001 - whatever failed, stop the stage first
         say(f"error: {type(exc).__name__}: {exc}")
         exit_code = 1
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        if proc.is_alive():
-            bridge.shutdown(Source.DAEMON)
-            proc.join(STOP_TIMEOUT_S)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(2.0)
-        final: dict[str, Any] = {}
-        with contextlib.suppress(EOFError, OSError):
-            while reply_recv.poll(0.2):
-                final = reply_recv.recv()
-        recorder.stop()
-        if recorder.is_alive():
-            recorder.join(10.0)
-        faults = final.get("faults", [])
-        for path in recorder.paths:
+        runtime.stop()
+        faults = runtime.final.get("faults", [])
+        for path in runtime.recorder.paths:
             say(f"recorded {path}")
-        if recorder.error:
-            say(f"error: {recorder.error}")
+        if runtime.recorder.error:
+            say(f"error: {runtime.recorder.error}")
             exit_code = exit_code or 1
-        if final.get("ok") is False:
-            say(f"error: control process: {final.get('error')}")
+        if runtime.final.get("ok") is False:
+            say(f"error: control process: {runtime.final.get('error')}")
             exit_code = exit_code or 1
         say(f"stopped{': faults ' + ', '.join(faults) if faults else ''}")
-        for shm in (ring, events, status):
-            shm.close()
-            shm.unlink()
         lock.close()
     return exit_code
 

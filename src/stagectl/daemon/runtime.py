@@ -1,0 +1,124 @@
+"""The daemon's parts in its main process: shared memory, the control process,
+the recorder thread and the bridge, started and stopped as one.
+
+`stagectl serve` wraps this with signals and messages; the dashboard (issue
+#4) serves HTTP beside it; tests drive it directly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing as mp
+import os
+from collections.abc import Callable
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from stagectl.config.schema import RunConfig
+from stagectl.daemon.bridge import StageBridge
+from stagectl.daemon.events import Fault, Source
+from stagectl.daemon.loop import control_main
+from stagectl.daemon.recorder import Recorder
+from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
+
+RING_SECONDS = 10.0
+EVENT_CAPACITY = 4096
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 8.0
+
+
+class DaemonRuntime:
+    def __init__(self, cfg: RunConfig, say: Callable[[str], None]) -> None:
+        self.cfg = cfg
+        self.say = say
+        self.runs_dir = Path(cfg.daemon.runs_dir)
+        capacity = int(RING_SECONDS * cfg.run.rate_hz)
+        self.ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
+        self.events = Ring(None, EVENT_CAPACITY, 6, create=True)
+        self.status = StatusBlock(None, len(cfg.stages), create=True)
+        ctx = mp.get_context("spawn")
+        cmd_recv, cmd_send = ctx.Pipe(duplex=False)
+        self._replies, reply_send = ctx.Pipe(duplex=False)
+        self.process = ctx.Process(
+            target=control_main,
+            name="stagectl-control",
+            args=(
+                json.dumps(cfg.model_dump(mode="json")),
+                self.ring.name,
+                self.events.name,
+                self.status.name,
+                capacity,
+                EVENT_CAPACITY,
+                cmd_recv,
+                reply_send,
+            ),
+        )
+        self.recorder = Recorder(cfg, self.ring, self.events, self.runs_dir, self._recording_failed)
+        self.bridge = StageBridge(cfg, cmd_send, self.ring, self.status, self.recorder)
+        self.final: dict[str, Any] = {}
+        self._stopped = False
+
+    def _recording_failed(self, message: str) -> None:
+        self.say(f"error: {message}; stopping the stage")
+        self.bridge.report_fault(Fault.RECORDING)
+
+    def start(self) -> dict[str, Any]:
+        """Spawn the control process and wait until its loop runs; start recording."""
+        self.process.start()
+        if not self._replies.poll(START_TIMEOUT_S):
+            raise RuntimeError("the control process did not start")
+        hello: dict[str, Any] = self._replies.recv()
+        if not hello.get("ok"):
+            raise RuntimeError(f"the control process failed to start: {hello.get('error')}")
+        self._keep_off(hello.get("cpu"))
+        self.recorder.start()
+        return hello
+
+    def _keep_off(self, control_cpu: int | None) -> None:
+        """Keep this process (recorder, web server) off the control process's CPU."""
+        if control_cpu is None or not hasattr(os, "sched_setaffinity"):
+            return
+        others = set(os.sched_getaffinity(0)) - {control_cpu}
+        if others:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, others)
+
+    @property
+    def alive(self) -> bool:
+        return bool(self.process.is_alive())
+
+    def stop(self) -> None:
+        """Retract and stop the control process, finish the recording. Runs once."""
+        if self._stopped:
+            return
+        self._stopped = True
+        if self.process.is_alive():
+            self.bridge.shutdown(Source.DAEMON)
+            self.process.join(STOP_TIMEOUT_S)
+        if self.process.is_alive():
+            self.say("error: the control process did not stop in time; terminating it")
+            self.process.terminate()
+            self.process.join(2.0)
+        with contextlib.suppress(EOFError, OSError):
+            while self._replies.poll(0.2):
+                self.final = self._replies.recv()
+        self.recorder.stop()
+        if self.recorder.is_alive():
+            self.recorder.join(10.0)
+        for shm in (self.ring, self.events, self.status):
+            shm.close()
+            shm.unlink()
+
+    def __enter__(self) -> DaemonRuntime:
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
