@@ -49,6 +49,7 @@ def _loop(data: dict, ticks: int, rings) -> tuple:  # type: ignore[no-untyped-de
 
 def test_a_20_ms_stall_is_an_overrun_fault_and_the_stage_retracts(rings) -> None:  # type: ignore[no-untyped-def]
     data = demo(2.0, sim={"faults": [{"at_s": 1.0, "kind": "loop_stall", "duration_s": 0.02}]})
+    data["safety"]["overrun_streak_max"] = 10
     sup, _, rows, ev = _loop(data, 1600, rings)
     assert sup.fault is Fault.OVERRUN and sup.state is RunState.FAULT
     assert rows[:, ROW["overruns"]].max() >= 19
@@ -64,7 +65,9 @@ def test_a_20_ms_stall_is_an_overrun_fault_and_the_stage_retracts(rings) -> None
 
 
 def test_the_loop_holds_its_rate_and_publishes_every_tick(rings) -> None:  # type: ignore[no-untyped-def]
-    _, _, rows, _ = _loop(demo(0.5), 500, rings)
+    data = demo(0.5)
+    data["safety"]["overrun_streak_max"] = 100000  # this test is about the period, not stalls
+    _, _, rows, _ = _loop(data, 500, rings)
     assert rows.shape[0] == 500
     period = np.diff(rows[:, ROW["time_ns"]])
     assert np.median(period) == 1_000_000  # absolute deadlines, one period apart

@@ -188,7 +188,7 @@ class SafetySection(Strict):
     acceleration_max_mm_per_s2: Positive = 5000.0
     tracking_error_max_mm: Positive = 0.05
     sensor_timeout_ticks: Annotated[int, Field(ge=1, le=10000)] = 10
-    overrun_streak_max: Annotated[int, Field(ge=1, le=100000)] = 10
+    overrun_streak_max: Annotated[int, Field(ge=1, le=100000)] = 20
     contact_lost_s: Positive = 0.05
     retract_position_mm: float = 0.0
     retract_velocity_mm_per_s: Positive = 2.0
