@@ -130,8 +130,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from stagectl.daemon.serve import main as serve_main
+    from stagectl.web.server import attach_web
 
-    return serve_main(args.config)
+    return serve_main(args.config, attach=attach_web)
 
 
 def cmd_recover(args: argparse.Namespace) -> int:

@@ -224,6 +224,13 @@ class FaultInjection(Strict):
     value: float = 0.0  # spike force in N, stiffness factor
 
 
+class WebSection(Strict):
+    enabled: bool = True
+    host: str = "127.0.0.1"  # a stage controller binds loopback unless told otherwise
+    port: Annotated[int, Field(ge=0, le=65535)] = 8080
+    token: str | None = Field(default=None, min_length=16)  # None: a new one each start
+
+
 class SimSection(Strict):
     faults: list[FaultInjection] = []
 
@@ -242,6 +249,7 @@ class RunConfig(Strict):
     safety: SafetySection = SafetySection()
     daemon: DaemonSection = DaemonSection()
     sim: SimSection = SimSection()
+    web: WebSection = WebSection()
 
     @model_validator(mode="after")
     def _start_at_the_reference(self) -> RunConfig:

@@ -77,7 +77,13 @@ def _say(message: str) -> None:
     print(message, flush=True)
 
 
-def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
+Attach = Callable[[DaemonRuntime], Callable[[], None]]
+
+
+def serve(
+    config_path: str | None, say: Callable[[str], None] = _say, attach: Attach | None = None
+) -> int:
+    """Run the daemon until a signal; ``attach`` adds a front end (the web layer)."""
     if config_path is None:
         cfg, _ = embedded_default()
         identity = "the embedded default config"
@@ -94,6 +100,7 @@ def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
     bridge = runtime.bridge
     exit_code = 0
     previous: dict[signal.Signals, Any] = {}
+    detach: Callable[[], None] | None = None
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         say(f"{signal.Signals(signum).name}: retracting and stopping")
@@ -110,6 +117,8 @@ def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
             f"{cfg.run.rate_hz:g} Hz (pid {os.getpid()}, control pid {runtime.process.pid});"
             f" runs -> {runs_dir}/"
         )
+        if attach is not None:
+            detach = attach(runtime)
         if cfg.daemon.autostart:
             say(f"starting recipe {cfg.run.name} (daemon.autostart)")
         exit_code = _supervise(runtime.process, bridge, say)
@@ -119,6 +128,8 @@ def serve(config_path: str | None, say: Callable[[str], None] = _say) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if detach is not None:
+            detach()
         runtime.stop()
         faults = runtime.final.get("faults", [])
         for path in runtime.recorder.paths:
@@ -162,9 +173,9 @@ def _supervise(proc: Any, bridge: StageBridge, say: Callable[[str], None]) -> in
     return 0
 
 
-def main(config_path: str | None) -> int:
+def main(config_path: str | None, attach: Attach | None = None) -> int:
     try:
-        return serve(config_path)
+        return serve(config_path, attach=attach)
     except AlreadyRunning as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -1,0 +1,171 @@
+"""HTTP API over the bridge (FastAPI).
+
+Reads are open (the server binds 127.0.0.1 by default); writes need the
+bearer token generated at start (or set in the config). A command the stage
+cannot take in its present state is 409 with the reason; malformed input is
+422 with what was wrong; a missing or wrong token is 401.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from stagectl import __version__
+from stagectl.daemon.bridge import CommandRejected, StageBridge
+from stagectl.daemon.events import Source
+from stagectl.daemon.telemetry import ROW_FIELDS
+
+TELEMETRY_HZ = 25.0
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class StartBody(_Body):
+    recipe: str | None = None
+
+
+class IlcBody(_Body):
+    enabled: bool
+
+
+class GeneratorBody(_Body):
+    generator: Literal["fixed", "adaptive"]
+
+
+class ForceBody(_Body):
+    force_desired_n: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class Ok(BaseModel):
+    ok: bool = True
+    state: str
+
+
+def create_app(bridge: StageBridge, runs_dir: Path, token: str) -> FastAPI:
+    app = FastAPI(title="stagectl", version=__version__)
+    runs_root = runs_dir.resolve()
+
+    def authorised(request: Request) -> None:
+        header = request.headers.get("authorization", "")
+        scheme, _, given = header.partition(" ")
+        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip(), token):
+            raise HTTPException(401, "write endpoints need 'Authorization: Bearer <token>'")
+
+    write = [Depends(authorised)]
+
+    def run(action: Any, *args: Any) -> Ok:
+        try:
+            action(*args, source=Source.API)
+        except CommandRejected as exc:
+            raise HTTPException(409, str(exc)) from None
+        return Ok(state=str(bridge.status()["state"]))
+
+    def stage_index(index: int) -> int:
+        if not 0 <= index < len(bridge.cfg.stages):
+            raise HTTPException(
+                404, f"stage {index} does not exist (the recipe has {len(bridge.cfg.stages)})"
+            )
+        return index
+
+    @app.get("/api/status")
+    def status() -> dict[str, Any]:
+        return bridge.status()
+
+    @app.get("/api/config")
+    def config() -> dict[str, Any]:
+        return bridge.cfg.model_dump(mode="json")
+
+    @app.get("/api/recipes")
+    def recipes() -> list[dict[str, Any]]:
+        return [{"name": bridge.cfg.run.name, "stages": bridge.status()["stages"]}]
+
+    @app.get("/api/runs")
+    def runs() -> list[dict[str, Any]]:
+        if not runs_root.is_dir():
+            return []
+        out = []
+        for path in sorted(runs_root.glob("*.mcap")):
+            st = path.stat()
+            out.append({"id": path.stem, "file": path.name, "bytes": st.st_size})
+        return out
+
+    @app.get("/api/runs/{run_id}/mcap")
+    def download(run_id: str) -> FileResponse:
+        candidate = (runs_root / f"{run_id}.mcap").resolve()
+        if candidate.parent != runs_root or not candidate.is_file():
+            raise HTTPException(404, f"no run {run_id!r}")
+        return FileResponse(
+            candidate, media_type="application/octet-stream", filename=candidate.name
+        )
+
+    @app.post("/api/start", dependencies=write)
+    def start(body: StartBody | None = None) -> Ok:
+        return run(bridge.start, None if body is None else body.recipe)
+
+    @app.post("/api/pause", dependencies=write)
+    def pause() -> Ok:
+        return run(bridge.pause)
+
+    @app.post("/api/resume", dependencies=write)
+    def resume() -> Ok:
+        return run(bridge.resume)
+
+    @app.post("/api/stop", dependencies=write)
+    def stop() -> Ok:
+        return run(bridge.stop)
+
+    @app.post("/api/estop", dependencies=write)
+    def estop() -> Ok:
+        return run(bridge.estop)
+
+    @app.post("/api/reset", dependencies=write)
+    def reset() -> Ok:
+        return run(bridge.reset_fault)
+
+    @app.post("/api/stages/{index}/ilc", dependencies=write)
+    def set_ilc(index: int, body: IlcBody) -> Ok:
+        return run(bridge.set_ilc, stage_index(index), body.enabled)
+
+    @app.post("/api/stages/{index}/generator", dependencies=write)
+    def set_generator(index: int, body: GeneratorBody) -> Ok:
+        return run(bridge.set_generator, stage_index(index), body.generator)
+
+    @app.post("/api/stages/{index}/force", dependencies=write)
+    def set_force(index: int, body: ForceBody) -> Ok:
+        return run(bridge.set_force, stage_index(index), body.force_desired_n)
+
+    @app.websocket("/api/telemetry")
+    async def telemetry(ws: WebSocket) -> None:
+        await ws.accept()
+        seen = max(0, bridge.ring.written - 1)
+        try:
+            while True:
+                block = bridge.telemetry(seen)
+                seen = block.first + block.rows.shape[0]
+                if block.rows.shape[0]:
+                    await ws.send_json(
+                        {
+                            "fields": list(ROW_FIELDS),
+                            "rows": _finite(block.rows),
+                            "lost": block.lost,
+                        }
+                    )
+                await asyncio.sleep(1.0 / TELEMETRY_HZ)
+        except (WebSocketDisconnect, RuntimeError):
+            return
+
+    return app
+
+
+def _finite(rows: Any) -> list[list[float | None]]:
+    return [[v if math.isfinite(v) else None for v in row] for row in rows.tolist()]

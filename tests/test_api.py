@@ -1,0 +1,105 @@
+"""The HTTP API against a running daemon: a real control process, a real uvicorn, httpx."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from websockets.sync.client import connect
+
+from stage_support import demo
+from stagectl.config import parse_config
+from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.recording.reader import read_run
+from stagectl.web.server import WebServer
+
+TOKEN = "test-token-0123456789abcdef"
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[tuple[httpx.Client, DaemonRuntime, str]]:
+    data = demo(3.0)
+    data["daemon"].update(autostart=False, runs_dir=str(tmp_path / "runs"))
+    data["safety"]["overrun_streak_max"] = 1000
+    cfg = parse_config(data)
+    with DaemonRuntime(cfg, lambda _m: None) as rt:
+        web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
+        web.start()
+        base = f"http://127.0.0.1:{web.port}"
+        with httpx.Client(base_url=base, timeout=10.0) as client:
+            yield client, rt, base
+        web.stop()
+
+
+def _until(client: httpx.Client, state: str, timeout: float = 10.0) -> dict:  # type: ignore[type-arg]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = client.get("/api/status").json()
+        if st["state"] == state:
+            return st  # type: ignore[no-any-return]
+        time.sleep(0.02)
+    raise AssertionError(f"state {state} not reached")
+
+
+def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: ignore[no-untyped-def]
+    client, rt, _ = api
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    assert client.get("/api/status").json()["state"] == "IDLE"
+    assert client.get("/api/config").json()["run"]["name"] == "paper-fig8"
+    assert client.get("/api/recipes").json()[0]["name"] == "paper-fig8"
+    assert client.get("/openapi.json").json()["info"]["title"] == "stagectl"
+    r = client.post("/api/start")
+    assert r.status_code == 401 and "Bearer" in r.json()["detail"]
+    assert client.post("/api/start", headers={"Authorization": "Bearer wrong"}).status_code == 401
+    r = client.post("/api/pause", headers=auth)
+    assert r.status_code == 409 and "nothing to pause" in r.json()["detail"]
+    r = client.post("/api/stages/1/force", headers=auth, json={"force_desired_n": -3})
+    assert r.status_code == 422 and "force_desired_n" in json.dumps(r.json())
+    r = client.post("/api/stages/9/ilc", headers=auth, json={"enabled": True})
+    assert r.status_code == 404 and "does not exist" in r.json()["detail"]
+    r = client.post("/api/stages/1/generator", headers=auth, json={"generator": "magic"})
+    assert r.status_code == 422
+    r = client.post("/api/stages/1/ilc", headers=auth, content=b"{not json")
+    assert r.status_code == 422
+    assert client.post("/api/start", headers=auth, json={"recipe": "other"}).status_code == 409
+    assert client.post("/api/start", headers=auth).status_code == 200
+    _until(client, "IN_CONTACT")
+    assert (
+        client.post("/api/stages/1/ilc", headers=auth, json={"enabled": False}).status_code == 200
+    )
+    deadline = time.monotonic() + 5
+    while client.get("/api/status").json()["stages"][1]["ilc"] and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert client.get("/api/status").json()["stages"][1]["ilc"] is False
+    assert client.post("/api/estop", headers=auth).status_code == 200
+    _until(client, "ESTOP")
+    r = client.post("/api/stages/1/ilc", headers=auth, json={"enabled": True})
+    assert r.status_code == 409 and "ESTOP" in r.json()["detail"]
+    deadline = time.monotonic() + 5
+    while (
+        rt.recorder.current is not None or not rt.recorder.paths
+    ) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    runs = client.get("/api/runs").json()
+    assert len(runs) == 1
+    body = client.get(f"/api/runs/{runs[0]['id']}/mcap")
+    assert body.status_code == 200 and body.content[:8] == b"\x89MCAP0\r\n"
+    for bad in ("..%2F..%2Fetc%2Fpasswd", "nope", "%2Fetc%2Fpasswd"):
+        assert client.get(f"/api/runs/{bad}/mcap").status_code == 404
+    log = read_run(rt.recorder.paths[0])
+    ops = [(e["name"], e["source"]) for e in log.events if e["kind"] == "operator"]
+    assert ("set_ilc", "api") in ops and ("estop", "api") in ops and ("start", "api") in ops
+
+
+def test_websocket_streams_live_telemetry(api) -> None:  # type: ignore[no-untyped-def]
+    _, _, base = api
+    with connect(base.replace("http", "ws") + "/api/telemetry") as ws:
+        first = json.loads(ws.recv(timeout=5))
+        second = json.loads(ws.recv(timeout=5))
+    assert "force_n" in first["fields"] and first["rows"]
+    i = first["fields"].index("time_ns")
+    assert second["rows"][0][i] > first["rows"][-1][i]  # newer rows, none repeated
