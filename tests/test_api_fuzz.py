@@ -1,0 +1,61 @@
+"""Property-based fuzzing of the HTTP API from its own OpenAPI schema: no server errors.
+
+The schemathesis CLI generates valid and invalid requests for every operation,
+with the write token, against a running daemon on the simulated stage (a real
+control process and a real uvicorn), and fails on any 5xx.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from stage_support import demo
+from stagectl.config import parse_config
+from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.web.server import WebServer
+
+TOKEN = "fuzz-token-0123456789abcdef"
+
+
+def test_no_server_errors_anywhere_in_the_api(tmp_path: Path) -> None:
+    data = demo(3.0)
+    data["daemon"].update(autostart=True, runs_dir=str(tmp_path / "runs"))
+    data["safety"]["overrun_streak_max"] = 1000
+    exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
+    assert exe is not None, "schemathesis is installed by the test command"
+    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+        web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
+        web.start()
+        try:
+            proc = subprocess.run(
+                [
+                    exe,
+                    "run",
+                    f"http://127.0.0.1:{web.port}/openapi.json",
+                    "--checks",
+                    "not_a_server_error",
+                    "--header",
+                    f"Authorization: Bearer {TOKEN}",
+                    "--max-examples",
+                    "30",
+                    "--request-timeout",
+                    "10",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=600,
+                check=False,
+            )
+        finally:
+            web.stop()
+        assert rt.alive  # the daemon survived all of it
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    counts = re.search(r"(\d+) generated, (\d+) passed", out)
+    assert counts is not None, out[-2000:]
+    assert int(counts.group(1)) >= 100 and counts.group(1) == counts.group(2)
+    assert re.search(r"Tested: 1[0-9]", out)  # every operation of the schema
