@@ -53,7 +53,7 @@ def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
         return lambda: None
     server = WebServer(runtime.bridge, runtime.runs_dir, web.host, web.port, web.token)
     server.start()
-    runtime.say(f"http://{web.host}:{server.port}/api/status (OpenAPI at /docs)")
+    runtime.say(f"http://{web.host}:{server.port}/api/status (OpenAPI schema at /openapi.json)")
     if web.token is None:
         runtime.say(f"write token (printed once): {server.token}")
     return server.stop
