@@ -141,8 +141,10 @@ def test_realtime_setup_warns_instead_of_failing() -> None:
     try:
         setup = make_realtime(0, 999)
     finally:
-        os.sched_setaffinity(0, before)
+        import ctypes
         import gc
 
+        os.sched_setaffinity(0, before)
         gc.enable()
+        ctypes.CDLL(None).munlockall()  # this is the test process, not a control process
     assert setup.cpu is None and any("cpu 999" in w for w in setup.warnings)

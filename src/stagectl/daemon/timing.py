@@ -7,6 +7,7 @@ process on this class of machine, versus ~350 µs p99 for sleep alone).
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import os
 import time
@@ -44,11 +45,23 @@ def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
         except (OSError, AttributeError) as exc:
             reason = getattr(exc, "strerror", None) or str(exc)
             warnings.append(f"SCHED_FIFO {priority} not permitted ({reason}); running SCHED_OTHER")
+    if not _lock_memory():
+        warnings.append("mlockall not permitted; page faults may add latency")
     # No collector pauses on the timed path: everything allocated per tick is acyclic.
     gc.collect()
     gc.freeze()
     gc.disable()
     return RealtimeSetup(granted, pinned, warnings)
+
+
+def _lock_memory() -> bool:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): no page faults on the timed path."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        mcl_current, mcl_future = 1, 2
+        return bool(libc.mlockall(mcl_current | mcl_future) == 0)
+    except (OSError, AttributeError):
+        return False
 
 
 def wait_until(deadline_ns: int, spin_ns: int = SPIN_NS) -> int:
