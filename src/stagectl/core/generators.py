@@ -26,6 +26,11 @@ With excitation both converge at rates set by P·E[r·rᵀ]. For x > 0 that
 matrix's inverse has a *positive* off-diagonal, so the paper's λ2 > 0 makes
 the slow direction slower still; λ2 may therefore take either sign here.
 
+Bounds: an update that would leave [k_min, k_max] × [x_min, x_max] or go
+non-finite is not applied and the estimator freezes (``frozen``); the
+supervisor turns that into a fault. Clamping instead would hide a model that
+no longer fits the contact.
+
 First contact (NOTES.md item 7): before contact f = 0 and there is nothing to
 learn, so the estimator idles. At the first sample above the contact
 threshold it sets k̂_e to its configured initial value and x̂_e = x − f/k̂_e, so
