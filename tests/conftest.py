@@ -9,8 +9,6 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-import pytest
-
 from stagectl.config import RunConfig, parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -94,8 +92,3 @@ def write_toml(path: Path, data: dict[str, Any]) -> Path:
             lines.append(f"{k} = {value(v)}")
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-@pytest.fixture
-def fig6() -> dict[str, Any]:
-    return config_dict("paper-fig6")

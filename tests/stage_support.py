@@ -8,7 +8,6 @@ control process would publish, so tests can check forces, states and events.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -55,7 +54,6 @@ def drive(
     cfg: RunConfig | dict[str, Any],
     ticks: int,
     at: dict[int, Command] | None = None,
-    every: Callable[[int, Supervisor], None] | None = None,
     start: bool = True,
 ) -> Trace:
     if isinstance(cfg, dict):
@@ -72,8 +70,6 @@ def drive(
     for i in range(ticks):
         if at and i in at:
             sup.submit(at[i])
-        if every is not None:
-            every(i, sup)
         r = driver.read(t)
         out = sup.step(r)
         apply_output(driver, out, t)

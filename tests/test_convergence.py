@@ -15,11 +15,14 @@ from stagectl.headless.run import simulate
 IDEAL = ServoModel(True, 1.0, 0.0, 1.0, 0.0, 0.0)
 
 
-def test_ideal_servo_dc_margin_is_one_minus_gain() -> None:
-    """Ideal servo, huge impedance stiffness: G_eff → 1 at DC, margin → |1 − k_e·k0|."""
-    rep = ilc_margin(IDEAL, (1.0, 1.0, 1e12), 1e-4, 5, 0.0, 0.0, 1e-3, 0.0, (1000.0, 1000.0))
-    assert rep.eq16_margin >= 0.9
-    assert rep.converges is (rep.eq16_margin < 1.0)
+def test_ideal_servo_with_a_lead_cancelling_the_delay_is_exactly_one_minus_gain() -> None:
+    """Ideal servo, stiff impedance (G_eff → the one-sample delay), lead of one sample:
+    the learning term is k_e·k0 at every frequency, so eq 16 is |1 − k_e·k0| = 0.9."""
+    rep = ilc_margin(IDEAL, (1.0, 1.0, 1e12), 1e-4, 5, 1e-3, 0.0, 1e-3, 0.0, (1000.0, 1000.0))
+    assert rep.eq16_margin == pytest.approx(0.9, abs=1e-8)
+    assert rep.converges
+    bad = ilc_margin(IDEAL, (1.0, 1.0, 1e12), 2.5e-3, 5, 1e-3, 0.0, 1e-3, 0.0, (1000.0, 1000.0))
+    assert bad.eq16_margin == pytest.approx(1.5, abs=1e-8) and not bad.converges
 
 
 def test_q_filter_brings_eq16_below_one_for_a_real_servo() -> None:

@@ -78,7 +78,6 @@ def test_gain_matrix_positive_definite_check(lambdas: tuple[float, float, float]
             check_gain_matrix(*lambdas)
 
 
-finite = st.floats(-1e6, 1e6, allow_nan=False)
 anything = st.floats(allow_nan=True, allow_infinity=True)
 
 

@@ -13,14 +13,17 @@ from stagectl.core.run_state import RunState
 from stagectl.daemon.events import EventKind, Fault, Op, Source
 from stagectl.daemon.loop import Shutdown, run_loop
 from stagectl.daemon.supervisor import Command, Supervisor
-from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime
 from stagectl.hardware.sim import SimDriver
 
 
 @pytest.fixture
 def rings():  # type: ignore[no-untyped-def]
-    made = [Ring(None, 20000, len(ROW_FIELDS), create=True), Ring(None, 1024, 6, create=True)]
+    made = [
+        Ring(None, 20000, len(ROW_FIELDS), create=True),
+        Ring(None, 1024, len(EVENT_FIELDS), create=True),
+    ]
     yield made
     for r in made:
         r.close()

@@ -143,7 +143,7 @@ def test_estimate_leaving_its_bounds_freezes_then_faults() -> None:
 
 
 def test_overrun_streak_is_a_fault() -> None:
-    trace = drive(demo(2.0), 3000, every=lambda i, sup: None)
+    trace = drive(demo(2.0), 3000)
     sup = trace.sup
     r = trace.driver.read(3000 * 1_000_000)
     sup.step(r, overrun_streak=sup.cfg.safety.overrun_streak_max + 1)

@@ -7,6 +7,9 @@ the timed path); everything else turns them back into these names.
 from __future__ import annotations
 
 from enum import IntEnum
+from typing import get_args
+
+from stagectl.config.schema import FaultInjection
 
 
 class _Labelled(IntEnum):
@@ -30,7 +33,6 @@ class Fault(_Labelled):
     OVERRUN = 10
     CONTACT_LOST = 11
     RECORDING = 12
-    CONTROL_PROCESS = 13  # the control process died or stopped answering
     DRIVER_ERROR = 14  # the backend raised
 
 
@@ -78,12 +80,5 @@ class Source(_Labelled):
     DAEMON = 5
 
 
-#: Fault injections the simulator knows (issue #3's list), by code for the wire.
-INJECTIONS = (
-    "sensor_dropout",
-    "drive_fault",
-    "force_spike",
-    "sensor_nan",
-    "stiffness_step",
-    "loop_stall",
-)
+#: Fault injections the simulator knows: the config schema's list, for the bridge.
+INJECTIONS: tuple[str, ...] = get_args(FaultInjection.model_fields["kind"].annotation)

@@ -25,7 +25,7 @@ from stagectl.config import parse_config
 from stagectl.config.schema import RunConfig
 from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.supervisor import Command, Supervisor, TickOutput
-from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime, wait_until
 from stagectl.hardware.interface import Driver, StageReading
 from stagectl.hardware.registry import create_driver
@@ -199,7 +199,7 @@ def control_main(
     parent = os.getppid()
     cfg = parse_config(json.loads(cfg_json), "config")
     ring = Ring(ring_name, capacity, len(ROW_FIELDS), create=False)
-    events = Ring(event_name, event_capacity, 6, create=False)
+    events = Ring(event_name, event_capacity, len(EVENT_FIELDS), create=False)
     status = StatusBlock(status_name, len(cfg.stages), create=False)
     driver: Driver | None = None
     shutdown: Shutdown | None = None

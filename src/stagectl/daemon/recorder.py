@@ -80,12 +80,9 @@ class Recorder(threading.Thread):
         self._run_start_ns = 0.0
         self._last_flush = time.monotonic()
         self._stats_rows: list[np.ndarray] = []
-        self._stats_start_ns = 0
-        self._overruns_at_start = 0.0
         self.paths: list[Path] = []
         self.error: str | None = None
         self.lost_rows = 0
-        self.rows_written = 0
 
     @property
     def current(self) -> Path | None:
@@ -167,7 +164,6 @@ class Recorder(threading.Thread):
         if self._run_start_ns == 0.0:
             self._run_start_ns = float(times[0])
         self._writer.write_states(part[:, : len(STATE_NAMES)], times)
-        self.rows_written += part.shape[0]
         self._write_events(upto_ns=float(times[-1]))
         self._stats(part)
 

@@ -21,7 +21,7 @@ from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
 from stagectl.daemon.loop import control_main
 from stagectl.daemon.recorder import Recorder
-from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 
 RING_SECONDS = 10.0
 EVENT_CAPACITY = 4096
@@ -36,7 +36,7 @@ class DaemonRuntime:
         self.runs_dir = Path(cfg.daemon.runs_dir)
         capacity = int(RING_SECONDS * cfg.run.rate_hz)
         self.ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
-        self.events = Ring(None, EVENT_CAPACITY, 6, create=True)
+        self.events = Ring(None, EVENT_CAPACITY, len(EVENT_FIELDS), create=True)
         self.status = StatusBlock(None, len(cfg.stages), create=True)
         ctx = mp.get_context("spawn")
         cmd_recv, cmd_send = ctx.Pipe(duplex=False)

@@ -34,11 +34,11 @@ class AlreadyRunning(Exception):  # noqa: N818
     pass
 
 
-def embedded_default() -> tuple[RunConfig, str]:
+def embedded_default() -> RunConfig:
     text = resources.files("stagectl.defaults").joinpath("sim.toml").read_text(encoding="utf-8")
     import tomllib
 
-    return parse_config(tomllib.loads(text), "embedded default (stagectl/defaults/sim.toml)"), text
+    return parse_config(tomllib.loads(text), "embedded default (stagectl/defaults/sim.toml)")
 
 
 def _lock(identity: str) -> IO[str]:
@@ -85,7 +85,7 @@ def serve(
 ) -> int:
     """Run the daemon until a signal; ``attach`` adds a front end (the web layer)."""
     if config_path is None:
-        cfg, _ = embedded_default()
+        cfg = embedded_default()
         identity = "the embedded default config"
     else:
         cfg = load_config(config_path)

@@ -20,7 +20,6 @@ from typing import NamedTuple
 from stagectl.config.build import controller_params, first_settings, schedule
 from stagectl.config.schema import RunConfig
 from stagectl.core.controller import ControllerState, controller_step, initial_controller
-from stagectl.core.generators import GENERATOR_NAMES
 from stagectl.core.ilc import ilc_memory
 from stagectl.core.run_state import CONTROLLING, STARTABLE, RunState
 from stagectl.core.schedule import stage_at, stage_settings
@@ -361,17 +360,3 @@ class Supervisor:
                 self._set_state(RunState.DONE)
             self._end_run()
         return nxt
-
-    # -- status --------------------------------------------------------------
-    def stage_settings_table(self) -> list[dict[str, object]]:
-        return [
-            {
-                "name": st.name,
-                "duration_s": st.duration_s,
-                "force_desired_n": float(self.table.force_desired_n[i]),
-                "generator": GENERATOR_NAMES[int(self.table.generator[i])],
-                "ilc": bool(self.table.ilc[i]),
-                "feed_velocity_mm_per_s": float(self.table.feed_velocity_mm_per_s[i]),
-            }
-            for i, st in enumerate(self.cfg.stages)
-        ]

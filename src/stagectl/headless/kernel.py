@@ -13,28 +13,12 @@ import numpy as np
 from stagectl.core.controller import ControllerParams, ControllerState, controller_step
 from stagectl.core.schedule import Schedule, stage_at, stage_settings
 from stagectl.jit import compile_loop
+from stagectl.recording.schema import STATE_NAMES
 from stagectl.sim.stage import StageParams, StageState, stage_read, stage_step
 
-#: Per-tick signals, in the column order of the array the kernel fills.
-SIGNALS: tuple[str, ...] = (
-    "t_s",
-    "force_n",  # f, measured
-    "force_desired_n",  # f_d (after the ramp)
-    "position_mm",  # x, measured
-    "position_command_mm",  # x_c
-    "position_reference_mm",  # x_r
-    "impedance_offset_mm",  # e
-    "stiffness_estimate_n_per_mm",  # k̂_e
-    "location_estimate_mm",  # x̂_e
-    "ilc_correction_mm",  # u_f
-    "stage_index",
-    "in_contact",
-    "force_true_n",
-    "feed_position_mm",
-    "stiffness_true_n_per_mm",
-    "location_true_mm",
-    "run_state",  # RunState: APPROACH (2) until contact, then IN_CONTACT (3)
-)
+#: Per-tick signals, in the column order of the array the kernel fills: the
+#: recorded State message's fields (recording/schema.py documents each).
+SIGNALS: tuple[str, ...] = STATE_NAMES
 COLUMN = {name: i for i, name in enumerate(SIGNALS)}
 
 

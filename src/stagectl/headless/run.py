@@ -27,13 +27,9 @@ from stagectl.config.build import (
 from stagectl.core.controller import initial_controller
 from stagectl.core.ilc import ilc_memory
 from stagectl.headless.kernel import COLUMN, SIGNALS, run_ticks, run_ticks_interpreted
-from stagectl.recording.schema import STATE_NAMES
 from stagectl.recording.writer import RunWriter
 from stagectl.sim.sensor import force_ring
 from stagectl.sim.stage import stage_at_rest
-
-if SIGNALS != STATE_NAMES:  # pragma: no cover - a programming error, caught at import
-    raise ImportError("kernel columns and the recorded State schema must agree")
 
 ProgressHook = Callable[[int, int], None]
 

@@ -33,24 +33,6 @@ class Environment(NamedTuple):
 NO_SURFACE_MM = 1.0e9
 
 
-def flat_environment(stiffness_n_per_mm: float, location_mm: float) -> Environment:
-    """A still, flat plate of one stiffness (convenient for tests)."""
-    one = np.array([0.0])
-    return Environment(
-        one.copy(),
-        np.array([float(stiffness_n_per_mm)]),
-        np.array([float(location_mm)]),
-        one.copy(),
-        one.copy(),
-        one.copy(),
-        np.array([1.0]),
-        0.0,
-        1.0,
-        -math.inf,
-        math.inf,
-    )
-
-
 @jitable
 def environment_at(env: Environment, time_s: float, feed_mm: float) -> tuple[float, float]:
     """(k_e, x_e) under the tool at ``time_s`` with the plate at feed position X."""
