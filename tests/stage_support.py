@@ -8,6 +8,7 @@ control process would publish, so tests can check forces, states and events.
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -50,6 +51,21 @@ def demo(seconds_per_stage: float = 2.0, **sections: dict[str, Any]) -> dict[str
     return data
 
 
+def live_demo(runs_dir: Path, seconds_per_stage: float, autostart: bool) -> dict[str, Any]:
+    """The demo for tests of the live daemon (real processes, real clock).
+
+    This VM stalls for several ms now and then under a loaded test run; these
+    tests are about processes, files and the API, and the overrun fault has
+    tests of its own, so they tolerate long streaks. The web server, where one
+    runs, takes any free port: tests may overlap a user's daemon on 8080.
+    """
+    data = demo(seconds_per_stage)
+    data["daemon"].update(autostart=autostart, runs_dir=str(runs_dir))
+    data["safety"]["overrun_streak_max"] = 1000
+    data["web"] = {"port": 0}
+    return data
+
+
 def drive(
     cfg: RunConfig | dict[str, Any],
     ticks: int,
@@ -86,4 +102,4 @@ def drive(
     return Trace(sup, driver, a["ft"], a["f"], a["x"], a["xc"], a["s"], a["k"], events)
 
 
-__all__ = ["Trace", "config_dict", "demo", "drive"]
+__all__ = ["Trace", "config_dict", "demo", "drive", "live_demo"]

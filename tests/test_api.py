@@ -11,7 +11,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from stage_support import demo
+from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
@@ -22,9 +22,7 @@ TOKEN = "test-token-0123456789abcdef"
 
 @pytest.fixture
 def api(tmp_path: Path) -> Iterator[tuple[httpx.Client, DaemonRuntime, str]]:
-    data = demo(3.0)
-    data["daemon"].update(autostart=False, runs_dir=str(tmp_path / "runs"))
-    data["safety"]["overrun_streak_max"] = 1000
+    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
     cfg = parse_config(data)
     with DaemonRuntime(cfg, lambda _m: None) as rt:
         web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)

@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from stage_support import demo
+from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.web.server import WebServer
@@ -22,9 +22,7 @@ TOKEN = "fuzz-token-0123456789abcdef"
 
 
 def test_no_server_errors_anywhere_in_the_api(tmp_path: Path) -> None:
-    data = demo(3.0)
-    data["daemon"].update(autostart=True, runs_dir=str(tmp_path / "runs"))
-    data["safety"]["overrun_streak_max"] = 1000
+    data = live_demo(tmp_path / "runs", 3.0, autostart=True)
     exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
     assert exe is not None, "schemathesis is installed by the test command"
     with DaemonRuntime(parse_config(data), lambda _m: None) as rt:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from stage_support import demo
+from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.bridge import CommandRejected
 from stagectl.daemon.events import Source
@@ -25,9 +25,7 @@ def _until(check, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def
 
 
 def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None:
-    data = demo(3.0)
-    data["daemon"].update(autostart=False, runs_dir=str(tmp_path / "runs"))
-    data["safety"]["overrun_streak_max"] = 1000
+    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
     cfg = parse_config(data)
     messages: list[str] = []
     with DaemonRuntime(cfg, messages.append) as rt:

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from conftest import run_cli, write_toml
-from stage_support import demo
+from stage_support import demo, live_demo
 from stagectl.recording.reader import read_run
 from stagectl.recording.schema import STATE_TOPIC
 
@@ -53,13 +53,9 @@ class Daemon:
 
 
 def _config(tmp_path: Path, seconds: float = 2.5, **sections: dict[str, Any]) -> Path:
-    data = demo(seconds)
-    data["daemon"]["runs_dir"] = str(tmp_path / "runs")
+    data = live_demo(tmp_path / "runs", seconds, autostart=True)
     for name, values in sections.items():
         data.setdefault(name, {}).update(values)
-    # This VM stalls for several ms now and then under a loaded test run; these tests
-    # are about processes and files, and the overrun fault has tests of its own.
-    data["safety"]["overrun_streak_max"] = 1000
     return write_toml(tmp_path / "serve.toml", data)
 
 
