@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from itertools import pairwise
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -222,6 +222,10 @@ class FaultInjection(Strict):
     ]
     duration_s: NonNegative = 0.0
     value: float = 0.0  # spike force in N, stiffness factor
+
+
+#: Fault injections the simulator knows, in the order the dashboard lists them.
+INJECTION_KINDS: tuple[str, ...] = get_args(FaultInjection.model_fields["kind"].annotation)
 
 
 class WebSection(Strict):

@@ -20,6 +20,7 @@ from stagectl.config.schema import RunConfig
 from stagectl.core.generators import GENERATOR_NAMES
 from stagectl.core.run_state import RunState
 from stagectl.daemon.events import INJECTIONS, Fault, Op, Source
+from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.supervisor import Command, reject_reason
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
@@ -37,8 +38,13 @@ class StageBridge:
         ring: Ring,
         status: StatusBlock,
         recorder: Recorder | None,
+        *,
+        events: Ring | None = None,
     ) -> None:
         self.cfg = cfg
+        self.event_ring = events
+        #: names of the driver's health values, from the control process's hello
+        self.health_fields: tuple[str, ...] = ()
         self._commands = commands
         self._lock = threading.Lock()
         self.ring = ring
@@ -119,6 +125,26 @@ class StageBridge:
     def telemetry(self, since: int) -> Block:
         return self.ring.read(since)
 
+    def events(self, since: int) -> list[dict[str, Any]]:
+        """Events numbered ≥ ``since``, named; each carries its sequence number ``seq``."""
+        if self.event_ring is None:
+            return []
+        block = self.event_ring.read(since)
+        out = []
+        for i, row in enumerate(block.rows.tolist()):
+            kind, name, source, detail = describe_event(tuple(row), self.cfg)
+            out.append(
+                {
+                    "seq": block.first + i,
+                    "time_ns": int(row[0]),
+                    "kind": kind,
+                    "name": name,
+                    "source": source,
+                    "detail": detail,
+                }
+            )
+        return out
+
     def status(self) -> dict[str, Any]:
         sb = self.status_block
         state = RunState(int(sb.field("run_state")))
@@ -153,6 +179,12 @@ class StageBridge:
                 for i, st in enumerate(self.cfg.stages)
             ],
             "loop": stats,
+            "backend_health": {
+                name: _plain(v)
+                for name, v in zip(
+                    self.health_fields, sb.health(len(self.health_fields)), strict=True
+                )
+            },
             "telemetry": None
             if latest is None
             else {name: _plain(latest[i]) for i, name in enumerate(ROW_FIELDS)},

@@ -7,9 +7,8 @@ the timed path); everything else turns them back into these names.
 from __future__ import annotations
 
 from enum import IntEnum
-from typing import get_args
 
-from stagectl.config.schema import FaultInjection
+from stagectl.config.schema import INJECTION_KINDS
 
 
 class _Labelled(IntEnum):
@@ -81,4 +80,4 @@ class Source(_Labelled):
 
 
 #: Fault injections the simulator knows: the config schema's list, for the bridge.
-INJECTIONS: tuple[str, ...] = get_args(FaultInjection.model_fields["kind"].annotation)
+INJECTIONS: tuple[str, ...] = INJECTION_KINDS

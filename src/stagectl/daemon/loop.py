@@ -82,6 +82,16 @@ def _status(status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int
     v[base + 3 * n : base + 4 * n] = t.feed_velocity_mm_per_s
 
 
+def _health(status: StatusBlock, driver: Driver) -> None:
+    """Copy the driver's health counters into shared memory (numbers only, no encoding)."""
+    try:
+        values = driver.health_values()[: StatusBlock.HEALTH_SLOTS]
+    except Exception:  # noqa: BLE001 - health is informative; never a reason to stop
+        return
+    start = status.health_offset
+    status.values[start : start + len(values)] = values
+
+
 def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
     """A message from the parent: a Command, or ("inject", kind, params) / ("fault", code)."""
     if isinstance(msg, Command):
@@ -157,6 +167,7 @@ def run_loop(
                 reading.stiffness_true_n_per_mm,
                 reading.location_true_mm,
                 int(sup.state),
+                c.ilc.cycles,
                 deadline,
                 lateness,
                 overruns.total,
@@ -174,12 +185,10 @@ def run_loop(
         _status(status, sup, overruns, ticks)
         if sup.finished or (max_ticks is not None and ticks >= max_ticks):
             return
-        if (
-            ticks % PARENT_CHECK_TICKS == 0
-            and parent_pid is not None
-            and os.getppid() != parent_pid
-        ):
-            sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))  # orphaned: retract and stop
+        if ticks % PARENT_CHECK_TICKS == 0:
+            _health(status, driver)
+            if parent_pid is not None and os.getppid() != parent_pid:
+                sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))  # orphaned: retract and stop
         deadline += period_ns
 
 
@@ -212,7 +221,15 @@ def control_main(
         if cfg.daemon.autostart:
             sup.submit(Command(Op.START, Source.DAEMON))
         rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu)
-        replies.send({"ok": True, "warnings": rt.warnings, "fifo": rt.fifo_priority, "cpu": rt.cpu})
+        replies.send(
+            {
+                "ok": True,
+                "warnings": rt.warnings,
+                "fifo": rt.fifo_priority,
+                "cpu": rt.cpu,
+                "health_fields": list(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS]),
+            }
+        )
         run_loop(cfg, driver, sup, ring, events, status, commands, parent)
         replies.send({"ok": True, "faults": [f.label for f in sup.faults_seen]})
     except Exception as exc:  # noqa: BLE001 - report, then the shutdown path

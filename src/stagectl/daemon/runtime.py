@@ -56,7 +56,9 @@ class DaemonRuntime:
             ),
         )
         self.recorder = Recorder(cfg, self.ring, self.events, self.runs_dir, self._recording_failed)
-        self.bridge = StageBridge(cfg, cmd_send, self.ring, self.status, self.recorder)
+        self.bridge = StageBridge(
+            cfg, cmd_send, self.ring, self.status, self.recorder, events=self.events
+        )
         self.final: dict[str, Any] = {}
         self._stopped = False
 
@@ -73,6 +75,7 @@ class DaemonRuntime:
         if not hello.get("ok"):
             raise RuntimeError(f"the control process failed to start: {hello.get('error')}")
         self._keep_off(hello.get("cpu"))
+        self.bridge.health_fields = tuple(hello.get("health_fields", ()))
         self.recorder.start()
         return hello
 

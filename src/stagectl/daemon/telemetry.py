@@ -117,9 +117,11 @@ class StatusBlock:
         "rejected",
     )
 
+    HEALTH_SLOTS = 16  # the driver's health values (hardware.interface.MAX_HEALTH_FIELDS)
+
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
-        self.n = len(self.FIELDS) + 4 * stages
+        self.n = len(self.FIELDS) + 4 * stages + self.HEALTH_SLOTS
         self.shm = shared_memory.SharedMemory(
             name=name, create=create, size=8 * self.n if create else 0
         )
@@ -136,7 +138,16 @@ class StatusBlock:
 
     def stage_table(self) -> np.ndarray:
         """(4, stages): f_d, generator, ilc, feed velocity."""
-        return self.values[len(self.FIELDS) :].reshape(4, self.stages).copy()
+        start = len(self.FIELDS)
+        return self.values[start : start + 4 * self.stages].reshape(4, self.stages).copy()
+
+    @property
+    def health_offset(self) -> int:
+        return len(self.FIELDS) + 4 * self.stages
+
+    def health(self, count: int) -> np.ndarray:
+        """The first ``count`` driver health values (their names come with the hello)."""
+        return self.values[self.health_offset : self.health_offset + count].copy()
 
     def close(self) -> None:
         del self.values

@@ -51,6 +51,9 @@ class StageCommand(NamedTuple):
     feed_velocity_mm_per_s: float
 
 
+MAX_HEALTH_FIELDS = 16
+
+
 class DriverStatus(NamedTuple):
     backend: str
     lifecycle: str
@@ -121,6 +124,17 @@ class Driver(ABC):
 
     @abstractmethod
     def status(self) -> DriverStatus: ...
+
+    #: Names of the numbers :meth:`health_values` returns; fixed per backend, at most
+    #: MAX_HEALTH_FIELDS, so the control process can publish them without encoding.
+    HEALTH_FIELDS: tuple[str, ...] = ()
+
+    def health_values(self) -> tuple[float, ...]:
+        """The backend's health counters in HEALTH_FIELDS order (for the dashboard).
+
+        Called from the timed loop a few times a second: keep it to reading counters.
+        """
+        return ()
 
     def reset_fault(self) -> None:
         """Clear a latched drive fault (CiA 402 fault reset), if the cause is gone."""

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from stagectl.config.build import stage_params
-from stagectl.config.schema import FaultInjection, RunConfig
+from stagectl.config.schema import INJECTION_KINDS, FaultInjection, RunConfig
 from stagectl.hardware.interface import (
     Driver,
     DriverStatus,
@@ -183,6 +183,22 @@ class SimDriver(Driver):
         }
         fault = f"injected drive fault 0x{self._drive_fault:04X}" if self._drive_fault else None
         return DriverStatus(self.backend, self.lifecycle.value, fault, health)
+
+    HEALTH_FIELDS = (
+        "sim_time_s",
+        "drive_fault_code",
+        "injections",
+        *(f"active_{kind}" for kind in INJECTION_KINDS),
+    )
+
+    def health_values(self) -> tuple[float, ...]:
+        now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+        return (
+            now_s,
+            float(self._drive_fault),
+            float(len(self._faults)),
+            *(0.0 if self._active(kind, now_s) is None else 1.0 for kind in INJECTION_KINDS),
+        )
 
     def inject(self, kind: str, **params: float) -> None:
         now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0

@@ -62,6 +62,7 @@ def _run_ticks(
         row[14] = ss.stiffness_n_per_mm
         row[15] = ss.location_mm
         row[16] = 3.0 if cs.in_contact else 2.0
+        row[17] = cs.ilc.cycles
         ss = stage_step(
             sp, ss, ring, cs.command_mm, sched.feed_velocity_mm_per_s[stage], t + period
         )

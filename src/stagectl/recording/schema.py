@@ -49,6 +49,7 @@ STATE_FIELDS: tuple[StateField, ...] = (
     StateField("stiffness_true_n_per_mm", "double", "true k_e (simulation only, else NaN)"),
     StateField("location_true_mm", "double", "true x_e (simulation only, else NaN)"),
     StateField("run_state", "fixed32", "supervisor state (stagectl.core.run_state.RunState)"),
+    StateField("ilc_cycles", "fixed32", "completed ILC learning cycles"),
 )
 STATE_NAMES = tuple(f.name for f in STATE_FIELDS)
 
