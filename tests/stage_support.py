@@ -62,7 +62,7 @@ def live_demo(runs_dir: Path, seconds_per_stage: float, autostart: bool) -> dict
     data = demo(seconds_per_stage)
     data["daemon"].update(autostart=autostart, runs_dir=str(runs_dir))
     data["safety"]["overrun_streak_max"] = 1000
-    data["web"] = {"port": 0}
+    data["web"] = {"port": 0, "api_port": 0}
     return data
 
 

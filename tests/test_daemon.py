@@ -15,41 +15,10 @@ from typing import Any
 import pytest
 
 from conftest import run_cli, write_toml
+from daemon_process import Daemon
 from stage_support import demo, live_demo
 from stagectl.recording.reader import read_run
 from stagectl.recording.schema import STATE_TOPIC
-
-
-class Daemon:
-    def __init__(self, cwd: Path, *args: str) -> None:
-        self.log = cwd / "serve.log"
-        self.fh = open(self.log, "w")  # noqa: SIM115
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "stagectl", "serve", *args],
-            cwd=cwd,
-            stdout=self.fh,
-            stderr=subprocess.STDOUT,
-        )
-
-    def output(self) -> str:
-        return self.log.read_text()
-
-    def wait_for(self, pattern: str, timeout: float = 60.0) -> re.Match[str]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            m = re.search(pattern, self.output())
-            if m:
-                return m
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"{pattern!r} not seen; output:\n{self.output()}")
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
-        self.proc.send_signal(sig)
-        rc = self.proc.wait(timeout)
-        self.fh.close()
-        return rc
 
 
 def _config(tmp_path: Path, seconds: float = 2.5, **sections: dict[str, Any]) -> Path:

@@ -1,4 +1,4 @@
-"""Command line: ``stagectl sim`` and ``stagectl report``.
+"""Command line: ``stagectl sim``, ``report``, ``serve``, ``replay`` and ``recover``.
 
 Bad input never produces a traceback: config errors print one line naming the
 field and exit 2; unreadable recordings print one line and exit 2.
@@ -135,6 +135,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return serve_main(args.config, attach=attach_web)
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from stagectl.web.server import serve_replay
+
+    return serve_replay(args.run, args.host, args.port)
+
+
 def cmd_recover(args: argparse.Namespace) -> int:
     from stagectl.recording.recover import recover
 
@@ -171,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     srv = sub.add_parser("serve", help="run the daemon: the stage in real time, recorded")
     srv.add_argument("--config", help="config (TOML); default: the embedded simulator demo")
     srv.set_defaults(func=cmd_serve)
+
+    rpl = sub.add_parser("replay", help="open the dashboard over a recorded run")
+    rpl.add_argument("run", help="MCAP file (a cut one too)")
+    rpl.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
+    rpl.add_argument("--port", type=int, default=8080, help="dashboard port (0: any free)")
+    rpl.set_defaults(func=cmd_replay)
 
     rec = sub.add_parser("recover", help="rewrite a cut MCAP into a valid one")
     rec.add_argument("run", help="cut MCAP file")

@@ -229,10 +229,19 @@ INJECTION_KINDS: tuple[str, ...] = get_args(FaultInjection.model_fields["kind"].
 
 
 class WebSection(Strict):
+    """The dashboard and the HTTP API, both served by the daemon's main process."""
+
     enabled: bool = True
     host: str = "127.0.0.1"  # a stage controller binds loopback unless told otherwise
-    port: Annotated[int, Field(ge=0, le=65535)] = 8080
+    port: Annotated[int, Field(ge=0, le=65535)] = 8080  # the dashboard (viser); 0: any free
+    api_port: Annotated[int, Field(ge=0, le=65535)] = 8081  # the HTTP API and its WebSocket
     token: str | None = Field(default=None, min_length=16)  # None: a new one each start
+
+    @model_validator(mode="after")
+    def _distinct_ports(self) -> WebSection:
+        if self.port and self.port == self.api_port:
+            raise ValueError("port (the dashboard) and api_port must differ")
+        return self
 
 
 class SimSection(Strict):

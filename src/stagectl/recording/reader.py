@@ -81,6 +81,12 @@ def _decode_slow(blobs: list[bytes], schema: Schema | None) -> dict[str, np.ndar
     return {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
 
 
+def decode_states(blobs: list[bytes], schema: Schema | None) -> dict[str, np.ndarray]:
+    """State messages into columns: one numpy call for ours, protobuf for anyone's."""
+    fast = _decode_fast(blobs)
+    return fast if fast is not None else _decode_slow(blobs, schema)
+
+
 def read_run(path: str | Path) -> RunLog:
     """Read every complete record of ``path``; see RunLog.complete / .problem."""
     p = Path(path)

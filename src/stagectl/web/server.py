@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import secrets
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -11,8 +12,13 @@ from pathlib import Path
 import uvicorn
 
 from stagectl.daemon.bridge import StageBridge
+from stagectl.daemon.events import INJECTIONS
 from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.recording.index import RunIndex
 from stagectl.web.api import create_app
+from stagectl.web.dashboard.app import Dashboard
+from stagectl.web.dashboard.live import LiveFeed
+from stagectl.web.dashboard.replay import ReplayFeed
 
 
 class WebServer:
@@ -47,13 +53,83 @@ class WebServer:
 
 
 def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
-    """Start the HTTP API beside a running daemon; print where, and the token once."""
+    """Start the HTTP API and the dashboard beside a running daemon.
+
+    The API starts first: if the dashboard's port is taken, viser would move on
+    to the next one, which is the API's by default; the API holding it makes
+    that an error instead of a silent move.
+    """
     web = runtime.cfg.web
     if not web.enabled:
         return lambda: None
-    server = WebServer(runtime.bridge, runtime.runs_dir, web.host, web.port, web.token)
-    server.start()
-    runtime.say(f"http://{web.host}:{server.port}/api/status (OpenAPI schema at /openapi.json)")
+    api = WebServer(runtime.bridge, runtime.runs_dir, web.host, web.api_port, web.token)
+    api.start()
+    try:
+        dashboard = live_dashboard(runtime.bridge, web.host, web.port, api.token)
+    except Exception:
+        api.stop()
+        raise
+    dashboard.start()
+    runtime.say(f"dashboard: http://{web.host}:{dashboard.port}/")
+    runtime.say(f"http://{web.host}:{api.port}/api/status (OpenAPI schema at /openapi.json)")
     if web.token is None:
-        runtime.say(f"write token (printed once): {server.token}")
-    return server.stop
+        runtime.say(f"write token (printed once): {api.token}")
+
+    def stop() -> None:
+        dashboard.stop()
+        api.stop()
+
+    return stop
+
+
+def live_dashboard(bridge: StageBridge, host: str, port: int, token: str) -> Dashboard:
+    cfg = bridge.cfg
+    return Dashboard(
+        LiveFeed(bridge),
+        title=f"stagectl · {cfg.run.name}",
+        backend=cfg.driver.backend,
+        config=cfg.model_dump(mode="json"),
+        host=host,
+        port=port,
+        actions=bridge,
+        token=token,
+        injections=INJECTIONS if cfg.driver.backend == "sim" else (),
+    )
+
+
+def serve_replay(path: str, host: str, port: int, say: Callable[[str], None] = print) -> int:
+    """`stagectl replay`: the dashboard over a recording, until Ctrl-C or SIGTERM."""
+    started = time.monotonic()
+    index = RunIndex.build(path)
+    say(
+        f"{path}: {index.ticks:,} ticks, {index.last_t_s - index.first_t_s:.1f} s, "
+        f"{len(index.events)} events, indexed in {time.monotonic() - started:.1f} s"
+        + ("" if index.complete else f"; the file was cut ({index.problem})")
+    )
+    config = index.config
+    run = config.get("run", {})
+    driver = config.get("driver", {})
+    name = run.get("name", Path(path).stem) if isinstance(run, dict) else Path(path).stem
+    backend = driver.get("backend", "sim") if isinstance(driver, dict) else "sim"
+    dashboard = Dashboard(
+        ReplayFeed(index),
+        title=f"stagectl replay · {name}",
+        backend=f"{backend} (recorded)",
+        config=config,
+        host=host,
+        port=port,
+    )
+    dashboard.start()
+    say(f"replay dashboard: http://{host}:{dashboard.port}/ (Ctrl-C to stop)")
+    done = threading.Event()
+    previous = {
+        sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        while not done.wait(0.5):
+            pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        dashboard.stop()
+    return 0

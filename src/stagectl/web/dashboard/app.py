@@ -1,0 +1,134 @@
+"""The dashboard server: viser, one feed, shared displays and per-browser controls.
+
+A refresh thread pulls one frame from the feed at REFRESH_HZ and pushes it to
+every browser inside one ``atomic()`` block, so each refresh reaches a
+browser as one batch. It runs in the daemon's main process: the control loop
+is another process, so nothing here can make it late (MEASURED.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import threading
+import time
+from typing import Any, Protocol
+
+import viser
+
+from stagectl.web.dashboard.controls import Actions, ClientControls
+from stagectl.web.dashboard.displays import Displays
+from stagectl.web.dashboard.frame import Frame
+from stagectl.web.dashboard.scene import StageGeometry, StageScene
+
+REFRESH_HZ = 25.0
+log = logging.getLogger("stagectl.dashboard")
+
+
+class DashboardError(Exception):
+    """The dashboard could not start (its port is taken, say)."""
+
+
+class Feed(Protocol):
+    live: bool
+
+    def frame(self) -> Frame: ...
+
+
+class Dashboard:
+    def __init__(
+        self,
+        feed: Feed,
+        *,
+        title: str,
+        backend: str,
+        config: dict[str, Any],
+        host: str,
+        port: int,
+        actions: Actions | None = None,
+        token: str | None = None,
+        injections: tuple[str, ...] = (),
+    ) -> None:
+        self.feed = feed
+        self.backend = backend
+        self.actions = actions
+        self.token = token
+        self.injections = injections
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner; we print our own
+            self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
+        if port and self.server.get_port() != port:
+            # viser moves to the next free port on its own; a daemon must not
+            self.server.stop()
+            raise DashboardError(f"the dashboard's port {port} on {host} is in use")
+        gui = self.server.gui
+        gui.configure_theme(show_share_button=False, control_layout="fixed", control_width="large")
+        self._lock = threading.Lock()
+        self._frame = feed.frame()
+        self.displays = Displays(gui, title, feed.live)
+        build = getattr(feed, "build_gui", None)
+        if build is not None:
+            build(gui)  # replay's timeline
+        self.scene = StageScene(self.server.scene, StageGeometry.from_config(config))
+        self.clients: dict[int, ClientControls] = {}
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dashboard", daemon=True)
+        self.refreshes = 0
+        self.failures = 0
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3.0)
+        self.server.stop()
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        client.camera.position = (0.9, -2.6, 1.3)
+        client.camera.look_at = (0.2, 0.0, 0.1)
+        with self._lock:
+            controls = ClientControls(
+                client, self._frame, self.actions, self.token, self.injections
+            )
+            controls.update(self._frame)
+            self.clients[client.client_id] = controls
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self.clients.pop(client.client_id, None)
+
+    def refresh(self) -> None:
+        frame = self.feed.frame()
+        with self._lock:
+            self._frame = frame
+            clients = list(self.clients.values())
+        with self.server.atomic():
+            self.displays.update(frame, self.backend)
+            self.scene.update(frame)
+            for c in clients:
+                c.update(frame)
+        self.refreshes += 1
+
+    def _run(self) -> None:
+        period = 1.0 / REFRESH_HZ
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.refresh()
+            except Exception:
+                self.failures += 1
+                if self.failures in (1, 10, 100):
+                    log.exception("dashboard refresh failed (%d so far)", self.failures)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < 0:  # fell behind (a stall): start afresh, do not burst
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(delay)

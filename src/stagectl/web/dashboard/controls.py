@@ -1,0 +1,219 @@
+"""One browser's controls: run control, E-stop, per-stage toggles, the token.
+
+Controls are per client because authorisation is: every browser starts as a
+viewer with the controls disabled, and becomes an operator by entering the
+daemon's token. The check is made again on the server for every action, so a
+client that sends updates for a disabled control changes nothing.
+
+The same controls serve replay, read-only: there they only show what was set
+at the moment the slider points to.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import viser
+
+from stagectl.daemon.bridge import CommandRejected
+from stagectl.daemon.events import Source
+from stagectl.web.dashboard.displays import ORDER_BANNER, ORDER_PANELS, ORDER_STAGES
+from stagectl.web.dashboard.frame import Frame
+
+GENERATORS = ("fixed", "adaptive")
+
+
+class Actions(Protocol):
+    """What the controls may ask of the stage: the bridge's command methods."""
+
+    def start(self, recipe: str | None = None, source: Source = ...) -> None: ...
+    def pause(self, source: Source = ...) -> None: ...
+    def resume(self, source: Source = ...) -> None: ...
+    def stop(self, source: Source = ...) -> None: ...
+    def estop(self, source: Source = ...) -> None: ...
+    def reset_fault(self, source: Source = ...) -> None: ...
+    def set_ilc(self, stage: int, enabled: bool, source: Source = ...) -> None: ...
+    def set_generator(self, stage: int, generator: str, source: Source = ...) -> None: ...
+    def set_force(self, stage: int, force_desired_n: float, source: Source = ...) -> None: ...
+    def inject(self, kind: str, source: Source = ..., **params: float) -> None: ...
+
+
+RUN_OPS: dict[str, Callable[[Actions], None]] = {
+    "Start": lambda a: a.start(source=Source.DASHBOARD),
+    "Pause": lambda a: a.pause(source=Source.DASHBOARD),
+    "Resume": lambda a: a.resume(source=Source.DASHBOARD),
+    "Stop": lambda a: a.stop(source=Source.DASHBOARD),
+}
+
+
+class StageControls:
+    def __init__(self, gui: viser.GuiApi, index: int, name: str) -> None:
+        with gui.add_folder(
+            f"Stage {index + 1}: {name}", order=ORDER_STAGES + 0.1 + index / 100
+        ) as self.folder:
+            self.ilc = gui.add_checkbox(f"ILC (stage {index + 1})", False, disabled=True)
+            self.generator = gui.add_dropdown(
+                f"generator (stage {index + 1})",
+                GENERATORS,
+                initial_value="fixed",
+                disabled=True,
+            )
+            self.force = gui.add_number(
+                f"f_d N (stage {index + 1})", 1.0, min=0.0, step=0.1, disabled=True
+            )
+            # A force set-point applies on a click, not per keystroke: typing "25"
+            # must not command 2 N on the way.
+            self.apply = gui.add_button(f"Apply f_d (stage {index + 1})", disabled=True)
+
+    @property
+    def inputs(self) -> tuple[Any, ...]:
+        return (self.ilc, self.generator, self.force, self.apply)
+
+
+class ClientControls:
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        frame: Frame,
+        actions: Actions | None,
+        token: str | None,
+        injections: tuple[str, ...] = (),
+    ) -> None:
+        self.client = client
+        self.actions = actions
+        self._token = token
+        self.authorised = False
+        self._shown: dict[str, Any] = {}
+        gui = client.gui
+        self.estop = gui.add_button("E-STOP", color="red", order=ORDER_BANNER + 0.5, disabled=True)
+        self.reset = gui.add_button(
+            "Reset fault", order=ORDER_BANNER + 0.6, disabled=True, visible=False
+        )
+        self.buttons: list[viser.GuiButtonHandle] = [self.estop, self.reset]
+        if actions is not None:
+            with gui.add_folder("Operator", order=2.0):
+                self.access = gui.add_markdown("**viewer**: controls are disabled")
+                self.token_input = gui.add_text("token", "", hint="the daemon prints it at start")
+                self.unlock = gui.add_button("Unlock controls")
+                self.unlock.on_click(self._on_unlock)
+            with gui.add_folder("Run", order=3.0):
+                for label in RUN_OPS:
+                    button = gui.add_button(label, disabled=True)
+                    button.on_click(self._guarded(self._run_cb(label)))
+                    self.buttons.append(button)
+                self.message = gui.add_markdown("")
+            self.estop.on_click(self._guarded(lambda _e: self._act(self._estop)))
+            self.reset.on_click(self._guarded(lambda _e: self._act(self._reset)))
+        self.stages = [StageControls(gui, s.index, s.name) for s in frame.stages]
+        for index, sc in enumerate(self.stages):
+            sc.ilc.on_update(self._guarded(self._stage_cb(index, "ilc")))
+            sc.generator.on_update(self._guarded(self._stage_cb(index, "generator")))
+            sc.apply.on_click(self._guarded(self._stage_cb(index, "force")))
+        self.inject_kind: viser.GuiDropdownHandle[str] | None = None
+        if actions is not None and injections:
+            with gui.add_folder(
+                "Simulator faults", order=ORDER_PANELS + 0.35, expand_by_default=False
+            ):
+                self.inject_kind = gui.add_dropdown("fault", injections, disabled=True)
+                inject = gui.add_button("Inject", disabled=True)
+                inject.on_click(self._guarded(lambda _e: self._act(self._inject)))
+                self.buttons.append(inject)
+
+    # -- authorisation ---------------------------------------------------------
+    def _on_unlock(self, event: viser.GuiEvent[Any]) -> None:
+        if event.client is None or self._token is None:
+            return
+        given = self.token_input.value.strip()
+        if not hmac.compare_digest(given.encode(), self._token.encode()):
+            self.access.content = "**viewer**: wrong token; controls stay disabled"
+            return
+        self.authorised = True
+        self.token_input.value = ""  # type: ignore[misc]  # viser: asymmetric property
+        self.access.content = "**operator**: controls enabled"
+        for handle in self._controls():
+            handle.disabled = False
+
+    def _controls(self) -> list[Any]:
+        out: list[Any] = [*self.buttons]
+        for sc in self.stages:
+            out.extend(sc.inputs)
+        if self.inject_kind is not None:
+            out.append(self.inject_kind)
+        return out
+
+    def _guarded(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        """Run a callback only for a user's own action on an authorised client."""
+
+        def run(event: viser.GuiEvent[Any]) -> None:
+            if event.client is None:  # our own assignment from a refresh
+                return
+            if not self.authorised or self.actions is None:
+                self._say("not authorised: enter the token to operate")
+                self._shown.clear()  # put the displayed values back at the next refresh
+                return
+            fn(event)
+
+        return run
+
+    # -- actions ---------------------------------------------------------------
+    def _act(self, fn: Callable[[Actions], None]) -> None:
+        assert self.actions is not None
+        try:
+            fn(self.actions)
+        except CommandRejected as exc:
+            self._say(f"refused: {exc}")
+            self._shown.clear()
+        else:
+            self._say("")
+
+    def _say(self, text: str) -> None:
+        if hasattr(self, "message"):
+            self.message.content = text
+
+    @staticmethod
+    def _estop(a: Actions) -> None:
+        a.estop(source=Source.DASHBOARD)
+
+    @staticmethod
+    def _reset(a: Actions) -> None:
+        a.reset_fault(source=Source.DASHBOARD)
+
+    def _inject(self, a: Actions) -> None:
+        assert self.inject_kind is not None
+        a.inject(self.inject_kind.value, source=Source.DASHBOARD, duration_s=1.0)
+
+    def _run_cb(self, label: str) -> Callable[[Any], None]:
+        op = RUN_OPS[label]
+        return lambda _event: self._act(op)
+
+    def _stage_cb(self, index: int, what: str) -> Callable[[Any], None]:
+        sc = self.stages[index]
+
+        def cb(event: viser.GuiEvent[Any]) -> None:
+            value = sc.force.value if what == "force" else event.target.value
+            if what == "ilc":
+                self._act(lambda a: a.set_ilc(index, bool(value), source=Source.DASHBOARD))
+            elif what == "generator":
+                self._act(lambda a: a.set_generator(index, str(value), source=Source.DASHBOARD))
+            else:
+                self._act(lambda a: a.set_force(index, float(value), source=Source.DASHBOARD))
+
+        return cb
+
+    # -- refresh ---------------------------------------------------------------
+    def _show(self, key: str, handle: Any, value: Any) -> None:
+        if self._shown.get(key) != value:
+            self._shown[key] = value
+            handle.value = value
+
+    def update(self, frame: Frame) -> None:
+        faulted = frame.fault is not None or frame.state == "ESTOP"
+        if self._shown.get("reset_visible") != faulted:
+            self._shown["reset_visible"] = faulted
+            self.reset.visible = faulted
+        for sc, row in zip(self.stages, frame.stages, strict=False):
+            self._show(f"ilc{row.index}", sc.ilc, row.ilc)
+            self._show(f"gen{row.index}", sc.generator, row.generator)
+            self._show(f"fd{row.index}", sc.force, round(row.force_desired_n, 6))

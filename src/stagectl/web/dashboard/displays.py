@@ -1,0 +1,228 @@
+"""The dashboard's read-only parts, shared by every browser: charts and panels.
+
+They are built once on the server's GUI, so one refresh is serialised once
+whatever the number of viewers. Each refresh assigns only what changed:
+viser sends every assignment to every client.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot
+
+from stagectl.web.dashboard.frame import FORCE_SERIES, POSITION_SERIES, Frame
+
+# Orders: the per-client controls (controls.py) slot in between these.
+ORDER_STATUS = 0.0
+ORDER_BANNER = 1.0
+ORDER_CHARTS = 10.0
+ORDER_STAGES = 20.0
+ORDER_PANELS = 30.0
+
+_SERIES_STYLE: dict[str, tuple[str, str]] = {
+    "force_n": ("f (N)", "#1f77b4"),
+    "force_desired_n": ("f_d (N)", "#d62728"),
+    "position_mm": ("x (mm)", "#1f77b4"),
+    "position_command_mm": ("x_c (mm)", "#ff7f0e"),
+    "position_reference_mm": ("x_r (mm)", "#2ca02c"),
+    "location_estimate_mm": ("x̂_e (mm)", "#9467bd"),
+}
+
+
+def _series(names: tuple[str, ...]) -> tuple[viser.uplot.Series, ...]:
+    return (
+        viser.uplot.Series(label="t (s)"),
+        *(
+            viser.uplot.Series(label=_SERIES_STYLE[n][0], stroke=_SERIES_STYLE[n][1], width=1.5)
+            for n in names
+        ),
+    )
+
+
+def _chart_data(frame: Frame, names: tuple[str, ...]) -> tuple[np.ndarray, ...]:
+    t = frame.chart.get("t_s", np.zeros(0))
+    return (t, *(frame.chart.get(n, np.full(t.shape, np.nan)) for n in names))
+
+
+def fmt(value: float | None, digits: int = 3, unit: str = "") -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:.{digits}f}{unit}"
+
+
+class Displays:
+    def __init__(self, gui: viser.GuiApi, title: str, live: bool) -> None:
+        self._last: dict[str, Any] = {}
+        self.status = gui.add_markdown(f"**{title}**", order=ORDER_STATUS)
+        self.banner = gui.add_html("", order=ORDER_BANNER, visible=False)
+        empty = (np.zeros(0),) * 3
+        x_linear = {"x": viser.uplot.Scale(time=False, auto=True)}
+        self.force = gui.add_uplot(
+            data=empty,
+            series=_series(FORCE_SERIES),
+            title="Force",
+            scales=x_linear,
+            aspect=2.2,
+            order=ORDER_CHARTS,
+        )
+        self.position = gui.add_uplot(
+            data=(np.zeros(0),) * 5,
+            series=_series(POSITION_SERIES),
+            title="Z position",
+            scales=x_linear,
+            aspect=2.2,
+            order=ORDER_CHARTS + 0.1,
+        )
+        self.stages = gui.add_markdown("", order=ORDER_STAGES)
+        with gui.add_folder("Estimator", order=ORDER_PANELS):
+            self.estimator = gui.add_markdown("")
+        with gui.add_folder("ILC", order=ORDER_PANELS + 0.1):
+            self.ilc = gui.add_markdown("")
+        with gui.add_folder("Loop health", order=ORDER_PANELS + 0.2):
+            self.loop = gui.add_markdown("")
+        with gui.add_folder("Backend", order=ORDER_PANELS + 0.3):
+            self.backend = gui.add_markdown("")
+        with gui.add_folder("Events", order=ORDER_PANELS + 0.4, expand_by_default=not live):
+            self.events = gui.add_markdown("")
+        # The latency probe: the newest sample's wall time, for the in-page benchmark.
+        self.probe = gui.add_html("", order=ORDER_PANELS + 1.0)
+
+    def _set(self, key: str, handle: Any, attr: str, value: Any) -> None:
+        if self._last.get(key) != value:
+            self._last[key] = value
+            setattr(handle, attr, value)
+
+    def update(self, frame: Frame, backend: str) -> None:
+        t = frame.latest.get("t_s")
+        stage_name = frame.stages[frame.stage].name if frame.stages else "—"
+        self._set(
+            "status",
+            self.status,
+            "content",
+            f"**{frame.state}** · stage {frame.stage + 1}/{len(frame.stages)} "
+            f"`{stage_name}` · t = {fmt(t, 2, ' s')}",
+        )
+        alarm = alarm_text(frame)
+        banner = (
+            ""
+            if alarm is None
+            else (
+                '<div data-stagectl="fault" style="background:#c92a2a;color:white;'
+                f'padding:8px 12px;border-radius:4px;font-weight:600">{alarm}</div>'
+            )
+        )
+        self._set("banner", self.banner, "content", banner)
+        self._set("banner_visible", self.banner, "visible", alarm is not None)
+        self.force.data = _chart_data(frame, FORCE_SERIES)
+        self.position.data = _chart_data(frame, POSITION_SERIES)
+        self._set("stages", self.stages, "content", stage_list(frame))
+        self._set("estimator", self.estimator, "content", estimator_panel(frame))
+        self._set("ilc", self.ilc, "content", ilc_panel(frame))
+        self._set("loop", self.loop, "content", loop_panel(frame))
+        self._set("backend", self.backend, "content", backend_panel(frame, backend))
+        self._set("events", self.events, "content", event_list(frame))
+        if t is not None:
+            wall = (
+                ""
+                if frame.sample_wall_ms is None
+                else f'data-wall-ms="{frame.sample_wall_ms:.3f}" '
+            )
+            self.probe.content = (
+                f'<span data-stagectl="sample" data-t-s="{t:.3f}" {wall}'
+                f'style="font-size:10px;color:#888">sample t = {fmt(t, 3, " s")}</span>'
+            )
+
+
+def alarm_text(frame: Frame) -> str | None:
+    """The banner: a latched fault by name, or an e-stop; None when all is well."""
+    if frame.fault is not None:
+        return f"FAULT: {frame.fault}"
+    if frame.state == "ESTOP":
+        return "E-STOP: the stage is stopped"
+    return None
+
+
+def stage_list(frame: Frame) -> str:
+    lines = ["| | stage | s | f_d (N) | generator | ILC |", "|---|---|---|---|---|---|"]
+    for s in frame.stages:
+        mark = "▶" if s.index == frame.stage else ""
+        lines.append(
+            f"| {mark} | {s.index + 1} `{s.name}` | {s.duration_s:g} | "
+            f"{s.force_desired_n:g} | {s.generator} | {'on' if s.ilc else 'off'} |"
+        )
+    return "\n".join(lines)
+
+
+def estimator_panel(frame: Frame) -> str:
+    latest = frame.latest
+    return "\n".join(
+        [
+            "| | estimate | true (sim) |",
+            "|---|---|---|",
+            f"| k̂_e (N/mm) | {fmt(latest.get('stiffness_estimate_n_per_mm'), 1)} "
+            f"| {fmt(latest.get('stiffness_true_n_per_mm'), 1)} |",
+            f"| x̂_e (mm) | {fmt(latest.get('location_estimate_mm'), 5)} "
+            f"| {fmt(latest.get('location_true_mm'), 5)} |",
+        ]
+    )
+
+
+def ilc_panel(frame: Frame) -> str:
+    on = bool(frame.stages and frame.stages[frame.stage].ilc)
+    correction = frame.latest.get("ilc_correction_mm")
+    cycles = frame.latest.get("ilc_cycles")
+    um = None if correction is None else correction * 1e3
+    return (
+        f"ILC **{'on' if on else 'off'}** in this stage · cycles "
+        f"{fmt(cycles, 0)} · correction u_f = {fmt(um, 2, ' µm')}"
+    )
+
+
+def loop_panel(frame: Frame) -> str:
+    lp = frame.loop
+    rate = lp.get("rate_hz")
+    return "\n".join(
+        [
+            f"rate {fmt(rate, 1, ' Hz')} (set {lp.get('rate_hz_configured', '—')} Hz)",
+            f"· lateness p50 {fmt(lp.get('lateness_p50_us'), 1, ' µs')}"
+            f" · p99 {fmt(lp.get('lateness_p99_us'), 1, ' µs')}"
+            f" · max {fmt(lp.get('lateness_max_us'), 0, ' µs')}",
+            f"· overruns {lp.get('overruns', '—')}"
+            f" · longest streak {lp.get('overrun_streak_max', '—')}",
+        ]
+    )
+
+
+def backend_panel(frame: Frame, backend: str) -> str:
+    lines = [f"backend **{backend}**", "", "| | |", "|---|---|"]
+    active = [
+        k.removeprefix("active_") for k, v in frame.health.items() if k.startswith("active_") and v
+    ]
+    for key, value in frame.health.items():
+        if key.startswith("active_"):
+            continue
+        if key == "drive_fault_code":
+            text = "none" if not value else f"0x{int(value):04X}"
+        else:
+            text = fmt(value, 2)
+        lines.append(f"| {key} | {text} |")
+    if any(k.startswith("active_") for k in frame.health):
+        lines.append(f"| injected now | {', '.join(active) or 'none'} |")
+    return "\n".join(lines)
+
+
+def event_list(frame: Frame, count: int = 12) -> str:
+    if not frame.events:
+        return "no events yet"
+    lines = []
+    for e in frame.events[-count:][::-1]:
+        when = e.get("t_s")
+        lines.append(
+            f"- {fmt(when, 2, ' s') if when is not None else ''} **{e['kind']}** {e['name']}"
+            f" ({e['source']})"
+        )
+    return "\n".join(lines)

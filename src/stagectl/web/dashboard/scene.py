@@ -1,0 +1,154 @@
+"""The 3D view: the plate moving in X, the tool in Z, the contact, the force.
+
+Contact work happens at micrometres in Z and at centimetres in X, so the view
+scales Z so that the nominal penetration f_d / k_e shows as a visible fraction
+of the tool (the scale is printed in the view). World X is fixed to the tool;
+the plate frame moves by −feed. Z is up, the tool presses down.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import viser
+
+from stagectl.web.dashboard.displays import fmt
+from stagectl.web.dashboard.frame import Frame
+
+X_UNITS_PER_MM = 0.01  # 100 mm of plate = 1 unit
+TOOL_LENGTH = 0.6
+TOOL_TRAVEL_SHOWN = 1.5  # units above the surface; further away the tool is drawn here
+ARROW_FULL = 0.5  # arrow length at f = f_d
+ARROW_OFFSET = 0.09  # beside the tool, so the tool does not hide it
+
+
+class StageGeometry(NamedTuple):
+    plate_min_mm: float
+    plate_max_mm: float
+    surface_mm: float  # nominal x_e
+    z_units_per_mm: float
+    force_ref_n: float
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, object]) -> StageGeometry:
+        """From a config dict (the daemon's, or a recording's stored copy)."""
+        env = _section(cfg, "environment")
+        stages = cfg.get("stages")
+        forces = [
+            float(s.get("force_desired_n", 0.0))
+            for s in (stages if isinstance(stages, list) else [])
+            if isinstance(s, dict)
+        ]
+        force_ref = max([f for f in forces if f > 0] or [10.0])
+        stiffness = float(env.get("stiffness_n_per_mm", 1000.0) or 1000.0)  # type: ignore[arg-type]
+        penetration = max(force_ref / stiffness, 1e-4)
+        lo = env.get("plate_x_min_mm")
+        hi = env.get("plate_x_max_mm")
+        return cls(
+            # a plate without edges is drawn 300 mm long, centred on the start
+            float(lo) if isinstance(lo, int | float) else -50.0,
+            float(hi) if isinstance(hi, int | float) else 250.0,
+            float(env.get("location_mm", 0.0) or 0.0),  # type: ignore[arg-type]
+            0.25 / penetration,
+            force_ref,
+        )
+
+    def z(self, x_mm: float) -> float:
+        return -(x_mm - self.surface_mm) * self.z_units_per_mm
+
+
+def _section(cfg: dict[str, object], name: str) -> dict[str, object]:
+    value = cfg.get(name)
+    return value if isinstance(value, dict) else {}
+
+
+def error_colour(force_n: float, desired_n: float) -> tuple[int, int, int]:
+    """Green at zero error, red at 20 % of f_d or more."""
+    if not (math.isfinite(force_n) and math.isfinite(desired_n)) or desired_n <= 0:
+        return (128, 128, 128)
+    r = min(1.0, abs(force_n - desired_n) / (0.2 * desired_n))
+    return (int(40 + 200 * r), int(180 - 140 * r), 60)
+
+
+class StageScene:
+    def __init__(self, scene: viser.SceneApi, geometry: StageGeometry) -> None:
+        self.g = geometry
+        g = geometry
+        scene.set_up_direction("+z")
+        length = (g.plate_max_mm - g.plate_min_mm) * X_UNITS_PER_MM
+        centre = (g.plate_max_mm + g.plate_min_mm) / 2 * X_UNITS_PER_MM
+        self.plate = scene.add_frame("/plate", show_axes=False)
+        scene.add_box(
+            "/plate/body",
+            color=(170, 175, 185),
+            dimensions=(length, 0.6, 0.2),
+            position=(centre, 0.0, -0.1),
+        )
+        self.surface = scene.add_line_segments(
+            "/plate/surface", np.zeros((1, 2, 3)), (20, 90, 200), thickness=0.01, visible=False
+        )
+        self.tool = scene.add_cylinder(
+            "/tool",
+            radius=0.04,
+            height=TOOL_LENGTH,
+            color=(60, 60, 70),
+            position=(0.0, 0.0, TOOL_LENGTH / 2),
+        )
+        self.contact = scene.add_icosphere(
+            "/contact", radius=0.06, color=(255, 200, 0), visible=False
+        )
+        self.arrow = scene.add_arrows(
+            "/force",
+            np.array([[[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]]),
+            (0, 180, 0),
+            shaft_radius=0.012,
+            head_radius=0.03,
+            head_length=0.06,
+        )
+        self.label = scene.add_label("/force_label", "", position=(0.08, 0.0, 0.4))
+        scene.add_label(
+            "/scale_note",
+            f"Z ×{g.z_units_per_mm / X_UNITS_PER_MM:,.0f} against X",
+            position=(centre, -0.4, -0.25),
+        )
+        self._surface_points = -1
+
+    def update(self, frame: Frame) -> None:
+        latest = frame.latest
+        if not latest:
+            return
+        g = self.g
+        x = latest.get("position_mm", math.nan)
+        feed = latest.get("feed_position_mm", 0.0)
+        force = latest.get("force_n", math.nan)
+        desired = latest.get("force_desired_n", math.nan)
+        if math.isfinite(feed):
+            self.plate.position = (-feed * X_UNITS_PER_MM, 0.0, 0.0)
+        tip = g.z(x) if math.isfinite(x) else TOOL_TRAVEL_SHOWN
+        tip = min(tip, TOOL_TRAVEL_SHOWN)
+        self.tool.position = (0.0, 0.0, tip + TOOL_LENGTH / 2)
+        in_contact = latest.get("in_contact", 0.0) > 0.5
+        self.contact.visible = in_contact
+        if in_contact:
+            self.contact.position = (0.0, 0.0, tip)
+        ref = desired if math.isfinite(desired) and desired > 0 else g.force_ref_n
+        length = ARROW_FULL * min(2.0, max(0.0, force / ref)) if math.isfinite(force) else 0.0
+        self.arrow.visible = length > 1e-3
+        if length > 1e-3:
+            self.arrow.points = np.array(
+                [[[ARROW_OFFSET, 0.0, tip + length], [ARROW_OFFSET, 0.0, tip]]],
+                dtype=np.float32,
+            )
+            self.arrow.colors = np.array([error_colour(force, desired)], dtype=np.uint8)
+        self.label.text = f"f = {fmt(force, 2, ' N')}  x = {fmt(x, 4, ' mm')}"
+        self.label.position = (ARROW_OFFSET + 0.05, 0.0, tip + 0.3)
+        pts = frame.surface
+        if pts.shape[0] >= 2 and pts.shape[0] != self._surface_points:
+            self._surface_points = pts.shape[0]
+            u = pts[:, 0] * X_UNITS_PER_MM
+            z = -(pts[:, 1] - g.surface_mm) * g.z_units_per_mm
+            xyz = np.stack([u, np.zeros_like(u), z], axis=1)
+            self.surface.points = np.stack([xyz[:-1], xyz[1:]], axis=1).astype(np.float32)
+            self.surface.visible = True

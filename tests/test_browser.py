@@ -1,0 +1,254 @@
+"""The dashboard in a real browser: Debian's Chromium driven by Playwright.
+
+Each test runs `stagectl serve` (or `stagectl replay`) as a user would, opens
+the page, and checks through the HTTP API and the MCAP file what the clicks
+did. Screenshots go to test-artifacts/browser/.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import Browser, Page, expect, sync_playwright
+
+from conftest import run_cli, write_toml
+from daemon_process import Daemon
+from stage_support import live_demo
+from stagectl.recording.reader import read_run
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+TOKEN = "browser-test-token-0123456789"
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "browser"
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    assert Path(CHROMIUM).exists(), "Debian's chromium is installed by the README's test command"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+class Served:
+    def __init__(self, daemon: Daemon, dashboard: str, api: str, runs: Path) -> None:
+        self.daemon = daemon
+        self.dashboard = dashboard
+        self.api = httpx.Client(base_url=api, timeout=10.0)
+        self.runs = runs
+
+    def status(self) -> dict[str, Any]:
+        return dict(self.api.get("/api/status").json())
+
+    def until(self, check: Any, timeout: float = 15.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            st = self.status()
+            if check(st):
+                return st
+            time.sleep(0.05)
+        raise AssertionError(f"not reached; last status {self.status()}")
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[Served]:
+    data = live_demo(tmp_path / "runs", 30.0, autostart=True)
+    data["web"]["token"] = TOKEN
+    cfg = write_toml(tmp_path / "serve.toml", data)
+    d = Daemon(tmp_path, "--config", str(cfg))
+    try:
+        dash = d.wait_for(r"dashboard: (http://127\.0\.0\.1:\d+/)").group(1)
+        api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
+        d.wait_for("run started")
+        s = Served(d, dash, api, tmp_path / "runs")
+        yield s
+        s.api.close()
+    finally:
+        if d.proc.poll() is None:
+            d.stop()
+
+
+def open_page(browser: Browser, url: str) -> Page:
+    page = browser.new_page(viewport={"width": 1600, "height": 1100})
+    page.goto(url)
+    page.wait_for_selector("text=E-STOP", timeout=30_000)
+    return page
+
+
+def shot(page: Page, name: str) -> None:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+
+
+def sample_t(page: Page) -> float:
+    probe = page.locator("[data-stagectl=sample]")
+    expect(probe).to_have_count(1, timeout=10_000)
+    return float(probe.get_attribute("data-t-s") or "nan")
+
+
+def field(page: Page, label: str) -> Any:
+    """A viser input by its label (viser's <label for> does not point at the input)."""
+    row = page.locator("div.mantine-Flex-root", has=page.locator(f"label:text-is('{label}')"))
+    return row.locator("input").first
+
+
+def unlock(page: Page, token: str = TOKEN) -> None:
+    field(page, "token").fill(token)
+    page.get_by_role("button", name="Unlock controls").click()
+
+
+def test_the_dashboard_shows_live_values_changing(browser: Browser, served: Served) -> None:
+    page = open_page(browser, served.dashboard)
+    first = sample_t(page)
+    time.sleep(1.0)
+    second = sample_t(page)
+    assert second > first + 0.5, (first, second)  # the page follows the stage, ~1 s later
+    expect(page.get_by_text("IN_CONTACT").first).to_be_visible(timeout=10_000)
+    expect(page.get_by_text("Force", exact=True)).to_be_visible()
+    expect(page.get_by_text("Z position", exact=True)).to_be_visible()
+    assert page.locator("canvas").count() >= 3  # the 3D view and two uPlot charts
+    shot(page, "live")
+    page.close()
+
+
+def test_an_operator_toggles_ilc_on_stage_2_and_the_mcap_records_it(
+    browser: Browser, served: Served
+) -> None:
+    assert served.status()["stages"][1]["ilc"] is True  # stage 2 of the demo learns
+    page = open_page(browser, served.dashboard)
+    unlock(page)
+    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
+    expect(page.get_by_role("button", name="Stop", exact=True)).to_be_enabled()
+    checkbox = page.get_by_label("ILC (stage 2)")
+    expect(checkbox).to_be_enabled()
+    expect(checkbox).to_be_checked()
+    checkbox.click()
+    served.until(lambda st: st["stages"][1]["ilc"] is False)
+    expect(checkbox).not_to_be_checked()
+    shot(page, "operator-ilc-off")
+    page.close()
+    # The recorder writes each event with the tick after it; the file grows as the run goes.
+    deadline = time.monotonic() + 10
+    found: list[dict[str, Any]] = []
+    while time.monotonic() < deadline and not found:
+        files = sorted(served.runs.glob("*.mcap"))
+        if files:
+            found = [
+                e
+                for e in read_run(files[-1]).events
+                if e["kind"] == "operator" and e["name"] == "set_ilc"
+            ]
+        time.sleep(0.2)
+    assert found, "no set_ilc event in the recording"
+    assert found[-1]["source"] == "dashboard"
+    assert found[-1]["detail"] == {"stage": 1, "ilc": False}
+
+
+def test_a_viewer_without_the_token_cannot_act(browser: Browser, served: Served) -> None:
+    page = open_page(browser, served.dashboard)
+    expect(page.get_by_text("controls are disabled")).to_be_visible()
+    estop = page.get_by_role("button", name="E-STOP")
+    expect(estop).to_be_visible()
+    expect(estop).to_be_disabled()
+    expect(page.get_by_label("ILC (stage 2)")).to_be_disabled()
+    expect(page.get_by_role("button", name="Stop", exact=True)).to_be_disabled()
+    estop.click(force=True)  # a click on a disabled control does nothing
+    page.get_by_label("ILC (stage 2)").click(force=True)
+    unlock(page, "not-the-token-at-all")
+    expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
+    expect(estop).to_be_disabled()
+    time.sleep(0.5)
+    st = served.status()
+    assert st["state"] not in ("ESTOP", "FAULT") and st["stages"][1]["ilc"] is True
+    shot(page, "viewer")
+    page.close()
+
+
+def test_e_stop_in_the_browser_reaches_estop(browser: Browser, served: Served) -> None:
+    viewer = open_page(browser, served.dashboard)  # a second browser watches
+    page = open_page(browser, served.dashboard)
+    unlock(page)
+    expect(page.get_by_role("button", name="E-STOP")).to_be_enabled(timeout=10_000)
+    page.get_by_role("button", name="E-STOP").click()
+    served.until(lambda st: st["state"] == "ESTOP", timeout=10)
+    for p in (page, viewer):
+        expect(p.get_by_text("E-STOP: the stage is stopped")).to_be_visible(timeout=10_000)
+    expect(page.get_by_role("button", name="Reset fault")).to_be_enabled()
+    expect(viewer.get_by_role("button", name="Reset fault")).to_be_disabled()
+    shot(page, "estop")
+    viewer.close()
+    page.close()
+
+
+@pytest.fixture
+def recording(tmp_path: Path) -> Path:
+    data = live_demo(tmp_path / "runs", 4.0, autostart=False)
+    cfg = write_toml(tmp_path / "short.toml", data)
+    out = tmp_path / "run.mcap"
+    assert run_cli("sim", str(cfg), "--out", str(out), "--quiet").returncode == 0
+    return out
+
+
+def test_replay_follows_the_slider(browser: Browser, recording: Path, tmp_path: Path) -> None:
+    log = open(tmp_path / "replay.log", "w")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stagectl", "replay", str(recording), "--port", "0"],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        url = None
+        while url is None and time.monotonic() < deadline and proc.poll() is None:
+            m = re.search(r"replay dashboard: (http://\S+/)", (tmp_path / "replay.log").read_text())
+            url = m.group(1) if m else None
+            time.sleep(0.1)
+        assert url, (tmp_path / "replay.log").read_text()
+        page = open_page(browser, url)
+        start = sample_t(page)
+        chart = page.locator("canvas").nth(1)
+        before = chart.screenshot()
+        slider = page.get_by_role("slider").first
+        slider.focus()
+        page.keyboard.press("End")
+        deadline = time.monotonic() + 10
+        while sample_t(page) < 15.0 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        end = sample_t(page)
+        assert start < 11.0 and end > 15.0, (start, end)  # 4 stages of 4 s: the end is 16 s
+        time.sleep(0.3)
+        assert chart.screenshot() != before  # the chart drew the new window
+        expect(page.get_by_text("stage 4/4").first).to_be_visible()
+        shot(page, "replay-end")
+        slider.focus()
+        page.keyboard.press("Home")
+        deadline = time.monotonic() + 10
+        while sample_t(page) > 1.0 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert sample_t(page) <= 1.0
+        # the stage toggles show the recipe's settings and are read-only
+        expect(page.get_by_label("ILC (stage 2)")).to_be_checked()
+        expect(page.get_by_label("ILC (stage 2)")).to_be_disabled()
+        shot(page, "replay-start")
+        page.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0
+        log.close()
