@@ -147,6 +147,10 @@ def run_loop(
         except Exception:  # noqa: BLE001
             sup.raise_fault(Fault.DRIVER_ERROR)
             driver.safe_stop()
+        # A tick's events go out before its row (the recorder relies on that order).
+        for e in sup.events:
+            events.push((e.time_ns, e.kind, e.code, e.stage, e.value, e.source))
+        sup.events.clear()
         c = sup.ctrl
         ring.push(
             (
@@ -178,9 +182,6 @@ def run_loop(
                 1.0 if sup.run_active else 0.0,
             )
         )
-        for e in sup.events:
-            events.push((e.time_ns, e.kind, e.code, e.stage, e.value, e.source))
-        sup.events.clear()
         ticks += 1
         _status(status, sup, overruns, ticks)
         if sup.finished or (max_ticks is not None and ticks >= max_ticks):

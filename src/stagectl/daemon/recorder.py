@@ -102,12 +102,14 @@ class Recorder(threading.Thread):
 
     # -- one poll ------------------------------------------------------------
     def poll(self) -> None:
-        ev = self.events.read(self._event_seen)
-        self._event_seen = ev.first + ev.rows.shape[0]
-        self._pending_events.extend(tuple(r) for r in ev.rows)
+        # Rows first, then events: the loop pushes a tick's events before its row,
+        # so every event up to the newest row read is in the event read that follows.
         block = self.ring.read(self._row_seen)
         self._row_seen = block.first + block.rows.shape[0]
         self.lost_rows += block.lost
+        ev = self.events.read(self._event_seen)
+        self._event_seen = ev.first + ev.rows.shape[0]
+        self._pending_events.extend(tuple(r) for r in ev.rows)
         if self.error is None:
             try:
                 if self._stop_event.is_set():
