@@ -69,7 +69,7 @@ def test_a_cut_file_replays_what_is_there(recorded: Path, tmp_path: Path) -> Non
 def test_garbage_is_a_clear_error(tmp_path: Path, content: bytes) -> None:
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(content)
-    with pytest.raises(RecordingError, match="bad.mcap"):
+    with pytest.raises(RecordingError, match=r"bad\.mcap"):
         RunIndex.build(bad)
     r = run_cli("replay", str(bad), "--port", "0")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "bad.mcap" in r.stderr
