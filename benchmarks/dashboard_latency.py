@@ -10,8 +10,9 @@ lateness with 0, 1 and 3 browsers connected, all in one run of `stagectl serve`.
   lateness (``daemon.record_lateness``), split here by phase.
 
 Phases run 0 → 1 → 3 → 0 clients, so drift over the run shows as a difference
-between the two 0-client phases. Chromium runs off the control process's CPU,
-as any other neighbour does (the daemon pins its loop to the last CPU).
+between the two 0-client phases. Chromium runs wherever the OS puts it, as a
+browser on an operator's machine would (``--pin-browser`` keeps it off the
+control process's CPU instead).
 Goal: latency p99 ≤ 100 ms; loop p99 with 3 clients ≤ 1.1× with none.
 """
 
@@ -83,6 +84,11 @@ def _run_time(api: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--phase-s", type=float, default=60.0, help="seconds per phase")
+    parser.add_argument(
+        "--pin-browser",
+        action="store_true",
+        help="keep Chromium off the control process's CPU (default: wherever the OS puts it)",
+    )
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright
 
@@ -92,7 +98,7 @@ def main() -> None:
         minutes = (len(phases) * args.phase_s + 60) / 60 / 4  # per stage; the run outlasts us
         proc, dash, api, runs = _start(tmp, minutes)
         cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) > 1:  # chromium inherits this: keep it off the control CPU
+        if args.pin_browser and len(cpus) > 1:  # chromium inherits this: off the control CPU
             os.sched_setaffinity(0, set(cpus[:-1]))
         bounds: list[tuple[int, float, float]] = []
         latencies: dict[int, list[float]] = {}

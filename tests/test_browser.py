@@ -171,6 +171,10 @@ def test_a_viewer_without_the_token_cannot_act(browser: Browser, served: Served)
     expect(page.get_by_role("button", name="Stop", exact=True)).to_be_disabled()
     estop.click(force=True)  # a click on a disabled control does nothing
     page.get_by_label("ILC (stage 2)").click(force=True)
+    # A forged click: strip the disabled attribute and click. The server checks again.
+    estop.evaluate("b => { b.disabled = false; b.removeAttribute('data-disabled'); }")
+    estop.click()
+    expect(page.get_by_text("not authorised")).to_be_visible(timeout=10_000)
     unlock(page, "not-the-token-at-all")
     expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
     expect(estop).to_be_disabled()
@@ -236,6 +240,8 @@ def test_replay_follows_the_slider(browser: Browser, recording: Path, tmp_path: 
         time.sleep(0.3)
         assert chart.screenshot() != before  # the chart drew the new window
         expect(page.get_by_text("stage 4/4").first).to_be_visible()
+        for mark in ("S1", "S2", "S3", "S4"):  # stage switches marked on the timeline
+            expect(page.get_by_text(mark, exact=True).first).to_be_visible()
         shot(page, "replay-end")
         slider.focus()
         page.keyboard.press("Home")

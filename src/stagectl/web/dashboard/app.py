@@ -23,6 +23,11 @@ from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.scene import StageGeometry, StageScene
 
 REFRESH_HZ = 25.0
+#: The charts follow every refresh. Text panels re-render as markdown and the
+#: 3D view redraws the whole canvas at every change (in software, on a machine
+#: without a GPU: ~0.1 s of CPU per frame at 1600×1100, measured), so both
+#: follow at 5 Hz, which is as fast as anyone reads a number.
+SLOW_EVERY = 5
 log = logging.getLogger("stagectl.dashboard")
 
 
@@ -110,8 +115,10 @@ class Dashboard:
             self._frame = frame
             clients = list(self.clients.values())
         with self.server.atomic():
-            self.displays.update(frame, self.backend)
-            self.scene.update(frame)
+            slow = self.refreshes % SLOW_EVERY == 0
+            self.displays.update(frame, self.backend, panels=slow)
+            if slow:
+                self.scene.update(frame)
             for c in clients:
                 c.update(frame)
         self.refreshes += 1

@@ -96,16 +96,9 @@ class Displays:
             self._last[key] = value
             setattr(handle, attr, value)
 
-    def update(self, frame: Frame, backend: str) -> None:
+    def update(self, frame: Frame, backend: str, *, panels: bool = True) -> None:
+        """Charts, banner and probe every time; the text panels when ``panels``."""
         t = frame.latest.get("t_s")
-        stage_name = frame.stages[frame.stage].name if frame.stages else "—"
-        self._set(
-            "status",
-            self.status,
-            "content",
-            f"**{frame.state}** · stage {frame.stage + 1}/{len(frame.stages)} "
-            f"`{stage_name}` · t = {fmt(t, 2, ' s')}",
-        )
         alarm = alarm_text(frame)
         banner = (
             ""
@@ -119,12 +112,6 @@ class Displays:
         self._set("banner_visible", self.banner, "visible", alarm is not None)
         self.force.data = _chart_data(frame, FORCE_SERIES)
         self.position.data = _chart_data(frame, POSITION_SERIES)
-        self._set("stages", self.stages, "content", stage_list(frame))
-        self._set("estimator", self.estimator, "content", estimator_panel(frame))
-        self._set("ilc", self.ilc, "content", ilc_panel(frame))
-        self._set("loop", self.loop, "content", loop_panel(frame))
-        self._set("backend", self.backend, "content", backend_panel(frame, backend))
-        self._set("events", self.events, "content", event_list(frame))
         if t is not None:
             wall = (
                 ""
@@ -135,6 +122,25 @@ class Displays:
                 f'<span data-stagectl="sample" data-t-s="{t:.3f}" {wall}'
                 f'style="font-size:10px;color:#888">sample t = {fmt(t, 3, " s")}</span>'
             )
+        self._set("state", self.status, "content", status_line(frame))
+        if not panels:
+            return
+        self._set("stages", self.stages, "content", stage_list(frame))
+        self._set("estimator", self.estimator, "content", estimator_panel(frame))
+        self._set("ilc", self.ilc, "content", ilc_panel(frame))
+        self._set("loop", self.loop, "content", loop_panel(frame))
+        self._set("backend", self.backend, "content", backend_panel(frame, backend))
+        self._set("events", self.events, "content", event_list(frame))
+
+
+def status_line(frame: Frame) -> str:
+    """State and stage; the run time in whole seconds (it changes once a second)."""
+    t = frame.latest.get("t_s")
+    name = frame.stages[frame.stage].name if frame.stages else "—"
+    return (
+        f"**{frame.state}** · stage {frame.stage + 1}/{len(frame.stages)} `{name}`"
+        f" · t = {fmt(t, 0, ' s')}"
+    )
 
 
 def alarm_text(frame: Frame) -> str | None:

@@ -22,6 +22,7 @@ TOOL_LENGTH = 0.6
 TOOL_TRAVEL_SHOWN = 1.5  # units above the surface; further away the tool is drawn here
 ARROW_FULL = 0.5  # arrow length at f = f_d
 ARROW_OFFSET = 0.09  # beside the tool, so the tool does not hide it
+VISIBLE = 0.004  # scene units: about a pixel in the default view; smaller moves are not sent
 
 
 class StageGeometry(NamedTuple):
@@ -114,6 +115,18 @@ class StageScene:
             position=(centre, -0.4, -0.25),
         )
         self._surface_points = -1
+        self._sent: dict[str, tuple[float, ...]] = {}
+        self._label = ""
+
+    def _changed(self, key: str, value: tuple[float, ...], tolerance: float) -> bool:
+        """Whether ``value`` moved visibly since it was last sent (each send redraws)."""
+        last = self._sent.get(key)
+        if last is not None and all(
+            abs(a - b) <= tolerance for a, b in zip(value, last, strict=True)
+        ):
+            return False
+        self._sent[key] = value
+        return True
 
     def update(self, frame: Frame) -> None:
         latest = frame.latest
@@ -124,26 +137,33 @@ class StageScene:
         feed = latest.get("feed_position_mm", 0.0)
         force = latest.get("force_n", math.nan)
         desired = latest.get("force_desired_n", math.nan)
-        if math.isfinite(feed):
+        if math.isfinite(feed) and self._changed("plate", (-feed * X_UNITS_PER_MM,), VISIBLE):
             self.plate.position = (-feed * X_UNITS_PER_MM, 0.0, 0.0)
-        tip = g.z(x) if math.isfinite(x) else TOOL_TRAVEL_SHOWN
-        tip = min(tip, TOOL_TRAVEL_SHOWN)
-        self.tool.position = (0.0, 0.0, tip + TOOL_LENGTH / 2)
-        in_contact = latest.get("in_contact", 0.0) > 0.5
-        self.contact.visible = in_contact
-        if in_contact:
+        tip = min(g.z(x) if math.isfinite(x) else TOOL_TRAVEL_SHOWN, TOOL_TRAVEL_SHOWN)
+        if self._changed("tip", (tip,), VISIBLE):
+            self.tool.position = (0.0, 0.0, tip + TOOL_LENGTH / 2)
             self.contact.position = (0.0, 0.0, tip)
+            self.label.position = (ARROW_OFFSET + 0.05, 0.0, tip + 0.3)
+        in_contact = latest.get("in_contact", 0.0) > 0.5
+        if self._changed("contact", (float(in_contact),), 0.0):
+            self.contact.visible = in_contact
         ref = desired if math.isfinite(desired) and desired > 0 else g.force_ref_n
         length = ARROW_FULL * min(2.0, max(0.0, force / ref)) if math.isfinite(force) else 0.0
-        self.arrow.visible = length > 1e-3
-        if length > 1e-3:
-            self.arrow.points = np.array(
-                [[[ARROW_OFFSET, 0.0, tip + length], [ARROW_OFFSET, 0.0, tip]]],
-                dtype=np.float32,
-            )
-            self.arrow.colors = np.array([error_colour(force, desired)], dtype=np.uint8)
-        self.label.text = f"f = {fmt(force, 2, ' N')}  x = {fmt(x, 4, ' mm')}"
-        self.label.position = (ARROW_OFFSET + 0.05, 0.0, tip + 0.3)
+        colour = error_colour(force, desired)
+        moved = self._changed("arrow", (tip, length), VISIBLE)
+        recoloured = self._changed("colour", colour, 8.0)
+        if moved or recoloured:
+            self.arrow.visible = length > VISIBLE
+            if length > VISIBLE:
+                self.arrow.points = np.array(
+                    [[[ARROW_OFFSET, 0.0, tip + length], [ARROW_OFFSET, 0.0, tip]]],
+                    dtype=np.float32,
+                )
+                self.arrow.colors = np.array([colour], dtype=np.uint8)
+        text = f"f = {fmt(force, 1, ' N')}  x = {fmt(x, 4, ' mm')}"
+        if text != self._label:
+            self._label = text
+            self.label.text = text
         pts = frame.surface
         if pts.shape[0] >= 2 and pts.shape[0] != self._surface_points:
             self._surface_points = pts.shape[0]
