@@ -46,13 +46,16 @@ CHROMIUM_ARGS = [
 TOKEN = "benchmark-token-0123456789abcdef"
 
 
-def _start(tmp: Path, minutes: float) -> tuple[subprocess.Popen[bytes], str, str, Path]:
+def _start(
+    tmp: Path, minutes: float, scene_hz: float
+) -> tuple[subprocess.Popen[bytes], str, str, Path]:
     from conftest import write_toml
     from stage_support import live_demo
 
     data = live_demo(tmp / "runs", 60.0 * minutes, autostart=True)
     data["daemon"]["record_lateness"] = True
     data["web"]["token"] = TOKEN
+    data["web"]["scene_hz"] = scene_hz
     cfg = write_toml(tmp / "bench.toml", data)
     log = tmp / "serve.log"
     proc = subprocess.Popen(
@@ -84,6 +87,7 @@ def _run_time(api: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--phase-s", type=float, default=60.0, help="seconds per phase")
+    parser.add_argument("--scene-hz", type=float, default=5.0, help="web.scene_hz (default 5)")
     parser.add_argument(
         "--pin-browser",
         action="store_true",
@@ -96,7 +100,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         minutes = (len(phases) * args.phase_s + 60) / 60 / 4  # per stage; the run outlasts us
-        proc, dash, api, runs = _start(tmp, minutes)
+        proc, dash, api, runs = _start(tmp, minutes, args.scene_hz)
         cpus = sorted(os.sched_getaffinity(0))
         if args.pin_browser and len(cpus) > 1:  # chromium inherits this: off the control CPU
             os.sched_setaffinity(0, set(cpus[:-1]))

@@ -11,6 +11,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
+from conftest import run_cli
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
@@ -44,7 +45,7 @@ def _until(client: httpx.Client, state: str, timeout: float = 10.0) -> dict:  # 
 
 
 def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: ignore[no-untyped-def]
-    client, rt, _ = api
+    client, rt, base = api
     auth = {"Authorization": f"Bearer {TOKEN}"}
     assert client.get("/api/status").json()["state"] == "IDLE"
     assert client.get("/api/config").json()["run"]["name"] == "paper-fig8"
@@ -73,6 +74,17 @@ def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: i
     while client.get("/api/status").json()["stages"][1]["ilc"] and time.monotonic() < deadline:
         time.sleep(0.02)
     assert client.get("/api/status").json()["stages"][1]["ilc"] is False
+    health = client.get("/api/status").json()["backend_health"]
+    assert health["drive_fault_code"] == 0 and "active_sensor_dropout" in health
+    # the shell client: stage numbers from 1, recorded as source "cli"
+    ctl = ("ctl", "--url", base, "--token", TOKEN)
+    r = run_cli(*ctl, "force", "3", "18.5")
+    assert r.returncode == 0, r.stderr
+    assert client.get("/api/status").json()["stages"][2]["force_desired_n"] == 18.5
+    r = run_cli("ctl", "--url", base, "--token", "wrong-token", "estop")
+    assert r.returncode == 1 and "refused the token" in r.stderr
+    r = run_cli(*ctl, "force", "3", "-1")
+    assert r.returncode == 1 and "force_desired_n" in r.stderr
     assert client.post("/api/estop", headers=auth).status_code == 200
     _until(client, "ESTOP")
     r = client.post("/api/stages/1/ilc", headers=auth, json={"enabled": True})
@@ -91,6 +103,7 @@ def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: i
     log = read_run(rt.recorder.paths[0])
     ops = [(e["name"], e["source"]) for e in log.events if e["kind"] == "operator"]
     assert ("set_ilc", "api") in ops and ("estop", "api") in ops and ("start", "api") in ops
+    assert ("set_force", "cli") in ops
 
 
 def test_websocket_streams_live_telemetry(api) -> None:  # type: ignore[no-untyped-def]

@@ -1,4 +1,4 @@
-"""Command line: ``stagectl sim``, ``report``, ``serve``, ``replay`` and ``recover``.
+"""Command line: ``stagectl sim``, ``report``, ``serve``, ``replay``, ``ctl``, ``recover``.
 
 Bad input never produces a traceback: config errors print one line naming the
 field and exit 2; unreadable recordings print one line and exit 2.
@@ -141,6 +141,18 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return serve_replay(args.run, args.host, args.port)
 
 
+def cmd_ctl(args: argparse.Namespace) -> int:
+    from stagectl.web.ctl import CtlError, request, summary
+
+    try:
+        answer = request(args)
+    except CtlError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    print(summary(answer))
+    return EXIT_OK
+
+
 def cmd_recover(args: argparse.Namespace) -> int:
     from stagectl.recording.recover import recover
 
@@ -183,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
     rpl.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
     rpl.add_argument("--port", type=int, default=8080, help="dashboard port (0: any free)")
     rpl.set_defaults(func=cmd_replay)
+
+    from stagectl.web.ctl import add_parser as add_ctl
+
+    add_ctl(sub).set_defaults(func=cmd_ctl)
 
     rec = sub.add_parser("recover", help="rewrite a cut MCAP into a valid one")
     rec.add_argument("run", help="cut MCAP file")

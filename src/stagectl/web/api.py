@@ -14,7 +14,15 @@ import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import (
+    Depends,
+    FastAPI,
+    Header,
+    HTTPException,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+)
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -51,6 +59,18 @@ class Ok(BaseModel):
     state: str
 
 
+def _caller(
+    x_stagectl_source: Annotated[
+        Literal["api", "cli"] | None,
+        Header(description="who sends the command, for the run's log: `stagectl ctl` says cli"),
+    ] = None,
+) -> Source:
+    return Source.CLI if x_stagectl_source == "cli" else Source.API
+
+
+Caller = Annotated[Source, Depends(_caller)]
+
+
 def create_app(bridge: StageBridge, runs_dir: Path, token: str) -> FastAPI:
     app = FastAPI(title="stagectl", version=__version__)
     runs_root = runs_dir.resolve()
@@ -63,9 +83,9 @@ def create_app(bridge: StageBridge, runs_dir: Path, token: str) -> FastAPI:
 
     write = [Depends(authorised)]
 
-    def run(action: Any, *args: Any) -> Ok:
+    def run(action: Any, *args: Any, source: Source = Source.API) -> Ok:
         try:
-            action(*args, source=Source.API)
+            action(*args, source=source)
         except CommandRejected as exc:
             raise HTTPException(409, str(exc)) from None
         return Ok(state=str(bridge.status()["state"]))
@@ -109,40 +129,40 @@ def create_app(bridge: StageBridge, runs_dir: Path, token: str) -> FastAPI:
         )
 
     @app.post("/api/start", dependencies=write)
-    def start(body: StartBody | None = None) -> Ok:
-        return run(bridge.start, None if body is None else body.recipe)
+    def start(caller: Caller, body: StartBody | None = None) -> Ok:
+        return run(bridge.start, None if body is None else body.recipe, source=caller)
 
     @app.post("/api/pause", dependencies=write)
-    def pause() -> Ok:
-        return run(bridge.pause)
+    def pause(caller: Caller) -> Ok:
+        return run(bridge.pause, source=caller)
 
     @app.post("/api/resume", dependencies=write)
-    def resume() -> Ok:
-        return run(bridge.resume)
+    def resume(caller: Caller) -> Ok:
+        return run(bridge.resume, source=caller)
 
     @app.post("/api/stop", dependencies=write)
-    def stop() -> Ok:
-        return run(bridge.stop)
+    def stop(caller: Caller) -> Ok:
+        return run(bridge.stop, source=caller)
 
     @app.post("/api/estop", dependencies=write)
-    def estop() -> Ok:
-        return run(bridge.estop)
+    def estop(caller: Caller) -> Ok:
+        return run(bridge.estop, source=caller)
 
     @app.post("/api/reset", dependencies=write)
-    def reset() -> Ok:
-        return run(bridge.reset_fault)
+    def reset(caller: Caller) -> Ok:
+        return run(bridge.reset_fault, source=caller)
 
     @app.post("/api/stages/{index}/ilc", dependencies=write)
-    def set_ilc(index: int, body: IlcBody) -> Ok:
-        return run(bridge.set_ilc, stage_index(index), body.enabled)
+    def set_ilc(index: int, body: IlcBody, caller: Caller) -> Ok:
+        return run(bridge.set_ilc, stage_index(index), body.enabled, source=caller)
 
     @app.post("/api/stages/{index}/generator", dependencies=write)
-    def set_generator(index: int, body: GeneratorBody) -> Ok:
-        return run(bridge.set_generator, stage_index(index), body.generator)
+    def set_generator(index: int, body: GeneratorBody, caller: Caller) -> Ok:
+        return run(bridge.set_generator, stage_index(index), body.generator, source=caller)
 
     @app.post("/api/stages/{index}/force", dependencies=write)
-    def set_force(index: int, body: ForceBody) -> Ok:
-        return run(bridge.set_force, stage_index(index), body.force_desired_n)
+    def set_force(index: int, body: ForceBody, caller: Caller) -> Ok:
+        return run(bridge.set_force, stage_index(index), body.force_desired_n, source=caller)
 
     @app.websocket("/api/telemetry")
     async def telemetry(ws: WebSocket) -> None:

@@ -65,7 +65,7 @@ def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
     api = WebServer(runtime.bridge, runtime.runs_dir, web.host, web.api_port, web.token)
     api.start()
     try:
-        dashboard = live_dashboard(runtime.bridge, web.host, web.port, api.token)
+        dashboard = live_dashboard(runtime.bridge, web.host, web.port, api.token, web.scene_hz)
     except Exception:
         api.stop()
         raise
@@ -82,7 +82,9 @@ def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
     return stop
 
 
-def live_dashboard(bridge: StageBridge, host: str, port: int, token: str) -> Dashboard:
+def live_dashboard(
+    bridge: StageBridge, host: str, port: int, token: str, scene_hz: float = 5.0
+) -> Dashboard:
     cfg = bridge.cfg
     return Dashboard(
         LiveFeed(bridge),
@@ -94,6 +96,7 @@ def live_dashboard(bridge: StageBridge, host: str, port: int, token: str) -> Das
         actions=bridge,
         token=token,
         injections=INJECTIONS if cfg.driver.backend == "sim" else (),
+        scene_hz=scene_hz,
     )
 
 

@@ -22,12 +22,13 @@ from stagectl.web.dashboard.displays import Displays
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.scene import StageGeometry, StageScene
 
-REFRESH_HZ = 25.0
-#: The charts follow every refresh. Text panels re-render as markdown and the
-#: 3D view redraws the whole canvas at every change (in software, on a machine
-#: without a GPU: ~0.1 s of CPU per frame at 1600×1100, measured), so both
-#: follow at 5 Hz, which is as fast as anyone reads a number.
-SLOW_EVERY = 5
+REFRESH_HZ = 20.0
+#: The charts follow every refresh. Text panels re-render as markdown, so they
+#: follow at 5 Hz, as fast as anyone reads a number. The 3D view follows at
+#: ``scene_hz``: each change makes viser's client draw continuously for 250 ms,
+#: which a browser without a GPU does in software (~0.5 s of CPU per change at
+#: 1600×1100, measured).
+PANEL_EVERY = 5
 log = logging.getLogger("stagectl.dashboard")
 
 
@@ -54,8 +55,10 @@ class Dashboard:
         actions: Actions | None = None,
         token: str | None = None,
         injections: tuple[str, ...] = (),
+        scene_hz: float = 5.0,
     ) -> None:
         self.feed = feed
+        self._scene_every = max(1, round(REFRESH_HZ / scene_hz))
         self.backend = backend
         self.actions = actions
         self.token = token
@@ -67,7 +70,8 @@ class Dashboard:
             self.server.stop()
             raise DashboardError(f"the dashboard's port {port} on {host} is in use")
         gui = self.server.gui
-        gui.configure_theme(show_share_button=False, control_layout="fixed", control_width="large")
+        gui.configure_theme(show_share_button=False, control_width="large")
+        gui.main_panel.dock_right()
         self._lock = threading.Lock()
         self._frame = feed.frame()
         self.displays = Displays(gui, title, feed.live)
@@ -115,12 +119,13 @@ class Dashboard:
             self._frame = frame
             clients = list(self.clients.values())
         with self.server.atomic():
-            slow = self.refreshes % SLOW_EVERY == 0
-            self.displays.update(frame, self.backend, panels=slow)
-            if slow:
+            n = self.refreshes
+            self.displays.update(frame, self.backend, panels=n % PANEL_EVERY == 0)
+            if n % self._scene_every == 0:
                 self.scene.update(frame)
             for c in clients:
                 c.update(frame)
+        self.server.flush()  # do not wait for viser's 16 ms send window
         self.refreshes += 1
 
     def _run(self) -> None:

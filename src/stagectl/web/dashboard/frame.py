@@ -25,7 +25,7 @@ CHART_COLUMNS = ("t_s", *FORCE_SERIES, *POSITION_SERIES)
 WINDOW_S = 10.0
 #: Buckets per chart: each contributes its min and max, so a one-tick force
 #: spike still shows at any zoom, and a frame stays a few kB per series.
-CHART_BUCKETS = 300
+CHART_BUCKETS = 200
 
 
 @dataclass

@@ -14,7 +14,6 @@ from typing import NamedTuple
 import numpy as np
 import viser
 
-from stagectl.web.dashboard.displays import fmt
 from stagectl.web.dashboard.frame import Frame
 
 X_UNITS_PER_MM = 0.01  # 100 mm of plate = 1 unit
@@ -108,7 +107,9 @@ class StageScene:
             head_radius=0.03,
             head_length=0.06,
         )
-        self.label = scene.add_label("/force_label", "", position=(0.08, 0.0, 0.4))
+        # The label names the arrow; the numbers are in the panels. A label that
+        # changed with f would make every refresh a redraw.
+        self.label = scene.add_label("/force_label", "force", position=(0.08, 0.0, 0.4))
         scene.add_label(
             "/scale_note",
             f"Z ×{g.z_units_per_mm / X_UNITS_PER_MM:,.0f} against X",
@@ -116,7 +117,6 @@ class StageScene:
         )
         self._surface_points = -1
         self._sent: dict[str, tuple[float, ...]] = {}
-        self._label = ""
 
     def _changed(self, key: str, value: tuple[float, ...], tolerance: float) -> bool:
         """Whether ``value`` moved visibly since it was last sent (each send redraws)."""
@@ -160,10 +160,6 @@ class StageScene:
                     dtype=np.float32,
                 )
                 self.arrow.colors = np.array([colour], dtype=np.uint8)
-        text = f"f = {fmt(force, 1, ' N')}  x = {fmt(x, 4, ' mm')}"
-        if text != self._label:
-            self._label = text
-            self.label.text = text
         pts = frame.surface
         if pts.shape[0] >= 2 and pts.shape[0] != self._surface_points:
             self._surface_points = pts.shape[0]

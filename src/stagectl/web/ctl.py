@@ -1,0 +1,110 @@
+"""`stagectl ctl`: operate a running daemon from a shell, through its HTTP API.
+
+Stages are numbered from 1, as the dashboard shows them. The token comes from
+``--token`` or ``STAGECTL_TOKEN``. Every command is recorded in the run's
+MCAP with source ``cli``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import urllib.error
+import urllib.request
+from typing import Any
+
+DEFAULT_URL = "http://127.0.0.1:8081"
+SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset")
+
+
+class CtlError(Exception):
+    """The daemon could not be reached, or refused the command (the message says why)."""
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    ctl: argparse.ArgumentParser = sub.add_parser(
+        "ctl", help="operate a running daemon through its HTTP API"
+    )
+    ctl.add_argument(
+        "--url", default=os.environ.get("STAGECTL_URL", DEFAULT_URL), help="the daemon's API"
+    )
+    ctl.add_argument(
+        "--token", default=os.environ.get("STAGECTL_TOKEN"), help="write token (STAGECTL_TOKEN)"
+    )
+    actions = ctl.add_subparsers(dest="action", required=True)
+    actions.add_parser("status", help="state, stage and fault as JSON")
+    helps = {
+        "start": "start the recipe",
+        "pause": "pause the run (the tool holds)",
+        "resume": "resume a paused run",
+        "stop": "stop the run: retract",
+        "estop": "emergency stop",
+        "reset": "reset a latched fault or e-stop",
+    }
+    for name in SIMPLE:
+        actions.add_parser(name, help=helps[name])
+    ilc = actions.add_parser("ilc", help="switch ILC of a stage")
+    ilc.add_argument("stage", type=int, help="stage number, from 1")
+    ilc.add_argument("value", choices=("on", "off"))
+    gen = actions.add_parser("generator", help="choose a stage's reference generator")
+    gen.add_argument("stage", type=int)
+    gen.add_argument("value", choices=("fixed", "adaptive"))
+    force = actions.add_parser("force", help="set a stage's desired force f_d in N")
+    force.add_argument("stage", type=int)
+    force.add_argument("value", type=float)
+    return ctl
+
+
+def request(args: argparse.Namespace) -> dict[str, Any]:
+    """Send the command; returns the daemon's answer or raises CtlError with its reason."""
+    headers = {"X-Stagectl-Source": "cli"}
+    if args.token:
+        headers["Authorization"] = f"Bearer {args.token}"
+    if args.action == "status":
+        method, path, body = "GET", "/api/status", None
+    elif args.action in SIMPLE:
+        method, path, body = "POST", f"/api/{args.action}", None
+    else:
+        path = f"/api/stages/{args.stage - 1}/{args.action}"
+        key = {"ilc": "enabled", "generator": "generator", "force": "force_desired_n"}
+        value = args.value == "on" if args.action == "ilc" else args.value
+        method, body = "POST", {key[args.action]: value}
+    data = None if body is None else json.dumps(body).encode()
+    if data is not None:
+        headers["Content-Type"] = "application/json"
+    req = urllib.request.Request(args.url + path, data=data, headers=headers, method=method)
+    try:
+        with urllib.request.urlopen(req, timeout=10.0) as r:
+            status, raw = r.status, r.read()
+    except urllib.error.HTTPError as exc:
+        status, raw = exc.code, exc.read()
+    except (urllib.error.URLError, OSError) as exc:
+        raise CtlError(f"no daemon answering at {args.url} ({exc})") from None
+    try:
+        answer: dict[str, Any] = json.loads(raw)
+    except ValueError:
+        answer = {"detail": raw.decode(errors="replace")}
+    if status == 401:
+        raise CtlError("the daemon refused the token (pass --token or set STAGECTL_TOKEN)")
+    if status >= 400:
+        raise CtlError(f"refused ({status}): {_detail(answer)}")
+    return answer
+
+
+def _detail(answer: dict[str, Any]) -> str:
+    detail = answer.get("detail", answer)
+    if isinstance(detail, list):  # pydantic's list of problems
+        return "; ".join(f"{'.'.join(map(str, d.get('loc', [])))}: {d.get('msg')}" for d in detail)
+    return str(detail)
+
+
+def summary(answer: dict[str, Any]) -> str:
+    if "stages" not in answer:
+        return json.dumps(answer)
+    keep = ("recipe", "backend", "state", "fault", "stage", "run_active")
+    out = {k: answer.get(k) for k in keep}
+    out["stages"] = [
+        {k: s[k] for k in ("name", "force_desired_n", "generator", "ilc")} for s in answer["stages"]
+    ]
+    return json.dumps(out, indent=2)
