@@ -9,10 +9,11 @@ lateness with 0, 1 and 3 browsers connected, all in one run of `stagectl serve`.
 - Loop lateness comes from the run's own MCAP: the daemon records every tick's
   lateness (``daemon.record_lateness``), split here by phase.
 
-Phases run 0 → 1 → 3 → 0 clients, so drift over the run shows as a difference
-between the two 0-client phases. Chromium runs wherever the OS puts it, as a
-browser on an operator's machine would (``--pin-browser`` keeps it off the
-control process's CPU instead).
+Phases run (0 → 1 → 3 clients) × ``--rounds``, then 0 again: this VM is
+shared and its noise comes in bursts, so each client count is judged by the
+median over its phases, and the spread is printed with it. Chromium runs
+wherever the OS puts it (``--pin-browser`` keeps it off the control
+process's CPU instead).
 Goal: latency p99 ≤ 100 ms; loop p99 with 3 clients ≤ 1.1× with none.
 """
 
@@ -28,6 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -84,9 +86,25 @@ def _run_time(api: str) -> float:
     return float(tel["t_s"])
 
 
+def _catch_up(page: Any, timeout_s: float = 60.0) -> float:
+    """Wait until a new page shows samples within 150 ms (median of the last 10).
+
+    A page that has just loaded is busy for seconds and the refreshes sent
+    meanwhile queue up in it; that start-up backlog is reported, not counted.
+    """
+    start = time.monotonic()
+    while time.monotonic() - start < timeout_s:
+        recent = page.evaluate("window.__stagectlLatency.slice(-10)")
+        if len(recent) == 10 and float(np.median(recent)) < 150.0:
+            break
+        time.sleep(0.25)
+    return time.monotonic() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--phase-s", type=float, default=60.0, help="seconds per phase")
+    parser.add_argument("--phase-s", type=float, default=30.0, help="seconds per phase")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of 0, 1, 3 clients")
     parser.add_argument("--scene-hz", type=float, default=5.0, help="web.scene_hz (default 5)")
     parser.add_argument(
         "--pin-browser",
@@ -96,16 +114,17 @@ def main() -> None:
     args = parser.parse_args()
     from playwright.sync_api import sync_playwright
 
-    phases = (0, 1, 3, 0)
+    phases = (0, 1, 3) * args.rounds + (0,)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        minutes = (len(phases) * args.phase_s + 60) / 60 / 4  # per stage; the run outlasts us
+        # each of the 4 stages lasts the whole benchmark: the run outlasts the phases
+        minutes = len(phases) * (args.phase_s + 30) / 60
         proc, dash, api, runs = _start(tmp, minutes, args.scene_hz)
         cpus = sorted(os.sched_getaffinity(0))
         if args.pin_browser and len(cpus) > 1:  # chromium inherits this: off the control CPU
             os.sched_setaffinity(0, set(cpus[:-1]))
         bounds: list[tuple[int, float, float]] = []
-        latencies: dict[int, list[float]] = {}
+        latencies: list[list[float]] = []  # per phase
         with sync_playwright() as p:
             browser = p.chromium.launch(
                 executable_path="/usr/bin/chromium", headless=True, args=CHROMIUM_ARGS
@@ -120,16 +139,17 @@ def main() -> None:
                     page.wait_for_selector("[data-stagectl=sample]", timeout=30_000)
                     page.evaluate(PROBE_JS)
                     pages.append(page)
-                time.sleep(2.0)  # let connections settle before the phase counts
+                caught_up_s = [_catch_up(page) for page in pages]
+                if caught_up_s:
+                    print(f"  {n} page(s) caught up with the stream after {max(caught_up_s):.1f} s")
                 for page in pages:
                     page.evaluate("window.__stagectlLatency.length = 0")
                 t0 = _run_time(api)
                 time.sleep(args.phase_s)
                 t1 = _run_time(api)
                 bounds.append((n, t0, t1))
-                if pages:
-                    lat = [v for page in pages for v in page.evaluate("window.__stagectlLatency")]
-                    latencies.setdefault(n, []).extend(lat)
+                lat = [v for page in pages for v in page.evaluate("window.__stagectlLatency")]
+                latencies.append(lat)
             for page in pages:
                 page.close()
             browser.close()
@@ -139,38 +159,40 @@ def main() -> None:
         from stagectl.recording.reader import read_run
 
         stats = read_run(files[-1]).topics["/loop/stats"]
-    per_phase = []
+    loop_p99: dict[int, list[float]] = {}
+    lat_p99: dict[int, list[float]] = {}
+    lat_all: dict[int, list[float]] = {}
     for i, (n, t0, t1) in enumerate(bounds):
         late = np.concatenate([np.asarray(s["lateness_us"]) for s in stats if t0 <= s["t_s"] <= t1])
         p50, p99 = np.percentile(late, [50, 99])
-        per_phase.append((i, n, p50, p99, float(late.max()), late.size))
-        print(
+        loop_p99.setdefault(n, []).append(float(p99))
+        line = (
             f"phase {i}: {n} client(s), {late.size} ticks: loop lateness p50 {p50:.1f} µs,"
             f" p99 {p99:.1f} µs, max {late.max():.0f} µs"
         )
-    for n, values in sorted(latencies.items()):
-        a = np.asarray(values)
-        p50, p99 = np.percentile(a, [50, 99])
-        print(
-            f"sample-to-browser latency, {n} client(s): {a.size} updates, p50 {p50:.1f} ms,"
-            f" p99 {p99:.1f} ms, max {a.max():.1f} ms"
-        )
-    zero = [r[3] for r in per_phase if r[1] == 0]
-    three = [r[3] for r in per_phase if r[1] == 3]
-    ratio = three[0] / min(zero)
-    print(
-        f"loop p99 with 3 clients / with none: {ratio:.2f} (against the better 0-client phase;"
-        f" against the first: {three[0] / zero[0]:.2f}); goal ≤ 1.1"
-    )
-    all_lat = np.concatenate([np.asarray(v) for v in latencies.values()])
-    print(
-        json.dumps(
-            {
-                "latency_p99_ms": float(np.percentile(all_lat, 99)),
-                "loop_p99_ratio_3_vs_0": ratio,
-            }
-        )
-    )
+        if latencies[i]:
+            a = np.asarray(latencies[i])
+            lp50, lp99 = np.percentile(a, [50, 99])
+            lat_p99.setdefault(n, []).append(float(lp99))
+            lat_all.setdefault(n, []).extend(latencies[i])
+            line += f"; sample-to-browser {a.size} updates, p50 {lp50:.1f} ms, p99 {lp99:.1f} ms"
+        print(line)
+    print("-- medians over phases (min–max)")
+    for n in sorted(loop_p99):
+        v = loop_p99[n]
+        text = f"{n} client(s): loop p99 {np.median(v):.1f} µs ({min(v):.1f}–{max(v):.1f})"
+        if n in lat_p99:
+            w = lat_p99[n]
+            pooled = np.percentile(lat_all[n], [50, 99])
+            text += (
+                f"; latency p99 {np.median(w):.1f} ms ({min(w):.1f}–{max(w):.1f}),"
+                f" pooled p50 {pooled[0]:.1f} / p99 {pooled[1]:.1f} ms"
+            )
+        print(text)
+    ratio = float(np.median(loop_p99[3]) / np.median(loop_p99[0]))
+    print(f"loop p99 with 3 clients / with none (medians): {ratio:.2f}; goal ≤ 1.1")
+    worst_latency = float(np.median(lat_p99[3]))
+    print(json.dumps({"latency_p99_ms_3_clients": worst_latency, "loop_p99_ratio_3_vs_0": ratio}))
 
 
 if __name__ == "__main__":
