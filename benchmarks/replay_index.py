@@ -23,10 +23,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 _MEASURE = r"""
-import json, resource, sys, time
+import json, sys, time
 import numpy as np
+def hwm_mb():  # this process's peak RSS (VmHWM starts afresh at exec; ru_maxrss does not)
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
 path, what = sys.argv[1], sys.argv[2]
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+import stagectl.recording.reader, stagectl.recording.index
+before = hwm_mb()
 t = time.perf_counter()
 out = {}
 if what == "read_run":
@@ -49,8 +54,8 @@ else:
     out["window_cold_ms"] = 1e3 * float(np.median(cold))
     out["window_warm_ms"] = 1e3 * float(np.median(warm))
 out["wall_s"] = time.perf_counter() - t
-out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-out["rss_before_mb"] = before / 1024
+out["peak_rss_mb"] = hwm_mb()
+out["rss_before_mb"] = before
 print(json.dumps(out))
 """
 

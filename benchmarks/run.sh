@@ -8,3 +8,7 @@ echo "== real-time factor (issue #2)"
 "$py" benchmarks/realtime_factor.py "$@"
 echo "== control-loop timing, daemon vs bare loop (issue #3); --minutes to shorten"
 "$py" benchmarks/daemon_timing.py --minutes "${MINUTES:-10}"
+echo "== replay of an hour at 1 kHz: index vs loading the file (issue #4)"
+"$py" benchmarks/replay_index.py --minutes "${REPLAY_MINUTES:-60}"
+echo "== dashboard: sample-to-browser latency, loop lateness with 0/1/3 browsers (issue #4)"
+"$py" benchmarks/dashboard_latency.py
