@@ -219,7 +219,17 @@ def test_replay_follows_the_slider(
 ) -> None:
     log = open(tmp_path / "replay.log", "w")  # noqa: SIM115
     proc = subprocess.Popen(
-        [sys.executable, "-m", "stagectl", "replay", str(recording), "--port", "0"],
+        [
+            sys.executable,
+            "-m",
+            "stagectl",
+            "replay",
+            str(recording),
+            "--port",
+            "0",
+            "--scene-hz",
+            "1",
+        ],
         stdout=log,
         stderr=subprocess.STDOUT,
     )

@@ -138,7 +138,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from stagectl.web.server import serve_replay
 
-    return serve_replay(args.run, args.host, args.port)
+    return serve_replay(args.run, args.host, args.port, scene_hz=args.scene_hz)
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
@@ -194,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     rpl.add_argument("run", help="MCAP file (a cut one too)")
     rpl.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
     rpl.add_argument("--port", type=int, default=8080, help="dashboard port (0: any free)")
+    rpl.add_argument(
+        "--scene-hz", type=float, default=5.0, help="3D view updates per second (1 without a GPU)"
+    )
     rpl.set_defaults(func=cmd_replay)
 
     from stagectl.web.ctl import add_parser as add_ctl

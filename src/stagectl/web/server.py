@@ -100,7 +100,14 @@ def live_dashboard(
     )
 
 
-def serve_replay(path: str, host: str, port: int, say: Callable[[str], None] = print) -> int:
+def serve_replay(
+    path: str,
+    host: str,
+    port: int,
+    say: Callable[[str], None] = print,
+    *,
+    scene_hz: float = 5.0,
+) -> int:
     """`stagectl replay`: the dashboard over a recording, until Ctrl-C or SIGTERM."""
     started = time.monotonic()
     index = RunIndex.build(path)
@@ -121,6 +128,7 @@ def serve_replay(path: str, host: str, port: int, say: Callable[[str], None] = p
         config=config,
         host=host,
         port=port,
+        scene_hz=scene_hz,
     )
     dashboard.start()
     say(f"replay dashboard: http://{host}:{dashboard.port}/ (Ctrl-C to stop)")
