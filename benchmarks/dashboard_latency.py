@@ -107,6 +107,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="rounds of 0, 1, 3 clients")
     parser.add_argument("--scene-hz", type=float, default=5.0, help="web.scene_hz (default 5)")
     parser.add_argument(
+        "--no-3d", action="store_true", help="each browser switches its 3D view off"
+    )
+    parser.add_argument(
         "--pin-browser",
         action="store_true",
         help="keep Chromium off the control process's CPU (default: wherever the OS puts it)",
@@ -137,6 +140,8 @@ def main() -> None:
                     page = browser.new_page(viewport={"width": 1400, "height": 1000})
                     page.goto(dash)
                     page.wait_for_selector("[data-stagectl=sample]", timeout=30_000)
+                    if args.no_3d:
+                        page.get_by_label("3D view").uncheck()
                     page.evaluate(PROBE_JS)
                     pages.append(page)
                 caught_up_s = [_catch_up(page) for page in pages]

@@ -179,6 +179,12 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: 
     expect(page.get_by_role("button", name="Stop", exact=True)).to_be_disabled()
     estop.click(force=True)  # a click on a disabled control does nothing
     page.get_by_label("ILC (stage 2)").click(force=True)
+    # The 3D view is display only: a viewer may switch it off (it saves a CPU without a GPU)
+    view = page.locator("canvas").first
+    before = view.screenshot()
+    page.get_by_label("3D view").uncheck()
+    time.sleep(1.0)
+    assert view.screenshot() != before
     unlock(page, "not-the-token-at-all")
     expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
     expect(estop).to_be_disabled()

@@ -78,7 +78,10 @@ class Dashboard:
         build = getattr(feed, "build_gui", None)
         if build is not None:
             build(gui)  # replay's timeline
-        self.scene = StageScene(self.server.scene, StageGeometry.from_config(config))
+        # One 3D view per browser, so that each can switch its own off: a browser
+        # without a GPU spends most of its CPU drawing it (see scene_hz above).
+        self.geometry = StageGeometry.from_config(config)
+        self.scenes: dict[int, StageScene] = {}
         self.clients: dict[int, ClientControls] = {}
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -102,27 +105,38 @@ class Dashboard:
     def _connect(self, client: viser.ClientHandle) -> None:
         client.camera.position = (0.9, -2.6, 1.3)
         client.camera.look_at = (0.2, 0.0, 0.1)
+        scene = StageScene(client.scene, self.geometry)
         with self._lock:
             controls = ClientControls(
                 client, self._frame, self.actions, self.token, self.injections
             )
+            controls.on_view_3d = scene.set_visible
             controls.update(self._frame)
+            scene.update(self._frame)
             self.clients[client.client_id] = controls
+            self.scenes[client.client_id] = scene
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self.clients.pop(client.client_id, None)
+            self.scenes.pop(client.client_id, None)
 
     def refresh(self) -> None:
         frame = self.feed.frame()
         with self._lock:
             self._frame = frame
             clients = list(self.clients.values())
+            scenes = [
+                scene
+                for cid, scene in self.scenes.items()
+                if cid in self.clients and self.clients[cid].view_3d
+            ]
         with self.server.atomic():
             n = self.refreshes
             self.displays.update(frame, self.backend, panels=n % PANEL_EVERY == 0)
             if n % self._scene_every == 0:
-                self.scene.update(frame)
+                for scene in scenes:
+                    scene.update(frame)
             for c in clients:
                 c.update(frame)
         self.server.flush()  # do not wait for viser's 16 ms send window

@@ -110,13 +110,25 @@ class StageScene:
         # The label names the arrow; the numbers are in the panels. A label that
         # changed with f would make every refresh a redraw.
         self.label = scene.add_label("/force_label", "force", position=(0.08, 0.0, 0.4))
-        scene.add_label(
+        note = scene.add_label(
             "/scale_note",
             f"Z ×{g.z_units_per_mm / X_UNITS_PER_MM:,.0f} against X",
             position=(centre, -0.4, -0.25),
         )
         self._surface_points = -1
+        self._nodes = [self.plate, self.tool, self.arrow, self.label, note]
         self._sent: dict[str, tuple[float, ...]] = {}
+
+    def set_visible(self, visible: bool) -> None:
+        """Show or hide the whole view (hidden, it costs the browser nothing)."""
+        for node in self._nodes:
+            node.visible = visible
+        if not visible:
+            self.contact.visible = False
+            self.surface.visible = False
+        else:
+            self.surface.visible = self._surface_points >= 2
+        self._sent.clear()  # shown again: send everything afresh
 
     def _changed(self, key: str, value: tuple[float, ...], tolerance: float) -> bool:
         """Whether ``value`` moved visibly since it was last sent (each send redraws)."""
