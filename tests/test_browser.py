@@ -95,6 +95,7 @@ def served(tmp_path: Path) -> Iterator[Served]:
 
 def open_page(browser: BrowserContext, url: str) -> Page:
     page = browser.new_page()
+    page.set_default_timeout(60_000)  # this VM draws WebGL in software: pages are slow
     page.goto(url)
     page.wait_for_selector("text=E-STOP", timeout=60_000)
     return page
@@ -197,7 +198,9 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: 
 
 def test_e_stop_in_the_browser_reaches_estop(browser: BrowserContext, served: Served) -> None:
     viewer = open_page(browser, served.dashboard)  # a second browser watches
+    viewer.get_by_label("3D view").uncheck()  # two software-drawn views would crowd the CPU
     page = open_page(browser, served.dashboard)
+    page.get_by_label("3D view").uncheck()
     unlock(page)
     expect(page.get_by_role("button", name="E-STOP")).to_be_enabled(timeout=10_000)
     page.get_by_role("button", name="E-STOP").click()
@@ -249,7 +252,7 @@ def test_replay_follows_the_slider(
         assert url, (tmp_path / "replay.log").read_text()
         page = open_page(browser, url)
         start = sample_t(page)
-        chart = page.locator("canvas").nth(1)
+        chart = page.locator(".uplot canvas").first  # the force chart
         before = chart.screenshot()
         slider = page.get_by_role("slider").first
         slider.focus()
