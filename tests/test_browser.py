@@ -223,6 +223,23 @@ def recording(tmp_path: Path) -> Path:
     return out
 
 
+def move_slider(page: Page, key: str, arrived: Any, timeout_s: float = 20.0) -> None:
+    """Press a key on the timeline's thumb until the page shows the new time.
+
+    The thumb re-renders as the cursor moves, which can take the focus away from
+    it on a slow machine, so the key is pressed again while waiting.
+    """
+    slider = page.get_by_role("slider").first
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        slider.focus()
+        page.keyboard.press(key)
+        for _ in range(10):
+            if arrived(sample_t(page)):
+                return
+            time.sleep(0.2)
+
+
 def test_replay_follows_the_slider(
     browser: BrowserContext, recording: Path, tmp_path: Path
 ) -> None:
@@ -254,12 +271,7 @@ def test_replay_follows_the_slider(
         start = sample_t(page)
         chart = page.locator(".uplot canvas").first  # the force chart
         before = chart.screenshot()
-        slider = page.get_by_role("slider").first
-        slider.focus()
-        page.keyboard.press("End")
-        deadline = time.monotonic() + 10
-        while sample_t(page) < 15.0 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        move_slider(page, "End", lambda t: t > 15.0)
         end = sample_t(page)
         assert start < 11.0 and end > 15.0, (start, end)  # 4 stages of 4 s: the end is 16 s
         time.sleep(0.3)
@@ -268,12 +280,18 @@ def test_replay_follows_the_slider(
         for mark in ("S1", "S2", "S3", "S4"):  # stage switches marked on the timeline
             expect(page.get_by_text(mark, exact=True).first).to_be_visible()
         shot(page, "replay-end")
-        slider.focus()
-        page.keyboard.press("Home")
-        deadline = time.monotonic() + 10
-        while sample_t(page) > 1.0 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        move_slider(page, "Home", lambda t: t <= 1.0)
         assert sample_t(page) <= 1.0
+        # Play runs the cursor at 1×; Pause holds it
+        page.get_by_role("button", name="Play").click()
+        t0 = sample_t(page)
+        time.sleep(2.0)
+        page.get_by_role("button", name="Pause").click()
+        time.sleep(0.5)
+        held = sample_t(page)
+        assert 1.0 < held - t0 < 4.0, (t0, held)
+        time.sleep(1.0)
+        assert sample_t(page) == pytest.approx(held, abs=0.05)
         # the stage toggles show the recipe's settings and are read-only
         expect(page.get_by_label("ILC (stage 2)")).to_be_checked()
         expect(page.get_by_label("ILC (stage 2)")).to_be_disabled()

@@ -113,6 +113,9 @@ class ReplayFeed:
     def _advance(self) -> float:
         now = time.monotonic()
         with self._lock:
+            # Only playback moves the slider: when paused, the slider is the truth, and
+            # pushing the cursor back could undo a user's move still on its way here.
+            moved = self.playing
             if self.playing:
                 if self._last_wall is not None:
                     self.cursor_s += (now - self._last_wall) * self.speed
@@ -123,7 +126,7 @@ class ReplayFeed:
                         self.play.label = "Play"
             self._last_wall = now
             cursor = self.cursor_s
-        if self.slider is not None and abs(self.slider.value - cursor) >= 0.01:
+        if moved and self.slider is not None and abs(self.slider.value - cursor) >= 0.01:
             self.slider.value = round(cursor, 2)  # type: ignore[misc]  # asymmetric property
         return cursor
 
