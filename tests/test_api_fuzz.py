@@ -45,6 +45,7 @@ def test_no_server_errors_anywhere_in_the_api(tmp_path: Path) -> None:
                 ],
                 capture_output=True,
                 text=True,
+                cwd=tmp_path,  # schemathesis keeps a cache in its working folder
                 timeout=600,
                 check=False,
             )
