@@ -18,7 +18,7 @@ from conftest import run_cli, write_toml
 from daemon_process import Daemon
 from stage_support import demo, live_demo
 from stagectl.recording.reader import read_run
-from stagectl.recording.schema import STATE_TOPIC
+from stagectl.recording.schema import STATE_TOPIC, STATS_TOPIC
 
 
 def _config(tmp_path: Path, seconds: float = 2.5, **sections: dict[str, Any]) -> Path:
@@ -50,7 +50,7 @@ def test_serve_runs_the_recipe_in_real_time_and_matches_the_headless_run(tmp_pat
     assert log.config["daemon"]["autostart"] is True  # the resolved config is in the file
     kinds = {(e["kind"], e["name"]) for e in log.events}
     assert {("run", "start"), ("run", "end"), ("contact", "contact"), ("state", "DONE")} <= kinds
-    stats = log.topics["/loop/stats"]
+    stats = log.topics[STATS_TOPIC]
     assert 8 * 10 <= len(stats) <= 12 * 10 + 5  # 10 Hz over a ~10 s run
     rates = sorted(s["rate_hz"] for s in stats[1:-1])
     assert rates[len(rates) // 2] == pytest.approx(1000, rel=0.01)

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from stagectl.config.schema import RunConfig
+from stagectl.config.schema import INJECTION_KINDS, RunConfig
 from stagectl.core.generators import GENERATOR_NAMES
 from stagectl.core.run_state import RunState
-from stagectl.daemon.events import INJECTIONS, Fault, Op, Source
+from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.supervisor import Command, reject_reason
@@ -103,8 +103,8 @@ class StageBridge:
     def inject(self, kind: str, source: Source = Source.API, **params: float) -> None:
         if self.cfg.driver.backend != "sim":
             raise CommandRejected("fault injection exists only on the simulated stage")
-        if kind not in INJECTIONS:
-            raise CommandRejected(f"unknown fault {kind!r}; known: {list(INJECTIONS)}")
+        if kind not in INJECTION_KINDS:
+            raise CommandRejected(f"unknown fault {kind!r}; known: {list(INJECTION_KINDS)}")
         with self._lock:
             self._commands.send(("inject", kind, params, int(source)))
 

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-from stagectl.config.schema import INJECTION_KINDS
-
 
 class _Labelled(IntEnum):
     @property
@@ -77,7 +75,3 @@ class Source(_Labelled):
     DASHBOARD = 3
     SIGNAL = 4
     DAEMON = 5
-
-
-#: Fault injections the simulator knows: the config schema's list, for the bridge.
-INJECTIONS: tuple[str, ...] = INJECTION_KINDS

@@ -27,10 +27,9 @@ from stagectl import __version__
 from stagectl.config.schema import RunConfig
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
-from stagectl.recording.schema import STATE_NAMES
+from stagectl.recording.schema import STATE_NAMES, STATS_TOPIC
 from stagectl.recording.writer import RunWriter
 
-STATS_TOPIC = "/loop/stats"
 STATS_PERIOD_NS = 100_000_000  # 10 Hz
 LATENESS_BINS_US = (10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
 

@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stagectl.hardware.interface import MAX_HEALTH_FIELDS
 from stagectl.recording.schema import STATE_NAMES
 
 #: Columns of a state row: the recorded State fields, then the loop's own.
@@ -117,7 +118,7 @@ class StatusBlock:
         "rejected",
     )
 
-    HEALTH_SLOTS = 16  # the driver's health values (hardware.interface.MAX_HEALTH_FIELDS)
+    HEALTH_SLOTS = MAX_HEALTH_FIELDS  # the driver's health values
 
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages

@@ -27,11 +27,10 @@ from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from stagectl.core.run_state import RunState
 from stagectl.recording.reader import RecordingError, decode_states
-from stagectl.recording.schema import EVENT_TOPIC, STATE_NAMES, STATE_TOPIC
+from stagectl.recording.schema import EVENT_TOPIC, STATE_NAMES, STATE_TOPIC, STATS_TOPIC
 
 OVERVIEW_HZ = 20.0
 CACHED_CHUNKS = 64
-STATS_TOPIC = "/loop/stats"
 _MESSAGE = 0x05
 _CHANNEL = 0x04
 _SCHEMA = 0x03

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import uvicorn
 
+from stagectl.config.schema import INJECTION_KINDS
 from stagectl.daemon.bridge import StageBridge
-from stagectl.daemon.events import INJECTIONS
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.index import RunIndex
 from stagectl.web.api import create_app
@@ -95,7 +95,7 @@ def live_dashboard(
         port=port,
         actions=bridge,
         token=token,
-        injections=INJECTIONS if cfg.driver.backend == "sim" else (),
+        injections=INJECTION_KINDS if cfg.driver.backend == "sim" else (),
         scene_hz=scene_hz,
     )
 
