@@ -36,15 +36,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 PROBE_JS = (ROOT / "web" / "latency-probe.js").read_text()
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 TOKEN = "benchmark-token-0123456789abcdef"
 
 
@@ -129,9 +120,9 @@ def main() -> None:
         bounds: list[tuple[int, float, float]] = []
         latencies: list[list[float]] = []  # per phase
         with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path="/usr/bin/chromium", headless=True, args=CHROMIUM_ARGS
-            )
+            from browser_support import launch_chromium
+
+            browser = launch_chromium(p)
             pages = []
             for n in phases:
                 while len(pages) > n:

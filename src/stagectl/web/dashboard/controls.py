@@ -19,7 +19,12 @@ import viser
 
 from stagectl.daemon.bridge import CommandRejected
 from stagectl.daemon.events import Source
-from stagectl.web.dashboard.displays import ORDER_BANNER, ORDER_PANELS, ORDER_STAGES
+from stagectl.web.dashboard.displays import (
+    ORDER_BANNER,
+    ORDER_PANELS,
+    ORDER_STAGES,
+    ChangedOnly,
+)
 from stagectl.web.dashboard.frame import Frame
 
 GENERATORS = ("fixed", "adaptive")
@@ -85,7 +90,7 @@ class ClientControls:
         self.actions = actions
         self._token = token
         self.authorised = False
-        self._shown: dict[str, Any] = {}
+        self._shown = ChangedOnly()
         gui = client.gui
         self.estop = gui.add_button("E-STOP", color="red", order=ORDER_BANNER + 0.5, disabled=True)
         self.reset = gui.add_button(
@@ -168,7 +173,7 @@ class ClientControls:
                 return
             if not self.authorised or self.actions is None:
                 self._say("not authorised: enter the token to operate")
-                self._shown.clear()  # put the displayed values back at the next refresh
+                self._shown.forget()  # put the displayed values back at the next refresh
                 return
             fn(event)
 
@@ -181,7 +186,7 @@ class ClientControls:
             fn(self.actions)
         except CommandRejected as exc:
             self._say(f"refused: {exc}")
-            self._shown.clear()
+            self._shown.forget()
         else:
             self._say("")
 
@@ -220,17 +225,10 @@ class ClientControls:
         return cb
 
     # -- refresh ---------------------------------------------------------------
-    def _show(self, key: str, handle: Any, value: Any) -> None:
-        if self._shown.get(key) != value:
-            self._shown[key] = value
-            handle.value = value
-
     def update(self, frame: Frame) -> None:
         faulted = frame.fault is not None or frame.state == "ESTOP"
-        if self._shown.get("reset_visible") != faulted:
-            self._shown["reset_visible"] = faulted
-            self.reset.visible = faulted
+        self._shown(self.reset, "visible", faulted)
         for sc, row in zip(self.stages, frame.stages, strict=False):
-            self._show(f"ilc{row.index}", sc.ilc, row.ilc)
-            self._show(f"gen{row.index}", sc.generator, row.generator)
-            self._show(f"fd{row.index}", sc.force, round(row.force_desired_n, 6))
+            self._shown(sc.ilc, "value", row.ilc)
+            self._shown(sc.generator, "value", row.generator)
+            self._shown(sc.force, "value", round(row.force_desired_n, 6))

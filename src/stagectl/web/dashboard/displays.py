@@ -54,9 +54,31 @@ def fmt(value: float | None, digits: int = 3, unit: str = "") -> str:
     return f"{value:.{digits}f}{unit}"
 
 
+class ChangedOnly:
+    """Assign a handle's property only when it differs from what was last sent.
+
+    viser sends every assignment to every browser, and each one re-renders there.
+    """
+
+    _UNSET = object()
+
+    def __init__(self) -> None:
+        self._last: dict[tuple[int, str], Any] = {}
+
+    def __call__(self, handle: Any, attr: str, value: Any) -> None:
+        key = (id(handle), attr)
+        if self._last.get(key, self._UNSET) != value:
+            self._last[key] = value
+            setattr(handle, attr, value)
+
+    def forget(self) -> None:
+        """Send everything afresh at the next assignment."""
+        self._last.clear()
+
+
 class Displays:
     def __init__(self, gui: viser.GuiApi, title: str, live: bool) -> None:
-        self._last: dict[str, Any] = {}
+        self._set = ChangedOnly()
         self.status = gui.add_markdown(f"**{title}**", order=ORDER_STATUS)
         self.banner = gui.add_html("", order=ORDER_BANNER, visible=False)
         empty = (np.zeros(0),) * 3
@@ -91,11 +113,6 @@ class Displays:
         # The latency probe: the newest sample's wall time, for the in-page benchmark.
         self.probe = gui.add_html("", order=ORDER_PANELS + 1.0)
 
-    def _set(self, key: str, handle: Any, attr: str, value: Any) -> None:
-        if self._last.get(key) != value:
-            self._last[key] = value
-            setattr(handle, attr, value)
-
     def update(self, frame: Frame, backend: str, *, panels: bool = True) -> None:
         """Charts, banner and probe every time; the text panels when ``panels``."""
         t = frame.latest.get("t_s")
@@ -108,8 +125,8 @@ class Displays:
                 f'padding:8px 12px;border-radius:4px;font-weight:600">{alarm}</div>'
             )
         )
-        self._set("banner", self.banner, "content", banner)
-        self._set("banner_visible", self.banner, "visible", alarm is not None)
+        self._set(self.banner, "content", banner)
+        self._set(self.banner, "visible", alarm is not None)
         self.force.data = _chart_data(frame, FORCE_SERIES)
         self.position.data = _chart_data(frame, POSITION_SERIES)
         if t is not None:
@@ -122,15 +139,15 @@ class Displays:
                 f'<span data-stagectl="sample" data-t-s="{t:.3f}" {wall}'
                 f'style="font-size:10px;color:#888">sample t = {fmt(t, 3, " s")}</span>'
             )
-        self._set("state", self.status, "content", status_line(frame))
+        self._set(self.status, "content", status_line(frame))
         if not panels:
             return
-        self._set("stages", self.stages, "content", stage_list(frame))
-        self._set("estimator", self.estimator, "content", estimator_panel(frame))
-        self._set("ilc", self.ilc, "content", ilc_panel(frame))
-        self._set("loop", self.loop, "content", loop_panel(frame))
-        self._set("backend", self.backend, "content", backend_panel(frame, backend))
-        self._set("events", self.events, "content", event_list(frame))
+        self._set(self.stages, "content", stage_list(frame))
+        self._set(self.estimator, "content", estimator_panel(frame))
+        self._set(self.ilc, "content", ilc_panel(frame))
+        self._set(self.loop, "content", loop_panel(frame))
+        self._set(self.backend, "content", backend_panel(frame, backend))
+        self._set(self.events, "content", event_list(frame))
 
 
 def status_line(frame: Frame) -> str:
