@@ -214,20 +214,12 @@ def recording(tmp_path: Path) -> Path:
 
 
 def move_slider(page: Page, key: str, arrived: Any, timeout_s: float = 20.0) -> None:
-    """Press a key on the timeline's thumb until the page shows the new time.
-
-    The thumb re-renders as the cursor moves, which can take the focus away from
-    it on a slow machine, so the key is pressed again while waiting.
-    """
-    slider = page.get_by_role("slider").first
+    """Press a key on the timeline's thumb and wait until the page shows the new time."""
+    page.get_by_role("slider").first.focus()
+    page.keyboard.press(key)
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        slider.focus()
-        page.keyboard.press(key)
-        for _ in range(10):
-            if arrived(sample_t(page)):
-                return
-            time.sleep(0.2)
+    while not arrived(sample_t(page)) and time.monotonic() < deadline:
+        time.sleep(0.1)
 
 
 def test_replay_follows_the_slider(

@@ -84,32 +84,15 @@ def test_replay_shows_the_settings_of_the_moment(tmp_path: Path) -> None:
     cols[:, 0] = np.arange(n) / 1000.0
     cols[:, STATE_NAMES.index("run_state")] = 3
     times = (np.arange(n) * 1_000_000).astype(np.int64)
+    events = [  # (t_s, kind, name, source, detail)
+        (6.0, "operator", "set_ilc", "dashboard", {"stage": 1, "ilc": False}),
+        (8.0, "rejected", "set_force", "api", {"stage": 2, "force_desired_n": 99.0}),
+        (9.0, "operator", "set_force", "api", {"stage": 2, "force_desired_n": 25.0}),
+    ]
     with RunWriter(path, cfg, flush_every_s=0.5) as w:
         w.write_states(cols, times)
-        w.write_event(
-            int(6e9),
-            "operator",
-            "set_ilc",
-            source="dashboard",
-            detail={"stage": 1, "ilc": False},
-            t_s=6.0,
-        )
-        w.write_event(
-            int(8e9),
-            "rejected",
-            "set_force",
-            source="api",
-            detail={"stage": 2, "force_desired_n": 99.0},
-            t_s=8.0,
-        )
-        w.write_event(
-            int(9e9),
-            "operator",
-            "set_force",
-            source="api",
-            detail={"stage": 2, "force_desired_n": 25.0},
-            t_s=9.0,
-        )
+        for t_s, kind, name, source, detail in events:
+            w.write_event(int(t_s * 1e9), kind, name, source=source, detail=detail, t_s=t_s)
     feed = ReplayFeed(RunIndex.build(path))
     feed.seek(5.0)
     before = feed.frame().stages

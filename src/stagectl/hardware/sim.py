@@ -172,8 +172,12 @@ class SimDriver(Driver):
         self._feed_mm_per_s = float(command.feed_velocity_mm_per_s)
 
     # -- status and injection ---------------------------------------------
+    def _sim_time_s(self) -> float:
+        """Run time the physics has reached (0 before the first read)."""
+        return (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+
     def status(self) -> DriverStatus:
-        now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+        now_s = self._sim_time_s()
         active = sorted({f.kind for f in self._faults if self._active(f.kind, now_s)})
         health: dict[str, Any] = {
             "sim_time_s": now_s,
@@ -192,7 +196,7 @@ class SimDriver(Driver):
     )
 
     def health_values(self) -> tuple[float, ...]:
-        now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+        now_s = self._sim_time_s()
         return (
             now_s,
             float(self._drive_fault),
@@ -201,7 +205,7 @@ class SimDriver(Driver):
         )
 
     def inject(self, kind: str, **params: float) -> None:
-        now_s = (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
+        now_s = self._sim_time_s()
         fault = FaultInjection.model_validate({"at_s": now_s, "kind": kind, **params})
         if kind == "stiffness_step":
             self._p = _with_stiffness_steps(self._p, [fault])
