@@ -101,3 +101,16 @@ def test_replay_shows_the_settings_of_the_moment(tmp_path: Path) -> None:
     assert before[1].ilc is True and after[1].ilc is False
     assert before[2].force_desired_n == 20.0 and after[2].force_desired_n == 25.0  # not 99
     assert [m for m in feed._marks() if m[1] == "op"] == [(6.0, "op"), (9.0, "op")]
+
+
+def test_json_messages_that_are_not_objects_are_skipped_not_fatal(tmp_path: Path) -> None:
+    path = tmp_path / "odd.mcap"
+    cols = np.zeros((10, len(STATE_NAMES)))
+    cols[:, 0] = np.arange(10) / 1000.0
+    with RunWriter(path, demo(1.0)) as w:
+        w.write_states(cols, (np.arange(10) * 1_000_000).astype(np.int64))
+        for data in (b"[1, 2]", b"not json", b"7"):  # another tool's bytes on our topic
+            w._writer.add_message(w._events, 5_000_000, data, 5_000_000)
+        w.write_event(6_000_000, "stage", "two", detail={"index": 1}, t_s=0.006)
+    assert [e["name"] for e in read_run(path).events] == ["two"]
+    assert [e["name"] for e in RunIndex.build(path).events] == ["two"]

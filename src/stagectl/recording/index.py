@@ -26,7 +26,7 @@ from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from stagectl.core.run_state import RunState
-from stagectl.recording.reader import RecordingError, decode_states
+from stagectl.recording.reader import RecordingError, decode_states, json_object
 from stagectl.recording.schema import EVENT_TOPIC, STATE_NAMES, STATE_TOPIC, STATS_TOPIC
 
 OVERVIEW_HZ = 20.0
@@ -101,7 +101,7 @@ class RunIndex:
                 elif isinstance(record, Channel):
                     index._channels[record.id] = record
                 elif isinstance(record, Message):
-                    index._take_message(record.channel_id, record.log_time, record.data)
+                    index._take_message(record.channel_id, record.data)
                 elif isinstance(record, Footer):
                     index.complete = True
                 offset = end
@@ -154,11 +154,11 @@ class RunIndex:
             if pos > size:
                 raise RecordingError("a chunk's record runs past its end")
             if opcode == _MESSAGE:
-                channel_id, _, log_time = unpack("<HIQ", data, body)
+                (channel_id,) = unpack("<H", data, body)
                 if channel_id in state_ids:
                     blobs.append(data[body + _MESSAGE_HEADER : pos])
                 elif collect:
-                    self._take_message(channel_id, log_time, data[body + _MESSAGE_HEADER : pos])
+                    self._take_message(channel_id, data[body + _MESSAGE_HEADER : pos])
             elif opcode in (_CHANNEL, _SCHEMA):
                 self._take_definition(opcode, data[body:pos])
                 state_ids = {cid for cid, ch in self._channels.items() if ch.topic == STATE_TOPIC}
@@ -175,16 +175,13 @@ class RunIndex:
             schema = Schema.read(stream)
             self._schemas[schema.id] = schema
 
-    def _take_message(self, channel_id: int, log_time: int, data: bytes) -> None:
+    def _take_message(self, channel_id: int, data: bytes) -> None:
         channel = self._channels.get(channel_id)
         if channel is None or channel.message_encoding != "json":
             return
-        try:
-            body = json.loads(data)
-        except ValueError:
+        body = json_object(data)
+        if body is None:
             return  # one bad message does not lose the rest
-        if not isinstance(body, dict):
-            return
         if channel.topic == EVENT_TOPIC:
             self.events.append(body)
         elif channel.topic == STATS_TOPIC:

@@ -81,6 +81,15 @@ def _decode_slow(blobs: list[bytes], schema: Schema | None) -> dict[str, np.ndar
     return {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
 
 
+def json_object(data: bytes) -> dict[str, Any] | None:
+    """A JSON message's object, or None if it is not one (bad bytes, a list, a number)."""
+    try:
+        body = json.loads(data)
+    except ValueError:
+        return None
+    return body if isinstance(body, dict) else None
+
+
 def decode_states(blobs: list[bytes], schema: Schema | None) -> dict[str, np.ndarray]:
     """State messages into columns: one numpy call for ours, protobuf for anyone's."""
     fast = _decode_fast(blobs)
@@ -115,9 +124,8 @@ def read_run(path: str | Path) -> RunLog:
                     state_blobs.append(record.data)
                     state_times.append(record.log_time)
                 elif channel.message_encoding == "json":
-                    try:
-                        body = json.loads(record.data)
-                    except ValueError:
+                    body = json_object(record.data)
+                    if body is None:
                         continue  # one bad message does not lose the rest
                     if channel.topic == EVENT_TOPIC:
                         events.append(body)
