@@ -229,6 +229,18 @@ def stage_params(cfg: RunConfig) -> StageParams:
     )
 
 
+def sensor_noise(cfg: RunConfig) -> np.ndarray:
+    """The sensor's noise stream: `stagectl sim`'s seeded draws, at least 2^20 of them.
+
+    A real-time backend indexes it by sample number and wraps for long runs;
+    the first draws are the headless run's, so an undisturbed run matches it.
+    """
+    per_tick = cfg.servo.rate_hz / cfg.sensor.rate_hz
+    ticks = cfg.duration_s * cfg.run.rate_hz
+    samples = max(int(ticks * cfg.servo.rate_hz / cfg.run.rate_hz / per_tick) + 2, 1 << 20)
+    return np.random.default_rng(cfg.run.seed).standard_normal(samples)
+
+
 def convergence(cfg: RunConfig) -> ConvergenceReport:
     il = cfg.ilc
     params = controller_params(cfg)

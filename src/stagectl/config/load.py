@@ -74,4 +74,35 @@ def load_config(path: str | Path) -> RunConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return parse_config(data, str(p))
+    return resolve_device_files(parse_config(data, str(p)), p.parent, str(p))
+
+
+def resolve_device_files(cfg: RunConfig, base: Path, source: str) -> RunConfig:
+    """Make the [can] section's EDS/DBC paths absolute, relative to the config's folder.
+
+    The control process gets the config as JSON and may run elsewhere, so the
+    paths must not depend on a working directory; a missing file is a config
+    error naming the field, before anything opens a bus.
+    """
+    c = cfg.can
+    if c is None or cfg.driver.backend != "can":
+        return cfg
+
+    def fix(field: str, value: str) -> str:
+        path = Path(value) if Path(value).is_absolute() else (base / value)
+        if not path.is_file():
+            raise ConfigError(f"{source}: can.{field}: no such file: {path.resolve()}")
+        return str(path.resolve())
+
+    sensor = c.sensor
+    files = {"dbc": fix("sensor.dbc", sensor.dbc)} if sensor.kind == "ati_canoem" else {}
+    if sensor.kind == "canopen":
+        files["eds"] = fix("sensor.eds", sensor.eds)
+    fixed = c.model_copy(
+        update={
+            "z": c.z.model_copy(update={"eds": fix("z.eds", c.z.eds)}),
+            "x": c.x.model_copy(update={"eds": fix("x.eds", c.x.eds)}),
+            "sensor": sensor.model_copy(update=files),
+        }
+    )
+    return cfg.model_copy(update={"can": fixed})

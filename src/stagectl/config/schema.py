@@ -5,14 +5,10 @@ from __future__ import annotations
 from itertools import pairwise
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-Positive = Annotated[float, Field(gt=0)]
-NonNegative = Annotated[float, Field(ge=0)]
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+from stagectl.config.can_schema import CanSection
+from stagectl.config.strict import NonNegative, Positive, Strict
 
 
 class RunSection(Strict):
@@ -175,7 +171,7 @@ class StageSection(Strict):
 
 
 class DriverSection(Strict):
-    backend: Literal["sim"] = "sim"
+    backend: Literal["sim", "can"] = "sim"
 
 
 class SafetySection(Strict):
@@ -266,6 +262,7 @@ class RunConfig(Strict):
     daemon: DaemonSection = DaemonSection()
     sim: SimSection = SimSection()
     web: WebSection = WebSection()
+    can: CanSection | None = None  # required by driver.backend = "can"
 
     @model_validator(mode="after")
     def _start_at_the_reference(self) -> RunConfig:
@@ -278,11 +275,18 @@ class RunConfig(Strict):
 
     @model_validator(mode="after")
     def _hardware_never_autostarts(self) -> RunConfig:
-        if self.daemon.autostart and self.driver.backend != "sim":
+        emulated = self.can is not None and self.can.emulator.enabled
+        if self.daemon.autostart and self.driver.backend != "sim" and not emulated:
             raise ValueError(
-                "daemon.autostart is only allowed on the simulator: a hardware config never"
-                " starts motion without an operator command"
+                "daemon.autostart is only allowed on the simulator or the emulated CAN rig:"
+                " a hardware config never starts motion without an operator command"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _can_needs_its_section(self) -> RunConfig:
+        if self.driver.backend == "can" and self.can is None:
+            raise ValueError("driver.backend = \"can\" needs a [can] section")
         return self
 
     @property

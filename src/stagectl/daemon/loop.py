@@ -229,6 +229,7 @@ def control_main(
                 "fifo": rt.fifo_priority,
                 "cpu": rt.cpu,
                 "health_fields": list(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS]),
+                "notes": driver.startup_report(),
             }
         )
         run_loop(cfg, driver, sup, ring, events, status, commands, parent)

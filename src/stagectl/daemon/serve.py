@@ -108,6 +108,8 @@ def serve(
 
     try:
         hello = runtime.start()
+        for note in hello.get("notes", []):
+            say(note)
         for warning in hello.get("warnings", []):
             say(f"warning: {warning}")
         for sig in (signal.SIGINT, signal.SIGTERM):

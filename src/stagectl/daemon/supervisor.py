@@ -24,7 +24,13 @@ from stagectl.core.ilc import ilc_memory
 from stagectl.core.run_state import CONTROLLING, STARTABLE, RunState
 from stagectl.core.schedule import stage_at, stage_settings
 from stagectl.daemon.events import STOP_IN_PLACE, EventKind, Fault, Op, RunEvent, Source
-from stagectl.hardware.interface import StageCommand, StageReading
+from stagectl.hardware.interface import StageCommand, StageReading, fault_class
+
+_BACKEND_FAULTS = {
+    "drive": Fault.DRIVE_FAULT,
+    "heartbeat": Fault.HEARTBEAT_LOST,
+    "bus": Fault.BUS_ERROR,
+}
 
 ARRIVED_MM = 1e-4  # positioning moves end within 0.1 µm (the command)
 ARRIVED_TOLERANCE_MM = 5e-3  # and the axis within 5 µm (it may be in contact, under load)
@@ -226,7 +232,7 @@ class Supervisor:
     def _check(self, r: StageReading, overrun_streak: int) -> Fault:
         sf = self.cfg.safety
         if r.drive_fault:
-            return Fault.DRIVE_FAULT
+            return _BACKEND_FAULTS[fault_class(r.drive_fault)]
         if r.force_sample == self._last_sample:
             self._stale_ticks += 1
         else:

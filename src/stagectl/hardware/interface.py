@@ -46,6 +46,21 @@ class StageReading(NamedTuple):
     location_true_mm: float = math.nan
 
 
+#: EMCY error codes (CiA 301) a backend reports as ``drive_fault`` when the
+#: fault is the link's, not the drive's; every other non-zero code is the drive's.
+HEARTBEAT_CODES = frozenset({0x8130})
+BUS_CODES = frozenset({0x8100, 0x8110, 0x8120, 0x8140})
+
+
+def fault_class(code: int) -> str:
+    """'heartbeat', 'bus' or 'drive': which named fault a drive_fault code raises."""
+    if code in HEARTBEAT_CODES:
+        return "heartbeat"
+    if code in BUS_CODES:
+        return "bus"
+    return "drive"
+
+
 class StageCommand(NamedTuple):
     z_target_mm: float
     feed_velocity_mm_per_s: float
@@ -135,6 +150,10 @@ class Driver(ABC):
         Called from the timed loop a few times a second: keep it to reading counters.
         """
         return ()
+
+    def startup_report(self) -> list[str]:
+        """Lines for the daemon to print once the backend is up (bus load, say)."""
+        return []
 
     def reset_fault(self) -> None:
         """Clear a latched drive fault (CiA 402 fault reset), if the cause is gone."""

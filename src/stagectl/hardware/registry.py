@@ -15,7 +15,21 @@ if TYPE_CHECKING:
 
 BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("stagectl.hardware.sim", "SimDriver"),
+    "can": ("stagectl.hardware.registry", "create_can_driver"),
 }
+
+
+def create_can_driver(cfg: RunConfig) -> Driver:
+    """The CAN backend, with the emulated rig on its bus if the config asks for one."""
+    from stagectl.hardware.can.driver import CanDriver
+
+    assert cfg.can is not None
+    companion = None
+    if cfg.can.emulator.enabled:
+        from stagectl.hardware.can_emulator.rig import EmulatedRig
+
+        companion = EmulatedRig(cfg)
+    return CanDriver(cfg, companion)
 
 
 def create_driver(cfg: RunConfig) -> Driver:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from stagectl.config.build import stage_params
+from stagectl.config.build import sensor_noise, stage_params
 from stagectl.config.schema import INJECTION_KINDS, FaultInjection, RunConfig
 from stagectl.hardware.interface import (
     Driver,
@@ -28,8 +28,8 @@ from stagectl.hardware.interface import (
     StageCommand,
     StageReading,
 )
-from stagectl.sim.sensor import force_ring, sensor_read
-from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
+from stagectl.sim.rig import SimRig
+from stagectl.sim.stage import StageParams
 
 DRIVE_FAULT_INJECTED = 0x7300  # CiA 402 style: "sensor/position feedback" class
 
@@ -78,18 +78,12 @@ class SimDriver(Driver):
     # -- lifecycle -------------------------------------------------------
     def _configure(self) -> None:
         cfg = self._cfg
-        self._p = _with_stiffness_steps(stage_params(cfg), self._faults)
-        self._ring = force_ring(self._p.sensor)
-        per_tick = self._p.servo.substeps / self._p.sensor.period_substeps
-        headless = int(cfg.duration_s * cfg.run.rate_hz * per_tick) + 2
-        # The same generator stream as `stagectl sim`, longer, wrapped for long runs.
-        samples = max(headless, 1 << 20)
-        self._noise = np.random.default_rng(cfg.run.seed).standard_normal(samples)
-        self._state: StageState = stage_at_rest(self._p, cfg.run.start_position_mm)
+        params = _with_stiffness_steps(stage_params(cfg), self._faults)
+        self._rig = SimRig(params, cfg.run.start_position_mm, sensor_noise(cfg))
         self._period_ns = round(1e9 / cfg.run.rate_hz)
 
     def _activate(self) -> None:
-        self._target_mm = float(self._state.z.position_mm)
+        self._target_mm = float(self._rig.state.z.position_mm)
         self._feed_mm_per_s = 0.0
         self._t0_ns = None
 
@@ -101,7 +95,7 @@ class SimDriver(Driver):
 
     def _safe_stop(self) -> None:
         # The drive holds where it is; the feed stops. Physics keeps running.
-        self._target_mm = float(self._state.z.position_mm)
+        self._target_mm = float(self._rig.state.z.position_mm)
         self._feed_mm_per_s = 0.0
 
     # -- per tick --------------------------------------------------------
@@ -119,17 +113,8 @@ class SimDriver(Driver):
 
     def _advance_to(self, time_ns: int) -> None:
         periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
-        p = self._p
         for _ in range(periods):
-            self._tick += 1
-            self._state = stage_step(
-                p,
-                self._state,
-                self._ring,
-                self._target_mm,
-                self._feed_mm_per_s,
-                self._tick * p.period_s,
-            )
+            self._rig.step(self._target_mm, self._feed_mm_per_s)
         self._last_ns += periods * self._period_ns
 
     def _read(self, time_ns: int) -> StageReading:
@@ -142,9 +127,8 @@ class SimDriver(Driver):
             self._drive_fault = DRIVE_FAULT_INJECTED  # latched, as drives do
             self.safe_stop()
         self._advance_to(time_ns)
-        st = self._state
-        force, sample = sensor_read(self._p.sensor, self._ring, st.substep, self._noise)
-        force = float(force)
+        st = self._rig.state
+        force, sample = self._rig.sense()
         if self._active("sensor_dropout", now_s) is not None:
             force, sample = self._last_force, self._last_sample  # no fresh sample arrives
         spike = self._active("force_spike", now_s)
@@ -152,11 +136,11 @@ class SimDriver(Driver):
             force = spike.value
         if self._active("sensor_nan", now_s) is not None:
             force = math.nan
-        self._last_force, self._last_sample = force, int(sample)
+        self._last_force, self._last_sample = force, sample
         return StageReading(
             time_ns,
             force,
-            int(sample),
+            sample,
             float(st.z.position_mm),
             float(st.feed_mm),
             self._drive_fault,
@@ -183,7 +167,7 @@ class SimDriver(Driver):
             "sim_time_s": now_s,
             "injected": [f.model_dump() for f in self._faults],
             "active_faults": active,
-            "contact_force_n": float(self._state.contact_force_n),
+            "contact_force_n": float(self._rig.state.contact_force_n),
         }
         fault = f"injected drive fault 0x{self._drive_fault:04X}" if self._drive_fault else None
         return DriverStatus(self.backend, self.lifecycle.value, fault, health)
@@ -208,7 +192,7 @@ class SimDriver(Driver):
         now_s = self._sim_time_s()
         fault = FaultInjection.model_validate({"at_s": now_s, "kind": kind, **params})
         if kind == "stiffness_step":
-            self._p = _with_stiffness_steps(self._p, [fault])
+            self._rig.params = _with_stiffness_steps(self._rig.params, [fault])
         self._faults.append(fault)
 
     def _reset_fault(self) -> None:

@@ -1,0 +1,143 @@
+"""The ``[can]`` section: bus, the two CiA 402 drives, the force sensor, the emulator.
+
+File paths (EDS, DBC) are resolved against the config file's folder when the
+config is loaded from a file, so ``configs/can-emulated.toml`` finds
+``../drivers/…`` from any working directory.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, get_args
+
+from pydantic import Field, model_validator
+
+from stagectl.config.strict import NonNegative, Positive, Strict
+
+NodeId = Annotated[int, Field(ge=1, le=127)]
+DRIVE_EDS = "../drivers/stagectl-cia402.eds"  # relative to the config file: configs/ beside drivers/
+FORCE_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
+class CanAxisSection(Strict):
+    """One servo drive on the bus, run in Cyclic Synchronous Position mode."""
+
+    node_id: NodeId
+    eds: str = Field(min_length=1)  # the drive's EDS/DCF
+    # 20 bits: at 10 mm/rev a count is 0.01 µm, 0.01 N at 1000 N/mm. A 3200-count
+    # encoder (3 µm, 3 N there) cannot hold a force to a tenth of a newton.
+    encoder_counts_per_rev: Annotated[int, Field(ge=1, le=1 << 24)] = 1 << 20
+    gear_ratio: Positive = 1.0  # motor revolutions per lead-screw revolution
+    lead_mm_per_rev: Positive = 10.0
+    direction: Literal[1, -1] = 1  # -1 if the drive counts up when the axis moves down
+    heartbeat_ms: Annotated[int, Field(ge=10, le=10000)] = 50  # the drive's 0x1017
+    # The drive's own following-error window (0x6065), a second line behind the
+    # supervisor's tracking clamp.
+    following_error_window_mm: Positive = 0.5
+
+
+class CanSensorSection(Strict):
+    """The force sensor: an ATI-style raw-CAN 6-gauge cell or a CANopen TPDO."""
+
+    kind: Literal["ati_canoem", "canopen"] = "ati_canoem"
+    force_axis: Literal["fx", "fy", "fz", "tx", "ty", "tz"] = "fz"
+    sign: Literal[1, -1] = 1  # +1 if the chosen axis reads positive when the tool presses
+    max_age_s: Positive = 0.005  # an older sample is treated as missing
+    # -- ATI Net CANOEM (DBC-described request/response frames) --
+    dbc: str = "../drivers/ati-canoem.dbc"
+    base_id: Annotated[int, Field(ge=0, le=0x7F)] = 0x20
+    # "read": ask the sensor for its calibration matrix and counts at start-up.
+    calibration: Literal["read"] | Annotated[
+        list[list[float]], Field(min_length=6, max_length=6)
+    ] = "read"
+    counts_per_force: Positive | None = None  # None: read from the sensor (opcode 0x7)
+    counts_per_torque: Positive | None = None
+    # Tare: average the unloaded gauges at start-up, or use fixed bias counts.
+    tare: Literal["startup", "fixed"] = "startup"
+    tare_samples: Annotated[int, Field(ge=1, le=10000)] = 50
+    bias_counts: Annotated[list[float], Field(min_length=6, max_length=6)] = [0.0] * 6
+    # -- CANopen (CiA 404 style): the force in a TPDO on SYNC --
+    node_id: NodeId = 3
+    eds: str = "../drivers/stagectl-force404.eds"
+    newton_per_count: Positive = 0.001
+
+    @model_validator(mode="after")
+    def _matrix(self) -> CanSensorSection:
+        if isinstance(self.calibration, list) and any(len(r) != 6 for r in self.calibration):
+            raise ValueError("calibration must be 6 rows of 6 numbers, or \"read\"")
+        return self
+
+
+CAN_INJECTION_KINDS = (
+    "heartbeat_loss",  # the drive stops sending heartbeats
+    "drive_fault",  # EMCY + statusword fault bit (value: EMCY code, 0 = 0x7300)
+    "bus_off",  # the controller reports bus-off (SocketCAN error frame)
+    "bus_error_passive",  # error counters above 127
+    "sensor_silent",  # the sensor stops answering
+    "sensor_late",  # the sensor answers `value` seconds late
+    "sensor_malformed",  # the sensor's frames have the wrong length
+    "random_frames",  # random IDs and payloads at `value` frames per tick
+    "refuse_enable",  # bring-up: the drive never reaches OPERATION ENABLED
+    "sdo_abort",  # bring-up: the drive aborts SDO writes to object `value`
+)
+
+
+class CanFaultInjection(Strict):
+    """A fault the emulated rig injects at ``at_s`` of run time (bring-up kinds: at once)."""
+
+    kind: Literal[
+        "heartbeat_loss",
+        "drive_fault",
+        "bus_off",
+        "bus_error_passive",
+        "sensor_silent",
+        "sensor_late",
+        "sensor_malformed",
+        "random_frames",
+        "refuse_enable",
+        "sdo_abort",
+    ]
+    at_s: NonNegative = 0.0
+    duration_s: NonNegative = 1e9  # most faults last; 0 = one shot
+    axis: Literal["z", "x"] = "z"
+    value: float = 0.0
+
+
+assert get_args(CanFaultInjection.model_fields["kind"].annotation) == CAN_INJECTION_KINDS
+
+
+class CanEmulatorSection(Strict):
+    """The software rig: drives and sensor on the same bus, moved by the simulator's physics."""
+
+    enabled: bool = False  # start it inside the control process (virtual bus only)
+    gauge_offset_counts: Annotated[list[int], Field(min_length=6, max_length=6)] = [0] * 6
+    faults: list[CanFaultInjection] = []
+
+
+class CanSection(Strict):
+    interface: str = Field(default="virtual", min_length=1)  # any python-can interface
+    channel: str = Field(default="stagectl", min_length=1)
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
+    z: CanAxisSection = CanAxisSection(node_id=1, eds=DRIVE_EDS)
+    x: CanAxisSection = CanAxisSection(node_id=2, eds=DRIVE_EDS)
+    sensor: CanSensorSection = CanSensorSection()
+    emulator: CanEmulatorSection = CanEmulatorSection()
+    sdo_timeout_s: Annotated[float, Field(gt=0, le=10)] = 0.3
+    bringup_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
+    # A drive is lost when no heartbeat came for this many of its heartbeat periods.
+    heartbeat_tolerance: Annotated[float, Field(ge=1.5, le=20)] = 3.0
+    # Warn above this bus load at start-up; above 100 % the config is refused.
+    bus_load_warn: Annotated[float, Field(gt=0, le=1)] = 0.7
+
+    @model_validator(mode="after")
+    def _nodes(self) -> CanSection:
+        ids = [self.z.node_id, self.x.node_id]
+        if self.sensor.kind == "canopen":
+            ids.append(self.sensor.node_id)
+        if len(set(ids)) != len(ids):
+            raise ValueError("the drives' and the sensor's node_id must differ")
+        if self.emulator.enabled and self.interface != "virtual":
+            raise ValueError(
+                "emulator.enabled needs interface = \"virtual\": the software rig lives in the"
+                " control process; on a real bus the devices are real"
+            )
+        return self

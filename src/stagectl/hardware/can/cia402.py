@@ -1,0 +1,281 @@
+"""One CiA 402 servo drive, host side: bring-up by SDO, then CSP on SYNC.
+
+Bring-up (:meth:`Cia402Axis.configure`, :meth:`enable`) runs before the timed
+loop and may block: NMT to PRE-OPERATIONAL, heartbeat producer, mode 8 (CSP),
+interpolation period, following-error window and software limits, each
+written by SDO and read back, because drives silently clamp or ignore values;
+then the PDO mapping (RPDO1 = controlword + target, TPDO1 = statusword +
+position actual, transmission type 1) through canopen's PDO API, read back
+too; then NMT OPERATIONAL. Enabling walks the 402 state machine by SDO with
+the target first set to the actual position, so the drive does not jump to a
+stale target, and reads 0x6061 back rather than trusting the setter.
+
+We do not use canopen's BaseNode402 state setter: with a synchronous
+statusword TPDO it waits for TPDOs that only come when SYNC runs, and SYNC is
+the control loop's, which is not running yet (../shared/CAN.md).
+
+Cyclic (:meth:`send`, the TPDO callback) is a struct pack/unpack per frame:
+the layout is the one this module mapped and verified.
+"""
+
+from __future__ import annotations
+
+import time
+
+import canopen
+from canopen.emcy import EmcyError
+
+from stagectl.config.can_schema import CanAxisSection
+from stagectl.hardware.can import protocol as p
+from stagectl.hardware.can.scaling import AxisScale
+from stagectl.hardware.interface import DriverError
+
+POLL_S = 0.005
+
+
+class Cia402Axis:
+    def __init__(
+        self,
+        network: canopen.Network,
+        name: str,
+        section: CanAxisSection,
+        od: canopen.ObjectDictionary,
+        period_s: float,
+        sdo_timeout_s: float,
+        bringup_timeout_s: float,
+        heartbeat_tolerance: float,
+    ) -> None:
+        self.name = name
+        self.section = section
+        self.scale = AxisScale.of(
+            section.encoder_counts_per_rev,
+            section.gear_ratio,
+            section.lead_mm_per_rev,
+            section.direction,
+        )
+        self.period_s = period_s
+        self.bringup_timeout_s = bringup_timeout_s
+        self.node = canopen.RemoteNode(section.node_id, od)
+        network.add_node(self.node)
+        self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        self.network = network
+        self.rpdo_cob = p.RPDO1_BASE + section.node_id
+        self.tpdo_cob = p.TPDO1_BASE + section.node_id
+        self.heartbeat_lost_ns = round(heartbeat_tolerance * section.heartbeat_ms * 1e6)
+        # Written by the notifier thread, read by the loop.
+        self.statusword = 0
+        self.position_counts = 0
+        self.tpdos = 0
+        self.malformed = 0
+        self.heartbeat_ns = 0
+        self.heartbeats = 0
+        self.nmt_state = -1
+        self.emcy_count = 0
+        self.emcy_code = 0  # the last EMCY with an error (not an error reset)
+        self.controlword = p.CW_SHUTDOWN
+        self.target_counts = 0
+        network.subscribe(self.tpdo_cob, self._on_tpdo)
+        network.subscribe(p.HEARTBEAT_BASE + section.node_id, self._on_heartbeat)
+        self.node.emcy.add_callback(self._on_emcy)
+
+    # -- receive (notifier thread) ------------------------------------------
+    def _on_tpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if len(data) != p.TPDO_LAYOUT.size:
+            self.malformed += 1
+            return
+        self.statusword, self.position_counts = p.TPDO_LAYOUT.unpack(data)
+        self.tpdos += 1
+
+    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if len(data) != 1:
+            self.malformed += 1
+            return
+        self.heartbeat_ns = time.monotonic_ns()
+        self.heartbeats += 1
+        self.nmt_state = data[0] & 0x7F
+
+    def _on_emcy(self, error: EmcyError) -> None:
+        self.emcy_count += 1
+        if error.code & 0xFF00:
+            self.emcy_code = error.code
+
+    # -- SDO helpers ------------------------------------------------------------
+    def _what(self, index: int, sub: int | None) -> str:
+        od = self.node.object_dictionary
+        obj = od[index] if index in od else None
+        name = getattr(obj, "name", "?")
+        where = f"0x{index:04X}" + (f"sub{sub}" if sub is not None else "")
+        return f"drive {self.name} (node {self.node.id}): {where} {name}"
+
+    def _var(self, index: int, sub: int | None) -> canopen.sdo.base.Variable:
+        v = self.node.sdo[index]
+        return v[sub] if sub is not None else v  # type: ignore[index,no-any-return]
+
+    def read(self, index: int, sub: int | None = None) -> int:
+        try:
+            return int(self._var(index, sub).raw)
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
+            raise DriverError(f"{self._what(index, sub)}: SDO read failed: {exc}") from None
+
+    def write(self, index: int, sub: int | None, value: int, check: bool = True) -> None:
+        """SDO write, then read back: a drive that clamps or ignores a value is an error."""
+        try:
+            self._var(index, sub).raw = value
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
+            raise DriverError(
+                f"{self._what(index, sub)}: SDO write of {value} failed: {exc}"
+            ) from None
+        if check:
+            back = self.read(index, sub)
+            if back != value:
+                raise DriverError(
+                    f"{self._what(index, sub)}: wrote {value}, drive reports {back}"
+                )
+
+    # -- bring-up -------------------------------------------------------------
+    def configure(self, limits_mm: tuple[float, float]) -> None:
+        node, od = self.node, self.node.object_dictionary
+        node.nmt.state = "PRE-OPERATIONAL"
+        self.write(p.HEARTBEAT_PRODUCER, None, self.section.heartbeat_ms)
+        self._wait_heartbeat()
+        self.write(p.MODES_OF_OPERATION, None, p.MODE_CSP, check=False)
+        period_us = round(self.period_s * 1e6)
+        if p.INTERPOLATION_PERIOD in od:
+            value, exponent = _interpolation_period(period_us)
+            self.write(p.INTERPOLATION_PERIOD, 1, value)
+            self.write(p.INTERPOLATION_PERIOD, 2, exponent)
+        if p.CYCLE_PERIOD in od:
+            self.write(p.CYCLE_PERIOD, None, period_us)
+        if p.FOLLOWING_ERROR_WINDOW in od:
+            window = round(self.section.following_error_window_mm * abs(self.scale.counts_per_mm))
+            self.write(p.FOLLOWING_ERROR_WINDOW, None, window)
+        lo, hi = sorted(self.scale.to_counts(x) for x in limits_mm)
+        self.write(p.SOFTWARE_LIMITS, 1, lo)
+        self.write(p.SOFTWARE_LIMITS, 2, hi)
+        self._map_pdos()
+        node.nmt.state = "OPERATIONAL"
+
+    def _wait_heartbeat(self) -> None:
+        seen = self.heartbeats
+        deadline = time.monotonic() + max(self.bringup_timeout_s, 3 * self.heartbeat_lost_ns / 1e9)
+        while self.heartbeats == seen:
+            if time.monotonic() > deadline:
+                raise DriverError(
+                    f"drive {self.name} (node {self.node.id}): no heartbeat after setting 0x1017"
+                    f" to {self.section.heartbeat_ms} ms"
+                )
+            time.sleep(POLL_S)
+
+    def _map_pdos(self) -> None:
+        node = self.node
+        try:
+            node.rpdo.read()
+            node.tpdo.read()
+            for maps, number, cob, entries in (
+                (node.rpdo, 1, self.rpdo_cob, p.RPDO_ENTRIES),
+                (node.tpdo, 1, self.tpdo_cob, p.TPDO_ENTRIES),
+            ):
+                for n, m in maps.items():
+                    m.enabled = n == number
+                    if n != number:
+                        continue
+                    m.clear()
+                    for index, sub, bits in entries:
+                        m.add_variable(index, sub, bits)
+                    m.cob_id = cob
+                    m.trans_type = 1
+                maps.save()
+            node.rpdo.read()
+            node.tpdo.read()
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
+            raise DriverError(f"drive {self.name}: PDO mapping failed: {exc}") from None
+        for maps, cob, entries in (
+            (node.rpdo, self.rpdo_cob, p.RPDO_ENTRIES),
+            (node.tpdo, self.tpdo_cob, p.TPDO_ENTRIES),
+        ):
+            m = maps[1]
+            got = tuple((v.index, v.subindex, v.length) for v in m)
+            if not m.enabled or m.cob_id != cob or got != entries or m.trans_type != 1:
+                raise DriverError(
+                    f"drive {self.name}: PDO mapping read back differs from what was written"
+                    f" (COB-ID 0x{m.cob_id or 0:X}, entries {got})"
+                )
+            # The loop decodes these itself; canopen's handlers would only add work.
+            self.network.unsubscribe(m.cob_id, m.on_message)
+
+    def _wait_state(self, want: str, step: str) -> None:
+        deadline = time.monotonic() + self.bringup_timeout_s
+        while True:
+            sw = self.read(p.STATUSWORD)
+            if p.state_name(sw) == want:
+                return
+            if time.monotonic() > deadline:
+                raise DriverError(
+                    f"drive {self.name} (node {self.node.id}) refused {step}: still"
+                    f" {p.state_name(sw)} (statusword 0x{sw:04X}) after"
+                    f" {self.bringup_timeout_s:g} s"
+                )
+            time.sleep(POLL_S)
+
+    def enable(self) -> None:
+        """Fault reset if needed, target := actual, then up to OPERATION ENABLED in CSP."""
+        if p.state_name(self.read(p.STATUSWORD)) == "FAULT":
+            self.reset_fault()
+        actual = self.read(p.POSITION_ACTUAL)
+        self.write(p.TARGET_POSITION, None, actual)
+        self.position_counts = self.target_counts = actual
+        mode = self.read(p.MODES_DISPLAY)
+        if mode != p.MODE_CSP:
+            raise DriverError(
+                f"drive {self.name}: 0x6061 reports mode {mode}, not {p.MODE_CSP} (CSP)"
+            )
+        self.emcy_code = 0
+        for cw, want, step in (
+            (p.CW_SHUTDOWN, "READY TO SWITCH ON", "SHUTDOWN → READY TO SWITCH ON"),
+            (p.CW_SWITCH_ON, "SWITCHED ON", "SWITCH ON → SWITCHED ON"),
+            (p.CW_ENABLE, "OPERATION ENABLED", "ENABLE OPERATION → OPERATION ENABLED"),
+        ):
+            self.write(p.CONTROLWORD, None, cw, check=False)
+            self._wait_state(want, step)
+        self.controlword = p.CW_ENABLE
+        self.statusword = self.read(p.STATUSWORD)
+
+    def reset_fault(self) -> None:
+        self.write(p.CONTROLWORD, None, 0, check=False)
+        self.write(p.CONTROLWORD, None, p.CW_FAULT_RESET, check=False)
+        self._wait_state("SWITCH ON DISABLED", "FAULT RESET → SWITCH ON DISABLED")
+        self.emcy_code = 0
+
+    def disable(self) -> None:
+        """Best effort on the way down: disable voltage by SDO, NMT back to PRE-OPERATIONAL."""
+        self.controlword = p.CW_DISABLE_VOLTAGE
+        self.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
+        self.node.nmt.state = "PRE-OPERATIONAL"
+
+    # -- per tick ----------------------------------------------------------------
+    def send(self) -> None:
+        """The RPDO for the coming SYNC: controlword and target."""
+        self.network.send_message(
+            self.rpdo_cob, p.RPDO_LAYOUT.pack(self.controlword, self.target_counts)
+        )
+
+    def fault_code(self, now_ns: int) -> int:
+        """0 while healthy, else an EMCY-style code naming what is wrong."""
+        if self.heartbeat_ns and now_ns - self.heartbeat_ns > self.heartbeat_lost_ns:
+            return p.EMCY_HEARTBEAT
+        if self.statusword & p.SW_FAULT or self.emcy_code:
+            return self.emcy_code or p.EMCY_DEVICE_GENERIC
+        return 0
+
+    @property
+    def position_mm(self) -> float:
+        return self.scale.to_mm(self.position_counts)
+
+
+def _interpolation_period(period_us: int) -> tuple[int, int]:
+    """0x60C2 as (value, exponent): value·10^exponent s, value an unsigned byte."""
+    for exponent in (-3, -4, -5, -6):
+        value = period_us / 10 ** (exponent + 6)
+        if value == int(value) and 0 < value <= 255:
+            return int(value), exponent
+    raise DriverError(f"a control period of {period_us} µs cannot be written to 0x60C2")

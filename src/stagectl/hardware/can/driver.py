@@ -1,0 +1,269 @@
+"""The CAN backend behind the driver interface: two CiA 402 drives and a force sensor.
+
+Per tick, on the loop's thread (nothing here blocks):
+- ``read``: the newest TPDOs and sensor sample the notifier thread decoded,
+  the bus state, the heartbeats and EMCYs folded into one drive_fault code;
+- ``write``: both RPDOs (controlword + target), then SYNC, then the sensor
+  request. SYNC comes from here, once per tick, not from canopen's timer
+  thread (about 1.2 ms of jitter, ../shared/CAN.md), so the drives' cycle is
+  the control loop's cycle.
+The feed axis is commanded as a velocity by the supervisor; in CSP it gets a
+position every cycle, integrated here within the feed's acceleration limit.
+
+A ``companion`` is something to start before bring-up and stop after close:
+the emulated rig when the config asks for one. This module never imports it.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+import canopen
+
+from stagectl.config.schema import RunConfig
+from stagectl.hardware.can import protocol as p
+from stagectl.hardware.can.bus import BUS_STATE_NAMES, BusMonitor, open_bus
+from stagectl.hardware.can.busload import BusLoad, Frame, bus_load
+from stagectl.hardware.can.cia402 import Cia402Axis
+from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
+from stagectl.hardware.can.sensors import ForceSensor, make_sensor
+from stagectl.hardware.interface import Driver, DriverError, DriverStatus, StageCommand, StageReading
+
+
+class Companion(Protocol):
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def inject(self, kind: str, **params: float) -> None: ...
+
+
+def cycle_frames(cfg: RunConfig) -> list[Frame]:
+    """The frames one control cycle puts on the bus (heartbeats as fractions)."""
+    assert cfg.can is not None
+    c = cfg.can
+    period_ms = 1000.0 / cfg.run.rate_hz
+    frames = [
+        Frame("SYNC", 0),
+        Frame("RPDO z", 6),
+        Frame("RPDO x", 6),
+        Frame("TPDO z", 6),
+        Frame("TPDO x", 6),
+    ]
+    if c.sensor.kind == "ati_canoem":
+        frames += [Frame("ATI request", 1), Frame("ATI gauges A", 8), Frame("ATI gauges B", 6)]
+    else:
+        frames.append(Frame("sensor TPDO", 4))
+    for name, axis in (("z", c.z), ("x", c.x)):
+        frames.append(Frame(f"heartbeat {name}", 1, period_ms / axis.heartbeat_ms))
+    return frames
+
+
+def check_bus_load(cfg: RunConfig) -> BusLoad:
+    assert cfg.can is not None
+    load = bus_load(cycle_frames(cfg), cfg.run.rate_hz, cfg.can.bitrate)
+    if load.fraction > 1.0:
+        raise DriverError(
+            f"can: refusing to start: {load.describe()}; at most {load.max_rate_hz:.0f} Hz fits"
+            " this bus: lower run.rate_hz or raise can.bitrate"
+        )
+    return load
+
+
+class CanDriver(Driver):
+    backend = "can"
+
+    HEALTH_FIELDS = (
+        "bus_load_pct",
+        "bus_state",  # 0 error-active, 1 warning, 2 passive, 3 bus-off
+        "tx_errors",
+        "rx_errors",
+        "error_frames",
+        "unknown_frames",
+        "frames_rx",
+        "z_statusword",
+        "x_statusword",
+        "emcy_count",
+        "last_emcy_code",
+        "heartbeat_age_ms",
+        "sensor_samples",
+        "sensor_stale",
+        "sensor_malformed",
+        "pdo_malformed",
+    )
+
+    def __init__(self, cfg: RunConfig, companion: Companion | None = None) -> None:
+        super().__init__()
+        if cfg.can is None:
+            raise DriverError('driver.backend = "can" needs a [can] section')
+        self._cfg = cfg
+        self._can = cfg.can
+        self._companion = companion
+        self._period_s = 1.0 / cfg.run.rate_hz
+        self.load = check_bus_load(cfg)
+        self._network: canopen.Network | None = None
+        self._axes: list[Cia402Axis] = []
+        self._feed_target_mm = 0.0
+        self._feed_velocity = 0.0
+        self._fault_code = 0
+
+    def startup_report(self) -> list[str]:
+        c = self._can
+        lines = [self.load.describe()]
+        if self.load.fraction > c.bus_load_warn:
+            lines.append(
+                f"warning: bus load above {100 * c.bus_load_warn:.0f} %: frames may be late"
+                f" (this cycle fits {self.load.max_rate_hz * c.bus_load_warn:.0f} Hz at that load)"
+            )
+        return lines
+
+    # -- lifecycle ------------------------------------------------------------
+    def _od(self, field: str, eds: str, node_id: int) -> canopen.ObjectDictionary:
+        try:
+            od = load_od(eds, node_id)
+        except EdsError as exc:
+            raise DriverError(f"{field}: {exc}") from None
+        errors = [f for f in check_drive_od(od) if f.severity == "error"]
+        if errors:
+            raise DriverError(f"{field}: {Path(eds).name}: {errors[0]}")
+        return od
+
+    def _configure(self) -> None:
+        c = self._can
+        ods = [self._od(f"can.{n}.eds", a.eds, a.node_id) for n, a in (("z", c.z), ("x", c.x))]
+        if self._companion is not None:
+            self._companion.start()
+        bus = open_bus(c)
+        network = canopen.Network(bus)
+        self._monitor = BusMonitor(network.subscribers)  # known ids: whatever is subscribed
+        network.listeners.append(self._monitor)
+        network.connect()
+        self._network = network
+        timing = (self._period_s, c.sdo_timeout_s, c.bringup_timeout_s, c.heartbeat_tolerance)
+        self._z = Cia402Axis(network, "z", c.z, ods[0], *timing)
+        self._x = Cia402Axis(network, "x", c.x, ods[1], *timing)
+        self._axes = [self._z, self._x]
+        self._sensor: ForceSensor = make_sensor(network, c.sensor)
+        sf = self._cfg.safety
+        self._z.configure((sf.position_min_mm, sf.position_max_mm))
+        self._x.configure((-1e4, 1e4))  # the feed's travel is the plate's; the drive knows it
+        self._sensor.configure()
+
+    def _activate(self) -> None:
+        for axis in self._axes:
+            axis.enable()
+        self._feed_target_mm = self._x.position_mm
+        self._feed_velocity = 0.0
+        self._fault_code = 0
+
+    def _deactivate(self) -> None:
+        for axis in self._axes:
+            axis.controlword = p.CW_SHUTDOWN
+            axis.write(p.CONTROLWORD, None, p.CW_SHUTDOWN, check=False)
+
+    def _close(self) -> None:
+        try:
+            for axis in self._axes:
+                try:
+                    axis.disable()
+                except DriverError:
+                    pass  # a drive that cannot be reached on the way down stays where it is
+            if self._network is not None:
+                self._network.disconnect()
+        finally:
+            if self._companion is not None:
+                self._companion.stop()  # stops its bus even if it never started
+
+    def _safe_stop(self) -> None:
+        """Quick stop on both drives now: controlword 0x02 in the RPDO, applied at a SYNC."""
+        if self._network is None:
+            return
+        for axis in self._axes:
+            axis.controlword = p.CW_QUICK_STOP
+            axis.target_counts = axis.position_counts
+            axis.send()
+        self._network.sync.transmit()
+
+    def _reset_fault(self) -> None:
+        for axis in self._axes:
+            if p.state_name(axis.read(p.STATUSWORD)) == "FAULT":
+                axis.reset_fault()
+        self._fault_code = 0
+
+    # -- per tick -------------------------------------------------------------
+    def _read(self, time_ns: int) -> StageReading:
+        now = time.monotonic_ns()
+        code = self._monitor.fault_code or self._z.fault_code(now) or self._x.fault_code(now)
+        if code and not self._fault_code:
+            self._fault_code = code  # latched: a fault that clears itself still stopped us
+        force, sample = self._sensor.latest(now)
+        return StageReading(
+            time_ns,
+            force,
+            sample,
+            self._z.position_mm,
+            self._x.position_mm,
+            self._fault_code,
+        )
+
+    def _write(self, time_ns: int, command: StageCommand) -> None:
+        assert self._network is not None
+        self._z.target_counts = self._z.scale.to_counts(command.z_target_mm)
+        dv = self._cfg.feed.acceleration_mm_per_s2 * self._period_s
+        v = min(max(command.feed_velocity_mm_per_s, self._feed_velocity - dv), self._feed_velocity + dv)
+        self._feed_target_mm += 0.5 * (v + self._feed_velocity) * self._period_s
+        self._feed_velocity = v
+        self._x.target_counts = self._x.scale.to_counts(self._feed_target_mm)
+        self._z.send()
+        self._x.send()
+        self._network.sync.transmit()
+        self._sensor.request()
+
+    # -- status -----------------------------------------------------------------
+    def status(self) -> DriverStatus:
+        m = self._monitor if self._network is not None else None
+        health: dict[str, Any] = {
+            "bus_load": self.load.describe(),
+            "bus_state": BUS_STATE_NAMES[m.state] if m else "closed",
+            "drives": {
+                a.name: {
+                    "node_id": a.node.id,
+                    "state": p.state_name(a.statusword),
+                    "statusword": a.statusword,
+                    "emcy_count": a.emcy_count,
+                    "last_emcy_code": a.emcy_code,
+                }
+                for a in self._axes
+            },
+        }
+        fault = f"0x{self._fault_code:04X}" if self._fault_code else None
+        return DriverStatus(self.backend, self.lifecycle.value, fault, health)
+
+    def health_values(self) -> tuple[float, ...]:
+        if self._network is None:
+            return ()
+        m, s, now = self._monitor, self._sensor, time.monotonic_ns()
+        last_hb = min(a.heartbeat_ns for a in self._axes)
+        return (
+            100.0 * self.load.fraction,
+            float(m.state),
+            float(m.tx_errors),
+            float(m.rx_errors),
+            float(m.error_frames),
+            float(m.unknown_frames),
+            float(m.frames),
+            float(self._z.statusword),
+            float(self._x.statusword),
+            float(sum(a.emcy_count for a in self._axes)),
+            float(max(a.emcy_code for a in self._axes)),
+            (now - last_hb) / 1e6 if last_hb else -1.0,
+            float(s.samples),
+            float(s.stale),
+            float(s.malformed),
+            float(sum(a.malformed for a in self._axes)),
+        )
+
+    def inject(self, kind: str, **params: float) -> None:
+        if self._companion is None:
+            raise DriverError("fault injection needs the emulated rig (can.emulator.enabled)")
+        self._companion.inject(kind, **params)

@@ -1,0 +1,216 @@
+"""One emulated CiA 402 servo drive: a canopen LocalNode with the 402 state machine.
+
+canopen's LocalNode gives the SDO server, NMT slave, heartbeat producer and
+EMCY producer; the 402 behaviour is ours, in its read/write callbacks:
+- synchronous RPDOs are stored on reception and take effect at the next SYNC,
+  as CiA 301 says for transmission types 1–240;
+- the state machine follows the controlword (CiA 402 Fig. 5), including the
+  fault reset edge and quick stop;
+- in OPERATION ENABLED with mode 8 (CSP) the drive follows the target taken at
+  SYNC; in any other state it holds the position it had when it stopped;
+- the following error (0x6065 window, 0x6066 time-out) latches a fault, and
+  faults go out as EMCY with 0x603F and the error register set.
+The PDO mapping is whatever the master wrote through SDO, read from the data
+store when the node goes OPERATIONAL, so a wrong mapping shows up as wrong data.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any
+
+import canopen
+
+from stagectl.hardware.can import protocol as p
+
+ERROR_REGISTER = 0x1001
+_LIVE = (p.STATUSWORD, p.POSITION_ACTUAL, p.MODES_DISPLAY, p.ERROR_CODE, ERROR_REGISTER)
+
+
+class EmulatedDrive:
+    def __init__(self, network: canopen.Network, node_id: int, eds_path: str) -> None:
+        self.node = canopen.LocalNode(node_id, canopen.import_od(eds_path, node_id))
+        self.id = node_id
+        self.network = network
+        network.add_node(self.node)
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        network.subscribe(0, self._on_nmt)
+        self.state = "SWITCH ON DISABLED"
+        self.mode = 0
+        self.controlword = 0
+        self.actual_counts = 0
+        self.hold_counts = 0  # where the drive holds when it is not following
+        self.target_counts = 0  # taken over at SYNC
+        self.fault_code = 0
+        self.following_ticks = 0
+        self.refuse_enable = False  # injected: enabling never completes
+        self.sdo_abort_index: int | None = None  # injected: writes to this object abort
+        self._rpdos: list[tuple[int, list[tuple[int, int, int]]]] = []
+        self._tpdos: list[tuple[int, int, list[tuple[int, int, int]]]] = []
+        self._pending: dict[int, bytes] = {}
+        self.syncs = 0
+
+    # -- boot and NMT ----------------------------------------------------
+    def boot(self, position_counts: int) -> None:
+        self.actual_counts = self.hold_counts = self.target_counts = position_counts
+        self.node.nmt.state = "INITIALISING"  # sends the boot-up message
+        self.node.nmt.state = "PRE-OPERATIONAL"
+
+    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if len(data) == 2 and data[1] in (0, self.id) and data[0] == 1:
+            self._load_pdo_config()
+
+    def stop_heartbeat(self) -> None:
+        self.node.nmt.stop_heartbeat()
+
+    @property
+    def operational(self) -> bool:
+        return self.node.nmt.state == "OPERATIONAL"
+
+    def _stored(self, index: int, sub: int) -> int:
+        raw = self.node.get_data(index, sub)
+        return int.from_bytes(raw, "little")
+
+    def _entries(self, map_index: int) -> list[tuple[int, int, int]]:
+        out = []
+        for sub in range(1, self._stored(map_index, 0) + 1):
+            v = self._stored(map_index, sub)
+            out.append((v >> 16, (v >> 8) & 0xFF, v & 0xFF))
+        return out
+
+    def _load_pdo_config(self) -> None:
+        """Read the mapping the master wrote; an invalid COB-ID (bit 31) means unused."""
+        od = self.node.object_dictionary
+        self._rpdos, self._tpdos = [], []
+        for n in range(512):
+            if 0x1400 + n not in od:
+                break
+            cob = self._stored(0x1400 + n, 1)
+            if not cob & 0x80000000:
+                self._rpdos.append((cob & 0x7FF, self._entries(0x1600 + n)))
+                self.network.subscribe(cob & 0x7FF, self._on_rpdo)
+        for n in range(512):
+            if 0x1800 + n not in od:
+                break
+            cob = self._stored(0x1800 + n, 1)
+            if not cob & 0x80000000:
+                every = self._stored(0x1800 + n, 2)
+                self._tpdos.append((cob & 0x7FF, every, self._entries(0x1A00 + n)))
+
+    # -- object dictionary callbacks --------------------------------------
+    def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
+        if index == p.STATUSWORD:
+            return self.statusword
+        if index == p.POSITION_ACTUAL:
+            return self.actual_counts
+        if index == p.MODES_DISPLAY:
+            return self.mode
+        if index == p.ERROR_CODE:
+            return self.fault_code
+        if index == ERROR_REGISTER:
+            return 0x01 if self.fault_code else 0
+        return None
+
+    def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        if index == self.sdo_abort_index:
+            raise canopen.SdoAbortedError(0x08000020)  # data cannot be stored
+        if index == p.CONTROLWORD:
+            self._controlword(struct.unpack("<H", data)[0])
+        elif index == p.MODES_OF_OPERATION:
+            self.mode = struct.unpack("<b", data)[0]
+        elif index == p.TARGET_POSITION:
+            self.target_counts = struct.unpack("<i", data)[0]
+
+    def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+        if self.operational:
+            self._pending[can_id] = bytes(data)  # synchronous: applied at SYNC
+
+    # -- the 402 state machine ---------------------------------------------
+    @property
+    def statusword(self) -> int:
+        mask_value = p.SW_STATES[self.state][1]
+        sw = mask_value | (1 << 4 if self.state in _POWERED else 0) | (1 << 9)  # remote
+        if self.state == "OPERATION ENABLED" and self.mode == p.MODE_CSP:
+            sw |= p.SW_TARGET_FOLLOWED
+        if self.fault_code == p.EMCY_FOLLOWING_ERROR:
+            sw |= p.SW_FOLLOWING_ERROR
+        return sw
+
+    def _controlword(self, cw: int) -> None:
+        previous, self.controlword = self.controlword, cw
+        s = self.state
+        if s == "FAULT":
+            if cw & p.CW_FAULT_RESET and not previous & p.CW_FAULT_RESET:
+                self.fault_code = 0
+                self._enter("SWITCH ON DISABLED")
+            return
+        if s == "FAULT REACTION ACTIVE":
+            return
+        if cw & 0x02 == 0:  # disable voltage
+            self._enter("SWITCH ON DISABLED")
+        elif cw & 0x06 == 0x02:  # quick stop
+            self._enter("QUICK STOP ACTIVE" if s == "OPERATION ENABLED" else "SWITCH ON DISABLED")
+        elif cw & 0x87 == 0x06:  # shutdown
+            if s in ("SWITCH ON DISABLED", "SWITCHED ON", "OPERATION ENABLED"):
+                self._enter("READY TO SWITCH ON")
+        elif cw & 0x8F == 0x07:  # switch on / disable operation
+            if s in ("READY TO SWITCH ON", "OPERATION ENABLED"):
+                self._enter("SWITCHED ON")
+        elif cw & 0x8F == 0x0F and s in ("READY TO SWITCH ON", "SWITCHED ON", "QUICK STOP ACTIVE"):
+            self._enter("SWITCHED ON" if self.refuse_enable else "OPERATION ENABLED")
+
+    def _enter(self, state: str) -> None:
+        if state != "OPERATION ENABLED":
+            self.hold_counts = self.actual_counts if self.state == "OPERATION ENABLED" else (
+                self.hold_counts
+            )
+        self.state = state
+
+    def fault(self, code: int) -> None:
+        """Latch a fault: FAULT REACTION ACTIVE → FAULT, EMCY out, hold position."""
+        self._enter("FAULT REACTION ACTIVE")
+        self.fault_code = code
+        self.node.emcy.send(code, 0x01)
+        self._enter("FAULT")
+
+    # -- per SYNC --------------------------------------------------------
+    def on_sync(self, window_counts: int, timeout_syncs: int) -> int:
+        """Apply the RPDOs, check the following error; returns the position to drive to."""
+        self.syncs += 1
+        for cob, entries in self._rpdos:
+            data = self._pending.pop(cob, None)
+            if data is None:
+                continue
+            offset = 0
+            for index, sub, bits in entries:
+                size = bits // 8
+                chunk = data[offset : offset + size]
+                offset += size
+                if len(chunk) == size:
+                    self.node.set_data(index, sub, chunk)
+        if self.state != "OPERATION ENABLED" or self.mode != p.MODE_CSP:
+            return self.hold_counts
+        if abs(self.target_counts - self.actual_counts) > window_counts:
+            self.following_ticks += 1
+            if self.following_ticks > timeout_syncs:
+                self.fault(p.EMCY_FOLLOWING_ERROR)
+                return self.hold_counts
+        else:
+            self.following_ticks = 0
+        return self.target_counts
+
+    def transmit(self) -> None:
+        """Send the TPDOs due at this SYNC, from the live object values."""
+        if not self.operational:
+            return
+        for cob, every, entries in self._tpdos:
+            if not 1 <= every <= 240 or self.syncs % every:
+                continue
+            data = b"".join(self.node.get_data(i, s)[: bits // 8] for i, s, bits in entries)
+            self.network.send_message(cob, data)
+
+
+_POWERED = frozenset(
+    {"SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT REACTION ACTIVE"}
+)

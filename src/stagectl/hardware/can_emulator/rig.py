@@ -1,0 +1,184 @@
+"""The emulated rig: drives, sensor and physics on one python-can bus, run by SYNC.
+
+On every SYNC, in this order, as a real rig does within one cycle:
+1. each drive takes over the RPDOs received since the last SYNC;
+2. the drives send their TPDOs (statusword, position actual) and the sensor
+   latches the force, both sampled now;
+3. the physics advances to the next SYNC with the new targets.
+So a value the host reads at tick k+1 was sampled at tick k: the one cycle of
+transport delay every synchronous CANopen rig has (the sim backend has none).
+
+The physics advances by the periods that really elapsed since the last SYNC
+(at least one), so a stalled host finds the stage has moved on, as in the sim.
+Injected faults ([[can.emulator.faults]] or :meth:`inject`) are timed from the
+first SYNC.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+
+import can
+import canopen
+
+from stagectl.config.build import sensor_noise, stage_params
+from stagectl.config.can_schema import FORCE_AXES, CanAxisSection, CanFaultInjection
+from stagectl.config.schema import RunConfig
+from stagectl.hardware.can import protocol as p
+from stagectl.hardware.can.scaling import AxisScale
+from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
+from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
+from stagectl.sim.rig import SimRig
+
+BRINGUP_KINDS = frozenset({"refuse_enable", "sdo_abort"})
+
+
+def _scale(axis: CanAxisSection) -> AxisScale:
+    return AxisScale.of(
+        axis.encoder_counts_per_rev, axis.gear_ratio, axis.lead_mm_per_rev, axis.direction
+    )
+
+
+class EmulatedRig:
+    def __init__(self, cfg: RunConfig) -> None:
+        assert cfg.can is not None
+        self.cfg = cfg
+        c = cfg.can
+        self.bus = can.Bus(interface="virtual", channel=c.channel, receive_own_messages=False)
+        self.network = canopen.Network(self.bus)
+        self.period_s = 1.0 / cfg.run.rate_hz
+        self.physics = SimRig(stage_params(cfg), cfg.run.start_position_mm, sensor_noise(cfg))
+        self.scale_z, self.scale_x = _scale(c.z), _scale(c.x)
+        self.z = EmulatedDrive(self.network, c.z.node_id, c.z.eds)
+        self.x = EmulatedDrive(self.network, c.x.node_id, c.x.eds)
+        self.sensor = EmulatedAtiSensor(
+            self.network,
+            c.sensor.base_id,
+            FORCE_AXES.index(c.sensor.force_axis),
+            c.sensor.sign,
+            list(c.emulator.gauge_offset_counts),
+        )
+        self.faults: list[CanFaultInjection] = []
+        self._fired: set[int] = set()
+        self._t0_ns: int | None = None
+        self._x_last_counts = 0
+        self._lock = threading.Lock()
+        self.syncs = 0
+        self.network.subscribe(p.SYNC_ID, self._on_sync)
+        for f in c.emulator.faults:
+            self.add_fault(f)
+
+    # -- lifecycle ----------------------------------------------------------
+    def start(self) -> None:
+        self.network.connect()
+        st = self.physics.state
+        self.z.boot(self.scale_z.to_counts(float(st.z.position_mm)))
+        self._x_last_counts = self.scale_x.to_counts(float(st.feed_mm))
+        self.x.boot(self._x_last_counts)
+        self.sensor.sample(self.physics.sense()[0])
+
+    def stop(self) -> None:
+        """Idempotent, and safe before start(): the bus is released either way."""
+        for d in (self.z, self.x):
+            d.stop_heartbeat()
+        if self.network.bus is not None:
+            self.network.disconnect()
+
+    # -- faults ---------------------------------------------------------------
+    def inject(self, kind: str, **params: float) -> None:
+        """A fault from now on (the dashboard's and the API's injection requests)."""
+        fault = CanFaultInjection.model_validate({"kind": kind, **params})
+        self.add_fault(fault.model_copy(update={"at_s": self.time_s + fault.at_s}))
+
+    def add_fault(self, fault: CanFaultInjection) -> None:
+        with self._lock:
+            if fault.kind in BRINGUP_KINDS:
+                drive = self.z if fault.axis == "z" else self.x
+                if fault.kind == "refuse_enable":
+                    drive.refuse_enable = True
+                else:
+                    drive.sdo_abort_index = int(fault.value)
+                return
+            self.faults.append(fault)
+
+    @property
+    def time_s(self) -> float:
+        return self.physics.time_s
+
+    def _apply_faults(self, now_s: float) -> None:
+        sensor = self.sensor
+        sensor.silent = sensor.malformed = False
+        sensor.late_s = 0.0
+        for i, f in enumerate(self.faults):
+            active = f.at_s <= now_s <= f.at_s + f.duration_s
+            first = active and i not in self._fired
+            if first:
+                self._fired.add(i)
+            drive = self.z if f.axis == "z" else self.x
+            if f.kind == "heartbeat_loss" and first:
+                drive.stop_heartbeat()
+            elif f.kind == "drive_fault" and first:
+                drive.fault(int(f.value) or p.EMCY_POSITION_FEEDBACK)
+            elif f.kind in ("bus_off", "bus_error_passive") and first:
+                self._error_frame(f.kind == "bus_off")
+            elif active and f.kind == "sensor_silent":
+                sensor.silent = True
+            elif active and f.kind == "sensor_late":
+                sensor.late_s = f.value or 0.01
+            elif active and f.kind == "sensor_malformed":
+                sensor.malformed = True
+            elif active and f.kind == "random_frames":
+                self._random_frames(int(f.value) or 5)
+
+    def _error_frame(self, bus_off: bool) -> None:
+        """What SocketCAN delivers when the controller's error state changes."""
+        if bus_off:
+            can_id, data = p.CAN_ERR_BUSOFF | p.CAN_ERR_CNT, bytes([0, 0, 0, 0, 0, 0, 255, 0])
+        else:
+            ctrl = p.CAN_ERR_CRTL_TX_PASSIVE | p.CAN_ERR_CRTL_RX_PASSIVE
+            can_id = p.CAN_ERR_CRTL | p.CAN_ERR_CNT
+            data = bytes([0, ctrl, 0, 0, 0, 0, 136, 130])
+        msg = can.Message(arbitration_id=can_id, data=data, is_error_frame=True)
+        self.bus.send(msg)
+
+    def _random_frames(self, count: int) -> None:
+        for _ in range(count):
+            extended = random.random() < 0.3
+            msg = can.Message(
+                arbitration_id=random.getrandbits(29 if extended else 11),
+                is_extended_id=extended,
+                data=bytes(random.getrandbits(8) for _ in range(random.randint(0, 8))),
+            )
+            self.bus.send(msg)
+
+    # -- per SYNC -------------------------------------------------------------
+    def _window(self, drive: EmulatedDrive) -> tuple[int, int]:
+        window = drive._stored(p.FOLLOWING_ERROR_WINDOW, 0)
+        timeout_ms = drive._stored(0x6066, 0)
+        return window, max(1, round(timeout_ms / 1000.0 / self.period_s))
+
+    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        now_ns = time.monotonic_ns()
+        with self._lock:
+            if self._t0_ns is None:
+                self._t0_ns = now_ns
+            self._apply_faults(self.time_s)
+            st = self.physics.state
+            self.z.actual_counts = self.scale_z.to_counts(float(st.z.position_mm))
+            self.x.actual_counts = self.scale_x.to_counts(float(st.feed_mm))
+            z_goal = self.z.on_sync(*self._window(self.z))
+            x_goal = self.x.on_sync(*self._window(self.x))
+            self.z.transmit()
+            self.x.transmit()
+            force, _sample = self.physics.sense()
+            self.sensor.sample(force)
+            due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
+            steps = max(1, due)
+            feed_mm_per_s = (
+                self.scale_x.to_mm(x_goal - self._x_last_counts) / (steps * self.period_s)
+            )
+            self._x_last_counts = x_goal
+            for _ in range(steps):
+                self.physics.step(self.scale_z.to_mm(z_goal), feed_mm_per_s)
