@@ -166,6 +166,21 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_eds_check(args: argparse.Namespace) -> int:
+    from stagectl.hardware.can.eds import EdsError, check_drive_eds
+
+    if not 1 <= args.node_id <= 127:
+        print(f"error: --node-id {args.node_id} is outside 1..127", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        report = check_drive_eds(args.file, node_id=args.node_id)
+    except EdsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print("\n".join(report.lines()))
+    return EXIT_OK if report.ok else EXIT_FAILURE
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stagectl", description=__doc__)
     parser.add_argument("--version", action="version", version=f"stagectl {__version__}")
@@ -207,6 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("run", help="cut MCAP file")
     rec.add_argument("--out", help="output (default RUN.recovered.mcap)")
     rec.set_defaults(func=cmd_recover)
+
+    eds = sub.add_parser("eds-check", help="does a drive's EDS/DCF hold what the CAN backend needs")
+    eds.add_argument("file", help="EDS or DCF file of the servo drive")
+    eds.add_argument("--node-id", type=int, default=1, help="CANopen node-ID (default 1)")
+    eds.set_defaults(func=cmd_eds_check)
     return parser
 
 
