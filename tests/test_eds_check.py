@@ -158,10 +158,10 @@ def test_cycle_objects_disagreeing_is_an_error(tmp_path: Path) -> None:
 
 
 def test_cycle_objects_agreeing_and_unset(tmp_path: Path) -> None:
-    agree = with_key(project_text(), "1006", "DefaultValue", "1000")
-    assert not [f for f in check_text(tmp_path, agree) if f.index in (0x60C2, 0x1006)]
-    # The project's file leaves 0x1006 at 0: unset, so a warning, not an error.
-    [warn] = [f for f in check_drive_eds(PROJECT_EDS).findings if f.index == 0x1006]
+    # The project's file says 1 ms in both: they agree.
+    assert not [f for f in check_drive_eds(PROJECT_EDS).findings if f.index in (0x60C2, 0x1006)]
+    unset = with_key(project_text(), "1006", "DefaultValue", "0")
+    [warn] = [f for f in check_text(tmp_path, unset) if f.index == 0x1006]
     assert warn.severity == "warning" and "unset" in warn.message
 
 
