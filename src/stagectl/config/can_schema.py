@@ -14,7 +14,9 @@ from pydantic import Field, model_validator
 from stagectl.config.strict import NonNegative, Positive, Strict
 
 NodeId = Annotated[int, Field(ge=1, le=127)]
-DRIVE_EDS = "../drivers/stagectl-cia402.eds"  # relative to the config file: configs/ beside drivers/
+DRIVE_EDS = (
+    "../drivers/stagectl-cia402.eds"  # relative to the config file: configs/ beside drivers/
+)
 FORCE_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
 
 
@@ -46,9 +48,9 @@ class CanSensorSection(Strict):
     dbc: str = "../drivers/ati-canoem.dbc"
     base_id: Annotated[int, Field(ge=0, le=0x7F)] = 0x20
     # "read": ask the sensor for its calibration matrix and counts at start-up.
-    calibration: Literal["read"] | Annotated[
-        list[list[float]], Field(min_length=6, max_length=6)
-    ] = "read"
+    calibration: (
+        Literal["read"] | Annotated[list[list[float]], Field(min_length=6, max_length=6)]
+    ) = "read"
     counts_per_force: Positive | None = None  # None: read from the sensor (opcode 0x7)
     counts_per_torque: Positive | None = None
     # Tare: average the unloaded gauges at start-up, or use fixed bias counts.
@@ -63,7 +65,7 @@ class CanSensorSection(Strict):
     @model_validator(mode="after")
     def _matrix(self) -> CanSensorSection:
         if isinstance(self.calibration, list) and any(len(r) != 6 for r in self.calibration):
-            raise ValueError("calibration must be 6 rows of 6 numbers, or \"read\"")
+            raise ValueError('calibration must be 6 rows of 6 numbers, or "read"')
         return self
 
 
@@ -137,7 +139,7 @@ class CanSection(Strict):
             raise ValueError("the drives' and the sensor's node_id must differ")
         if self.emulator.enabled and self.interface != "virtual":
             raise ValueError(
-                "emulator.enabled needs interface = \"virtual\": the software rig lives in the"
+                'emulator.enabled needs interface = "virtual": the software rig lives in the'
                 " control process; on a real bus the devices are real"
             )
         return self

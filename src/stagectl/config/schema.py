@@ -286,7 +286,7 @@ class RunConfig(Strict):
     @model_validator(mode="after")
     def _can_needs_its_section(self) -> RunConfig:
         if self.driver.backend == "can" and self.can is None:
-            raise ValueError("driver.backend = \"can\" needs a [can] section")
+            raise ValueError('driver.backend = "can" needs a [can] section')
         return self
 
     @property

@@ -11,6 +11,8 @@ the control loop; no locks on that path.
 
 from __future__ import annotations
 
+from collections.abc import Container
+
 import can
 
 from stagectl.config.can_schema import CanSection
@@ -36,7 +38,7 @@ def open_bus(section: CanSection) -> can.BusABC:
 
 
 class BusMonitor(can.Listener):
-    def __init__(self, known_ids: set[int] | None = None) -> None:
+    def __init__(self, known_ids: Container[int] = frozenset()) -> None:
         self.frames = 0
         self.error_frames = 0
         self.unknown_frames = 0
@@ -44,7 +46,7 @@ class BusMonitor(can.Listener):
         self.rx_errors = 0
         self.state = BUS_ACTIVE
         self.bus_off_count = 0
-        self.known_ids = known_ids if known_ids is not None else set()
+        self.known_ids = known_ids
 
     def on_message_received(self, msg: can.Message) -> None:
         self.frames += 1

@@ -79,14 +79,14 @@ class Cia402Axis:
         self.node.emcy.add_callback(self._on_emcy)
 
     # -- receive (notifier thread) ------------------------------------------
-    def _on_tpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) != p.TPDO_LAYOUT.size:
             self.malformed += 1
             return
         self.statusword, self.position_counts = p.TPDO_LAYOUT.unpack(data)
         self.tpdos += 1
 
-    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) != 1:
             self.malformed += 1
             return
@@ -102,14 +102,13 @@ class Cia402Axis:
     # -- SDO helpers ------------------------------------------------------------
     def _what(self, index: int, sub: int | None) -> str:
         od = self.node.object_dictionary
-        obj = od[index] if index in od else None
-        name = getattr(obj, "name", "?")
+        name = getattr(od.get(index), "name", "?")
         where = f"0x{index:04X}" + (f"sub{sub}" if sub is not None else "")
         return f"drive {self.name} (node {self.node.id}): {where} {name}"
 
     def _var(self, index: int, sub: int | None) -> canopen.sdo.base.Variable:
         v = self.node.sdo[index]
-        return v[sub] if sub is not None else v  # type: ignore[index,no-any-return]
+        return v[sub] if sub is not None else v  # type: ignore[no-any-return]
 
     def read(self, index: int, sub: int | None = None) -> int:
         try:
@@ -128,9 +127,7 @@ class Cia402Axis:
         if check:
             back = self.read(index, sub)
             if back != value:
-                raise DriverError(
-                    f"{self._what(index, sub)}: wrote {value}, drive reports {back}"
-                )
+                raise DriverError(f"{self._what(index, sub)}: wrote {value}, drive reports {back}")
 
     # -- bring-up -------------------------------------------------------------
     def configure(self, limits_mm: tuple[float, float]) -> None:

@@ -16,6 +16,7 @@ the emulated rig when the config asks for one. This module never imports it.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Any, Protocol
@@ -29,7 +30,13 @@ from stagectl.hardware.can.busload import BusLoad, Frame, bus_load
 from stagectl.hardware.can.cia402 import Cia402Axis
 from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
 from stagectl.hardware.can.sensors import ForceSensor, make_sensor
-from stagectl.hardware.interface import Driver, DriverError, DriverStatus, StageCommand, StageReading
+from stagectl.hardware.interface import (
+    Driver,
+    DriverError,
+    DriverStatus,
+    StageCommand,
+    StageReading,
+)
 
 
 class Companion(Protocol):
@@ -80,7 +87,7 @@ class CanDriver(Driver):
         "rx_errors",
         "error_frames",
         "unknown_frames",
-        "frames_rx",
+        "sensor_missing",
         "z_statusword",
         "x_statusword",
         "emcy_count",
@@ -136,7 +143,7 @@ class CanDriver(Driver):
         bus = open_bus(c)
         network = canopen.Network(bus)
         self._monitor = BusMonitor(network.subscribers)  # known ids: whatever is subscribed
-        network.listeners.append(self._monitor)
+        network.listeners.append(self._monitor)  # type: ignore[arg-type]
         network.connect()
         self._network = network
         timing = (self._period_s, c.sdo_timeout_s, c.bringup_timeout_s, c.heartbeat_tolerance)
@@ -164,10 +171,9 @@ class CanDriver(Driver):
     def _close(self) -> None:
         try:
             for axis in self._axes:
-                try:
+                # a drive that cannot be reached on the way down stays where it is
+                with contextlib.suppress(DriverError):
                     axis.disable()
-                except DriverError:
-                    pass  # a drive that cannot be reached on the way down stays where it is
             if self._network is not None:
                 self._network.disconnect()
         finally:
@@ -210,7 +216,9 @@ class CanDriver(Driver):
         assert self._network is not None
         self._z.target_counts = self._z.scale.to_counts(command.z_target_mm)
         dv = self._cfg.feed.acceleration_mm_per_s2 * self._period_s
-        v = min(max(command.feed_velocity_mm_per_s, self._feed_velocity - dv), self._feed_velocity + dv)
+        v = min(
+            max(command.feed_velocity_mm_per_s, self._feed_velocity - dv), self._feed_velocity + dv
+        )
         self._feed_target_mm += 0.5 * (v + self._feed_velocity) * self._period_s
         self._feed_velocity = v
         self._x.target_counts = self._x.scale.to_counts(self._feed_target_mm)
@@ -251,7 +259,7 @@ class CanDriver(Driver):
             float(m.rx_errors),
             float(m.error_frames),
             float(m.unknown_frames),
-            float(m.frames),
+            float(s.missing),
             float(self._z.statusword),
             float(self._x.statusword),
             float(sum(a.emcy_count for a in self._axes)),

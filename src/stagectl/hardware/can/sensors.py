@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
-import cantools
 import canopen
+import cantools
 import numpy as np
 
 from stagectl.config.can_schema import FORCE_AXES, CanSensorSection
@@ -42,11 +43,13 @@ class ForceSensor:
         self.section = section
         self.max_age_ns = round(section.max_age_s * 1e9)
         self.samples = 0  # complete, well-formed samples received
-        self.malformed = 0
-        self.stale = 0  # reads that found the newest sample too old
+        self.malformed = 0  # frames dropped: wrong size, out of order, error status
+        self.stale = 0  # samples that arrived older than max_age_s
+        self.missing = 0  # reads that found no new sample
         self.force_n = 0.0
-        self.sample_ns = 0
+        self.sample_ns = 0  # when the newest sample was taken (its request, for a polled one)
         self._reported = -1
+        self._seen = 0
 
     def configure(self) -> None: ...
 
@@ -54,11 +57,18 @@ class ForceSensor:
         """Called once per tick after SYNC (a polled sensor asks for its sample here)."""
 
     def latest(self, now_ns: int) -> tuple[float, int]:
-        """(force in N, sample number) as the loop should see them now."""
-        if self.samples and now_ns - self.sample_ns <= self.max_age_ns:
+        """(force in N, sample number) as the loop should see them now.
+
+        The number advances only for a new sample younger than max_age_s; the
+        force of a sample that is not fresh is never passed on as fresh.
+        """
+        if self.samples == self._seen:
+            self.missing += 1
+        elif now_ns - self.sample_ns <= self.max_age_ns:
             self._reported = self.samples
-        elif self.samples != self._reported:
+        else:
             self.stale += 1
+        self._seen = self.samples
         return self.force_n, self._reported
 
     def close(self) -> None: ...
@@ -72,7 +82,10 @@ class AtiCanoemSensor(ForceSensor):
         self.network = network
         self.base = section.base_id
         try:
-            self.db = cantools.database.load_file(str(dbc))
+            db = cantools.database.load_file(str(dbc))
+            if not isinstance(db, cantools.database.can.Database):
+                raise DriverError(f"can.sensor.dbc: {dbc}: not a CAN database")
+            self.db = db
             self._msgs = {
                 op: self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, op))
                 for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B, p.ATI_COUNTS)
@@ -81,7 +94,7 @@ class AtiCanoemSensor(ForceSensor):
                 self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, p.ATI_READ_MATRIX + k))
                 for k in range(3)
             ]
-        except (OSError, KeyError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        except (OSError, KeyError, cantools.database.errors.Error) as exc:
             raise DriverError(f"can.sensor.dbc: {dbc}: {exc}") from None
         self.axis = FORCE_AXES.index(section.force_axis)
         self.calibration = np.eye(6)
@@ -97,6 +110,10 @@ class AtiCanoemSensor(ForceSensor):
         for k in range(3):
             network.subscribe(p.ati_id(self.base, p.ATI_READ_MATRIX + k), self._on_frame)
         self._request_gauges = p.ati_id(self.base, p.ATI_READ_GAUGES)
+        # Replies carry no time stamp: the n-th reply answers the n-th request, so a
+        # sample is as old as the request it answers. A dropped request makes later
+        # replies look older than they are, which errs on the safe side.
+        self._requested: deque[int] = deque(maxlen=64)
 
     # -- start-up -----------------------------------------------------------
     def _ask(self, opcode: int, data: bytes, replies: tuple[int, ...]) -> dict[int, Any]:
@@ -147,13 +164,14 @@ class AtiCanoemSensor(ForceSensor):
     def _gauges_now(self) -> np.ndarray:
         got = self._ask(p.ATI_READ_GAUGES, b"\x00", (p.ATI_READ_GAUGES, p.ATI_GAUGES_B))
         a, b = got[p.ATI_READ_GAUGES], got[p.ATI_GAUGES_B]
-        return np.array([a["SG0"], b["SG1"], a["SG2"], b["SG3"], a["SG4"], b["SG5"]], float)
+        return np.array([a["SG0"], b["SG1"], a["SG2"], b["SG3"], a["SG4"], b["SG5"]], dtype=float)
 
     # -- per tick (notifier thread, then the loop) -----------------------------
     def request(self) -> None:
+        self._requested.append(time.monotonic_ns())
         self.network.send_message(self._request_gauges, b"\x00")
 
-    def _on_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
         opcode = can_id & 0xF
         if opcode in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B):
             self._on_gauges(opcode, data)
@@ -161,7 +179,7 @@ class AtiCanoemSensor(ForceSensor):
             self._replies[opcode] = bytes(data)
             self._reply_event.set()
 
-    def _on_gauges(self, opcode: int, data: bytes) -> None:
+    def _on_gauges(self, opcode: int, data: bytes | bytearray) -> None:
         msg = self._msgs[opcode]
         if len(data) != msg.length:
             self.malformed += 1
@@ -170,7 +188,7 @@ class AtiCanoemSensor(ForceSensor):
         if self._reply_event is not None:
             self._replies[opcode] = bytes(data)
             self._reply_event.set()
-        v = msg.decode(data, decode_choices=False, scaling=False)
+        v: Any = msg.decode(bytes(data), decode_choices=False, scaling=False)
         if opcode == p.ATI_READ_GAUGES:
             self._half = (v["Status"], v["SG0"], v["SG2"], v["SG4"])
             return
@@ -185,7 +203,7 @@ class AtiCanoemSensor(ForceSensor):
             return
         sg = np.array((sg0, v["SG1"], sg2, v["SG3"], sg4, v["SG5"]), dtype=float)
         self.force_n = float(self._row @ (sg - self.bias))
-        self.sample_ns = time.monotonic_ns()
+        self.sample_ns = self._requested.popleft() if self._requested else 0
         self.samples += 1
 
 

@@ -69,7 +69,7 @@ class EmulatedAtiSensor:
         sg = self._inverse @ (ft * self._per_unit) + self.offsets
         return [int(v) for v in np.clip(np.round(sg), -32768, 32767)]
 
-    def _on_request(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) > 1:
             return  # a reply of another board on a shared ID; requests carry 0 or 1 byte
         self.requests += 1
@@ -85,7 +85,7 @@ class EmulatedAtiSensor:
         for opcode, payload in frames:
             self.network.send_message(p.ati_id(self.base, opcode), payload)
 
-    def _replies(self, opcode: int, data: bytes) -> list[tuple[int, bytes]]:
+    def _replies(self, opcode: int, data: bytes | bytearray) -> list[tuple[int, bytes]]:
         if opcode == p.ATI_READ_GAUGES:
             sg = self.gauges()
             a = struct.pack(">Hhhh", 0, sg[0], sg[2], sg[4])

@@ -57,7 +57,7 @@ class EmulatedDrive:
         self.node.nmt.state = "INITIALISING"  # sends the boot-up message
         self.node.nmt.state = "PRE-OPERATIONAL"
 
-    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) == 2 and data[1] in (0, self.id) and data[0] == 1:
             self._load_pdo_config()
 
@@ -122,7 +122,7 @@ class EmulatedDrive:
         elif index == p.TARGET_POSITION:
             self.target_counts = struct.unpack("<i", data)[0]
 
-    def _on_rpdo(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.operational:
             self._pending[can_id] = bytes(data)  # synchronous: applied at SYNC
 
@@ -162,8 +162,8 @@ class EmulatedDrive:
 
     def _enter(self, state: str) -> None:
         if state != "OPERATION ENABLED":
-            self.hold_counts = self.actual_counts if self.state == "OPERATION ENABLED" else (
-                self.hold_counts
+            self.hold_counts = (
+                self.actual_counts if self.state == "OPERATION ENABLED" else (self.hold_counts)
             )
         self.state = state
 

@@ -159,7 +159,7 @@ class EmulatedRig:
         timeout_ms = drive._stored(0x6066, 0)
         return window, max(1, round(timeout_ms / 1000.0 / self.period_s))
 
-    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         now_ns = time.monotonic_ns()
         with self._lock:
             if self._t0_ns is None:
@@ -176,8 +176,8 @@ class EmulatedRig:
             self.sensor.sample(force)
             due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
             steps = max(1, due)
-            feed_mm_per_s = (
-                self.scale_x.to_mm(x_goal - self._x_last_counts) / (steps * self.period_s)
+            feed_mm_per_s = self.scale_x.to_mm(x_goal - self._x_last_counts) / (
+                steps * self.period_s
             )
             self._x_last_counts = x_goal
             for _ in range(steps):

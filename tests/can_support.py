@@ -1,0 +1,79 @@
+"""The CAN backend against the emulated rig, in this process, on the real clock.
+
+The same path as `stagectl serve --config configs/can-emulated.toml`: the
+real timed loop, the supervisor, canopen over a python-can virtual bus, the
+emulated drives and sensor. Each run gets its own virtual channel.
+"""
+
+from __future__ import annotations
+
+import copy
+import multiprocessing as mp
+import uuid
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from conftest import ROOT, config_dict, short
+from stagectl.config import parse_config
+from stagectl.daemon.events import EventKind, Fault, Op, Source
+from stagectl.daemon.loop import Shutdown, run_loop
+from stagectl.daemon.supervisor import Command, Supervisor
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
+from stagectl.hardware.interface import Driver
+from stagectl.hardware.registry import create_driver
+
+DRIVERS = ROOT / "drivers"
+
+
+def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None = None) -> dict:  # type: ignore[type-arg]
+    """configs/can-emulated.toml, stages shortened, its own channel, absolute device paths."""
+    data = short(config_dict("can-emulated"), seconds_per_stage)
+    can = data["can"]
+    can["channel"] = f"test-{uuid.uuid4().hex[:8]}"
+    for axis in ("z", "x"):
+        can[axis]["eds"] = str(DRIVERS / "stagectl-cia402.eds")
+    can["sensor"]["dbc"] = str(DRIVERS / "ati-canoem.dbc")
+    can["emulator"]["faults"] = copy.deepcopy(faults or [])
+    data["safety"]["overrun_streak_max"] = 1000  # these tests are about the bus, not stalls
+    data["daemon"]["autostart"] = False
+    return data
+
+
+class CanRun(NamedTuple):
+    sup: Supervisor
+    driver: Driver
+    rows: np.ndarray
+    events: np.ndarray
+    health: dict[str, float]
+    drive_states: dict[str, str]  # the emulated drives' 402 states before the shutdown path
+
+    def fault_events(self) -> list[Fault]:
+        return [Fault(int(e[2])) for e in self.events if int(e[1]) == EventKind.FAULT]
+
+
+def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
+    """Bring the rig up, run the recipe for ``ticks``, and go down the shutdown path."""
+    cfg = parse_config(data)
+    ring = Ring(None, ticks + 16, len(ROW_FIELDS), create=True)
+    events = Ring(None, 4096, len(EVENT_FIELDS), create=True)
+    status = StatusBlock(None, len(cfg.stages), create=True)
+    driver = create_driver(cfg)
+    shutdown = Shutdown(driver)
+    recv, _send = mp.Pipe(duplex=False)
+    try:
+        driver.configure()
+        driver.activate()
+        sup = Supervisor(cfg)
+        sup.submit(Command(Op.START, Source.CLI))
+        run_loop(cfg, driver, sup, ring, events, status, recv, None, max_ticks=ticks)
+        health = dict(zip(driver.HEALTH_FIELDS, driver.health_values(), strict=True))
+        rig = driver._companion  # type: ignore[attr-defined]
+        states = {"z": rig.z.state, "x": rig.x.state}
+        rows, ev = ring.read(0).rows, events.read(0).rows
+    finally:
+        shutdown()
+        for shm in (ring, events, status):
+            shm.close()
+            shm.unlink()
+    return CanRun(sup, driver, rows, ev, health, states)

@@ -1,0 +1,164 @@
+"""The CAN backend through the real canopen stack against the emulated rig."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from can_support import can_demo, run_can
+from stagectl.config import parse_config
+from stagectl.core.run_state import RunState
+from stagectl.daemon.events import Fault
+from stagectl.daemon.telemetry import ROW
+from stagectl.hardware.can.busload import Frame, bus_load, frame_bits
+from stagectl.hardware.can.scaling import AxisScale
+from stagectl.hardware.can_emulator.ati import CALIBRATION
+from stagectl.hardware.interface import DriverError, StageCommand
+from stagectl.hardware.registry import create_driver
+
+RATE_HZ = 500
+
+
+def test_frame_bits_and_the_cycle_budgets_of_the_can_notes() -> None:
+    assert [frame_bits(n) for n in (0, 1, 6, 8)] == [55, 65, 115, 135]
+    base = [Frame("SYNC", 0), *[Frame("pdo", 6)] * 4]
+    assert bus_load(base, 1000, 1_000_000).bits_per_cycle == 515
+    ati = [*base, Frame("req", 1), Frame("a", 8), Frame("b", 6)]
+    load = bus_load(ati, 1000, 1_000_000)
+    assert load.bits_per_cycle == 830
+    assert 0.7 * load.max_rate_hz == pytest.approx(843, abs=1)
+    with pytest.raises(ValueError, match="0–8 data bytes"):
+        frame_bits(9)
+
+
+def test_scaling_counts_per_mm_from_encoder_gear_and_lead() -> None:
+    s = AxisScale.of(3200, 1.0, 10.0, 1)
+    assert s.counts_per_mm == 320 and s.to_counts(1.0) == 320 and s.to_mm(640) == 2.0
+    flipped = AxisScale.of(1 << 20, 2.0, 10.0, -1)
+    assert flipped.to_counts(10.0) == -(1 << 21)  # one screw turn: two motor turns
+    assert s.to_counts(1e12) == (1 << 31) - 1  # clamped, never wrapped
+
+
+def test_bring_up_follows_targets_and_reads_the_force() -> None:
+    cfg = parse_config(can_demo())
+    driver = create_driver(cfg)
+    try:
+        driver.configure()
+        driver.activate()
+        rig = driver._companion  # type: ignore[attr-defined]
+        assert rig.z.state == rig.x.state == "OPERATION ENABLED" and rig.z.mode == 8
+        # what the host wrote by SDO is in the drive: CSP period, heartbeat, mapping
+        assert rig.z._stored(0x60C2, 1) == 2 and rig.z._stored(0x1006, 0) == 2000
+        assert rig.z._stored(0x1017, 0) == cfg.can.z.heartbeat_ms
+        assert rig.z._rpdos and rig.z._tpdos
+        # the calibration matrix came over the bus, row by row, as float32
+        np.testing.assert_allclose(driver._sensor.calibration, CALIBRATION, rtol=1e-6)  # type: ignore[attr-defined]
+        import time
+
+        t = time.monotonic_ns()
+        goal = cfg.run.start_position_mm + 0.015
+        for _ in range(400):
+            t += 2_000_000
+            while time.monotonic_ns() < t:
+                time.sleep(0.0002)
+            r = driver.read(t)
+            driver.write(t, StageCommand(goal, 1.0))
+        true_force = float(rig.physics.state.contact_force_n)
+        # the Z servo (k_p = 5000 N/mm) gives way by f/k_p under load
+        assert r.position_mm == pytest.approx(goal - true_force / 5000, abs=5e-4)
+        assert true_force > 10 and r.force_n == pytest.approx(true_force, abs=0.5)
+        assert r.feed_position_mm > 0.5  # the feed moved at 1 mm/s for most of 0.8 s
+        assert r.drive_fault == 0 and r.force_sample > 300
+    finally:
+        driver.close()
+        driver.close()  # twice is fine
+
+
+def test_a_recipe_runs_through_the_can_path() -> None:
+    run = run_can(can_demo(1.0), 3 * RATE_HZ)
+    assert run.sup.fault is Fault.NONE, run.fault_events()
+    states = run.rows[:, ROW["run_state"]]
+    assert RunState.IN_CONTACT in states
+    late = run.rows[-RATE_HZ:, ROW["force_n"]]
+    assert abs(np.mean(late) - 20.0) < 1.0
+    assert run.health["sensor_malformed"] == 0 and run.health["bus_state"] == 0
+    assert run.health["bus_load_pct"] == pytest.approx(41.8, abs=0.1)
+
+
+def _faulted(kind: str, expect: Fault, **fault: float) -> object:
+    run = run_can(can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}]), int(1.4 * RATE_HZ))
+    assert run.sup.fault is expect, (run.sup.fault, run.fault_events())
+    assert run.sup.state is RunState.FAULT
+    assert run.fault_events()[0] is expect  # the event the recorder writes
+    return run
+
+
+def test_heartbeat_loss_stops_the_stage_in_place() -> None:
+    run = _faulted("heartbeat_loss", Fault.HEARTBEAT_LOST)
+    assert run.driver.stopped  # type: ignore[attr-defined]
+    assert run.drive_states["z"] == "QUICK STOP ACTIVE"  # type: ignore[attr-defined]
+
+
+def test_an_emcy_drive_fault_is_named_and_counted() -> None:
+    run = _faulted("drive_fault", Fault.DRIVE_FAULT, value=0x2310)
+    h = run.health  # type: ignore[attr-defined]
+    assert h["emcy_count"] >= 1 and h["last_emcy_code"] == 0x2310
+    assert run.drive_states["z"] == "FAULT"  # type: ignore[attr-defined]
+    assert run.drive_states["x"] == "QUICK STOP ACTIVE"  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(("kind", "state"), [("bus_off", 3), ("bus_error_passive", 2)])
+def test_bus_errors_stop_the_stage(kind: str, state: int) -> None:
+    run = _faulted(kind, Fault.BUS_ERROR)
+    assert run.health["bus_state"] == state and run.health["error_frames"] >= 1  # type: ignore[attr-defined]
+    assert run.driver.stopped  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    ("kind", "counter", "value"),
+    [
+        ("sensor_silent", "sensor_missing", 0.0),
+        ("sensor_late", "sensor_stale", 0.01),
+        ("sensor_malformed", "sensor_malformed", 0.0),
+    ],
+)
+def test_missing_late_or_malformed_sensor_frames_retract(
+    kind: str, counter: str, value: float
+) -> None:
+    run = _faulted(kind, Fault.SENSOR_TIMEOUT, value=value)
+    h = run.health  # type: ignore[attr-defined]
+    assert h[counter] > 0
+    # a sensor fault retracts (the drives are fine): Z is commanded up, not stopped
+    rows = run.rows  # type: ignore[attr-defined]
+    assert (
+        rows[-1, ROW["position_command_mm"]] < rows[int(0.6 * RATE_HZ), ROW["position_command_mm"]]
+    )
+
+
+def test_random_frames_on_the_bus_are_counted_and_change_nothing() -> None:
+    run = run_can(can_demo(2.0, [{"kind": "random_frames", "at_s": 0.2, "value": 8}]), RATE_HZ)
+    assert run.sup.fault is Fault.NONE, run.fault_events()
+    assert run.health["unknown_frames"] > 100
+    assert run.sup.state is RunState.IN_CONTACT
+
+
+def test_a_drive_that_refuses_to_enable_fails_bring_up_by_name() -> None:
+    cfg = parse_config(can_demo(faults=[{"kind": "refuse_enable", "axis": "x"}]))
+    cfg.can.model_copy()  # type: ignore[union-attr]
+    driver = create_driver(cfg)
+    try:
+        driver.configure()
+        with pytest.raises(DriverError, match=r"drive x .*refused ENABLE OPERATION"):
+            driver.activate()
+    finally:
+        driver.close()
+
+
+def test_a_drive_that_aborts_an_sdo_fails_bring_up_naming_the_object() -> None:
+    cfg = parse_config(can_demo(faults=[{"kind": "sdo_abort", "value": 0x6065}]))
+    driver = create_driver(cfg)
+    try:
+        with pytest.raises(DriverError, match=r"drive z .*0x6065 Following error window.*SDO"):
+            driver.configure()
+    finally:
+        driver.close()
