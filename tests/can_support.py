@@ -68,8 +68,8 @@ def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
         sup.submit(Command(Op.START, Source.CLI))
         run_loop(cfg, driver, sup, ring, events, status, recv, None, max_ticks=ticks)
         health = dict(zip(driver.HEALTH_FIELDS, driver.health_values(), strict=True))
-        rig = driver._companion  # type: ignore[attr-defined]
-        states = {"z": rig.z.state, "x": rig.x.state}
+        rig = getattr(driver, "_companion", None)
+        states = {"z": rig.z.state, "x": rig.x.state} if rig is not None else {}
         rows, ev = ring.read(0).rows, events.read(0).rows
     finally:
         shutdown()

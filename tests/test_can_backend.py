@@ -82,10 +82,10 @@ def test_a_recipe_runs_through_the_can_path() -> None:
     late = run.rows[-RATE_HZ:, ROW["force_n"]]
     assert abs(np.mean(late) - 20.0) < 1.0
     assert run.health["sensor_malformed"] == 0 and run.health["bus_state"] == 0
-    assert run.health["bus_load_pct"] == pytest.approx(41.8, abs=0.1)
+    assert run.health["bus_load_pct"] == pytest.approx(41.6, abs=0.1)  # 830 bits + heartbeats
 
 
-def _faulted(kind: str, expect: Fault, **fault: float) -> object:
+def _faulted(kind: str, expect: Fault, **fault: float | str) -> object:
     run = run_can(can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}]), int(1.4 * RATE_HZ))
     assert run.sup.fault is expect, (run.sup.fault, run.fault_events())
     assert run.sup.state is RunState.FAULT
@@ -162,3 +162,37 @@ def test_a_drive_that_aborts_an_sdo_fails_bring_up_naming_the_object() -> None:
             driver.configure()
     finally:
         driver.close()
+
+
+def _stage_means(run: object, stages: int) -> list[float]:
+    rows = run.rows  # type: ignore[attr-defined]
+    stage, force = rows[:, ROW["stage_index"]], rows[:, ROW["force_n"]]
+    out = []
+    for k in range(stages):
+        f = force[stage == k]
+        out.append(float(np.mean(f[f.size // 2 :])))  # the second half: past the transient
+    return out
+
+
+def test_the_recipe_gives_the_sim_backends_forces_over_can() -> None:
+    """Acceptance 1, shortened: paper-fig8 per stage, CAN path against the sim backend."""
+    data = can_demo(2.0)
+    ticks = 4 * 2 * RATE_HZ
+    over_can = run_can(data, ticks)
+    sim = dict(data, driver={"backend": "sim"})
+    on_sim = run_can(sim, ticks)
+    assert over_can.sup.fault is Fault.NONE and on_sim.sup.fault is Fault.NONE
+    can_means, sim_means = _stage_means(over_can, 4), _stage_means(on_sim, 4)
+    print("per-stage mean force, CAN / sim:", can_means, sim_means)
+    # Stage 1 is still approaching f_d after 2 s; the bus's one cycle of delay shows
+    # there as ~1 %. The full-length run agrees to 0.01 N (see the issue's note).
+    np.testing.assert_allclose(can_means, sim_means, rtol=0.015)
+
+
+def test_a_silent_drive_stops_the_stage_within_the_pdo_timeout() -> None:
+    run = _faulted("drive_silent", Fault.DRIVE_SILENT, axis="x")  # type: ignore[arg-type]
+    rows = run.rows  # type: ignore[attr-defined]
+    first = int(np.argmax(rows[:, ROW["fault"]] > 0))
+    t_fault = rows[first, ROW["t_s"]] - rows[0, ROW["t_s"]]
+    assert t_fault < 0.6 + 0.1  # 10 ticks of 2 ms after the drive went quiet, plus slack
+    assert run.driver.stopped  # type: ignore[attr-defined]

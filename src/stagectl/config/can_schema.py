@@ -31,7 +31,7 @@ class CanAxisSection(Strict):
     gear_ratio: Positive = 1.0  # motor revolutions per lead-screw revolution
     lead_mm_per_rev: Positive = 10.0
     direction: Literal[1, -1] = 1  # -1 if the drive counts up when the axis moves down
-    heartbeat_ms: Annotated[int, Field(ge=10, le=10000)] = 50  # the drive's 0x1017
+    heartbeat_ms: Annotated[int, Field(ge=10, le=10000)] = 100  # the drive's 0x1017
     # The drive's own following-error window (0x6065), a second line behind the
     # supervisor's tracking clamp.
     following_error_window_mm: Positive = 0.5
@@ -71,6 +71,7 @@ class CanSensorSection(Strict):
 
 CAN_INJECTION_KINDS = (
     "heartbeat_loss",  # the drive stops sending heartbeats
+    "drive_silent",  # the drive stops sending anything (TPDOs and heartbeats)
     "drive_fault",  # EMCY + statusword fault bit (value: EMCY code, 0 = 0x7300)
     "bus_off",  # the controller reports bus-off (SocketCAN error frame)
     "bus_error_passive",  # error counters above 127
@@ -88,6 +89,7 @@ class CanFaultInjection(Strict):
 
     kind: Literal[
         "heartbeat_loss",
+        "drive_silent",
         "drive_fault",
         "bus_off",
         "bus_error_passive",
@@ -125,8 +127,11 @@ class CanSection(Strict):
     emulator: CanEmulatorSection = CanEmulatorSection()
     sdo_timeout_s: Annotated[float, Field(gt=0, le=10)] = 0.3
     bringup_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
-    # A drive is lost when no heartbeat came for this many of its heartbeat periods.
+    # A drive is lost when no heartbeat came for this many of its heartbeat periods,
+    # or no TPDO for pdo_timeout_ticks control ticks in a row (counted in ticks, not
+    # time, so a stall of this process does not look like a silent drive).
     heartbeat_tolerance: Annotated[float, Field(ge=1.5, le=20)] = 3.0
+    pdo_timeout_ticks: Annotated[int, Field(ge=2, le=1000)] = 10
     # Warn above this bus load at start-up; above 100 % the config is refused.
     bus_load_warn: Annotated[float, Field(gt=0, le=1)] = 0.7
 

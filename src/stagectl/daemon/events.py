@@ -33,13 +33,20 @@ class Fault(_Labelled):
     DRIVER_ERROR = 14  # the backend raised
     HEARTBEAT_LOST = 15  # a drive's heartbeat stopped (CAN)
     BUS_ERROR = 16  # the bus went error-passive or bus-off (CAN)
+    DRIVE_SILENT = 17  # no process data from a drive for several ticks (CAN)
 
 
 #: Faults after which the axis cannot be trusted to move: stop where it is. Every
 #: other fault retracts toward safety.retract_position_mm, which the config keeps
 #: inside the soft limits, so a retract also moves back from a breached limit.
 STOP_IN_PLACE = frozenset(
-    {Fault.DRIVE_FAULT, Fault.DRIVER_ERROR, Fault.HEARTBEAT_LOST, Fault.BUS_ERROR}
+    {
+        Fault.DRIVE_FAULT,
+        Fault.DRIVER_ERROR,
+        Fault.HEARTBEAT_LOST,
+        Fault.BUS_ERROR,
+        Fault.DRIVE_SILENT,
+    }
 )
 
 

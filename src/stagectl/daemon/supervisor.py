@@ -29,6 +29,7 @@ from stagectl.hardware.interface import StageCommand, StageReading, fault_class
 _BACKEND_FAULTS = {
     "drive": Fault.DRIVE_FAULT,
     "heartbeat": Fault.HEARTBEAT_LOST,
+    "silent": Fault.DRIVE_SILENT,
     "bus": Fault.BUS_ERROR,
 }
 

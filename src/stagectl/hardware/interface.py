@@ -48,17 +48,19 @@ class StageReading(NamedTuple):
 
 #: EMCY error codes (CiA 301) a backend reports as ``drive_fault`` when the
 #: fault is the link's, not the drive's; every other non-zero code is the drive's.
-HEARTBEAT_CODES = frozenset({0x8130})
-BUS_CODES = frozenset({0x8100, 0x8110, 0x8120, 0x8140})
+FAULT_CLASSES = {
+    0x8130: "heartbeat",  # life guard / heartbeat error
+    0x8250: "silent",  # PDO time-out: the drive sends nothing
+    0x8100: "bus",  # communication
+    0x8110: "bus",  # CAN overrun
+    0x8120: "bus",  # error passive
+    0x8140: "bus",  # bus-off
+}
 
 
 def fault_class(code: int) -> str:
-    """'heartbeat', 'bus' or 'drive': which named fault a drive_fault code raises."""
-    if code in HEARTBEAT_CODES:
-        return "heartbeat"
-    if code in BUS_CODES:
-        return "bus"
-    return "drive"
+    """'heartbeat', 'silent', 'bus' or 'drive': which named fault a drive_fault code raises."""
+    return FAULT_CLASSES.get(code, "drive")
 
 
 class StageCommand(NamedTuple):

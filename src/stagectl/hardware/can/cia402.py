@@ -44,6 +44,7 @@ class Cia402Axis:
         sdo_timeout_s: float,
         bringup_timeout_s: float,
         heartbeat_tolerance: float,
+        pdo_timeout_ticks: int,
     ) -> None:
         self.name = name
         self.section = section
@@ -62,6 +63,9 @@ class Cia402Axis:
         self.rpdo_cob = p.RPDO1_BASE + section.node_id
         self.tpdo_cob = p.TPDO1_BASE + section.node_id
         self.heartbeat_lost_ns = round(heartbeat_tolerance * section.heartbeat_ms * 1e6)
+        self.pdo_timeout_ticks = pdo_timeout_ticks
+        self._silent_ticks = 0
+        self._tpdos_seen = 0
         # Written by the notifier thread, read by the loop.
         self.statusword = 0
         self.position_counts = 0
@@ -256,8 +260,17 @@ class Cia402Axis:
             self.rpdo_cob, p.RPDO_LAYOUT.pack(self.controlword, self.target_counts)
         )
 
+    def restart_watchdogs(self) -> None:
+        """The TPDO watchdog counts from the first cyclic tick, not from bring-up."""
+        self._silent_ticks = 0
+        self._tpdos_seen = self.tpdos
+
     def fault_code(self, now_ns: int) -> int:
-        """0 while healthy, else an EMCY-style code naming what is wrong."""
+        """0 while healthy, else an EMCY-style code naming what is wrong. Once per tick."""
+        self._silent_ticks = self._silent_ticks + 1 if self.tpdos == self._tpdos_seen else 0
+        self._tpdos_seen = self.tpdos
+        if self._silent_ticks >= self.pdo_timeout_ticks:
+            return p.EMCY_PDO_TIMEOUT
         if self.heartbeat_ns and now_ns - self.heartbeat_ns > self.heartbeat_lost_ns:
             return p.EMCY_HEARTBEAT
         if self.statusword & p.SW_FAULT or self.emcy_code:

@@ -146,7 +146,13 @@ class CanDriver(Driver):
         network.listeners.append(self._monitor)  # type: ignore[arg-type]
         network.connect()
         self._network = network
-        timing = (self._period_s, c.sdo_timeout_s, c.bringup_timeout_s, c.heartbeat_tolerance)
+        timing = (
+            self._period_s,
+            c.sdo_timeout_s,
+            c.bringup_timeout_s,
+            c.heartbeat_tolerance,
+            c.pdo_timeout_ticks,
+        )
         self._z = Cia402Axis(network, "z", c.z, ods[0], *timing)
         self._x = Cia402Axis(network, "x", c.x, ods[1], *timing)
         self._axes = [self._z, self._x]
@@ -159,6 +165,7 @@ class CanDriver(Driver):
     def _activate(self) -> None:
         for axis in self._axes:
             axis.enable()
+            axis.restart_watchdogs()
         self._feed_target_mm = self._x.position_mm
         self._feed_velocity = 0.0
         self._fault_code = 0
@@ -199,7 +206,8 @@ class CanDriver(Driver):
     # -- per tick -------------------------------------------------------------
     def _read(self, time_ns: int) -> StageReading:
         now = time.monotonic_ns()
-        code = self._monitor.fault_code or self._z.fault_code(now) or self._x.fault_code(now)
+        codes = (self._monitor.fault_code, self._z.fault_code(now), self._x.fault_code(now))
+        code = next((c for c in codes if c), 0)
         if code and not self._fault_code:
             self._fault_code = code  # latched: a fault that clears itself still stopped us
         force, sample = self._sensor.latest(now)

@@ -46,6 +46,7 @@ class EmulatedDrive:
         self.following_ticks = 0
         self.refuse_enable = False  # injected: enabling never completes
         self.sdo_abort_index: int | None = None  # injected: writes to this object abort
+        self.silent = False  # injected: sends nothing any more
         self._rpdos: list[tuple[int, list[tuple[int, int, int]]]] = []
         self._tpdos: list[tuple[int, int, list[tuple[int, int, int]]]] = []
         self._pending: dict[int, bytes] = {}
@@ -202,7 +203,7 @@ class EmulatedDrive:
 
     def transmit(self) -> None:
         """Send the TPDOs due at this SYNC, from the live object values."""
-        if not self.operational:
+        if not self.operational or self.silent:
             return
         for cob, every, entries in self._tpdos:
             if not 1 <= every <= 240 or self.syncs % every:

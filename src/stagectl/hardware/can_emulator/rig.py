@@ -119,6 +119,9 @@ class EmulatedRig:
             drive = self.z if f.axis == "z" else self.x
             if f.kind == "heartbeat_loss" and first:
                 drive.stop_heartbeat()
+            elif f.kind == "drive_silent" and first:
+                drive.stop_heartbeat()
+                drive.silent = True
             elif f.kind == "drive_fault" and first:
                 drive.fault(int(f.value) or p.EMCY_POSITION_FEEDBACK)
             elif f.kind in ("bus_off", "bus_error_passive") and first:
