@@ -33,7 +33,7 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
     can["channel"] = f"test-{uuid.uuid4().hex[:8]}"
     for axis in ("z", "x"):
         can[axis]["eds"] = str(DRIVERS / "stagectl-cia402.eds")
-    can["sensor"]["dbc"] = str(DRIVERS / "ati-canoem.dbc")
+    can["sensor"]["dbc"] = str(DRIVERS / "sensors" / "ati-canoem.dbc")
     can["emulator"]["faults"] = copy.deepcopy(faults or [])
     data["safety"]["overrun_streak_max"] = 1000  # these tests are about the bus, not stalls
     data["daemon"]["autostart"] = False

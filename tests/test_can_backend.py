@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from can_support import can_demo, run_can
+from can_support import DRIVERS, can_demo, run_can
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.events import Fault
@@ -48,8 +48,8 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
         rig = driver._companion  # type: ignore[attr-defined]
         assert rig.z.state == rig.x.state == "OPERATION ENABLED" and rig.z.mode == 8
         # what the host wrote by SDO is in the drive: CSP period, heartbeat, mapping
-        assert rig.z._stored(0x60C2, 1) == 2 and rig.z._stored(0x1006, 0) == 2000
-        assert rig.z._stored(0x1017, 0) == cfg.can.z.heartbeat_ms
+        assert rig.z.stored(0x60C2, 1) == 2 and rig.z.stored(0x1006, 0) == 2000
+        assert rig.z.stored(0x1017, 0) == cfg.can.z.heartbeat_ms
         assert rig.z._rpdos and rig.z._tpdos
         # the calibration matrix came over the bus, row by row, as float32
         np.testing.assert_allclose(driver._sensor.calibration, CALIBRATION, rtol=1e-6)  # type: ignore[attr-defined]
@@ -196,3 +196,48 @@ def test_a_silent_drive_stops_the_stage_within_the_pdo_timeout() -> None:
     t_fault = rows[first, ROW["t_s"]] - rows[0, ROW["t_s"]]
     assert t_fault < 0.6 + 0.1  # 10 ticks of 2 ms after the drive went quiet, plus slack
     assert run.driver.stopped  # type: ignore[attr-defined]
+
+
+def _canopen_sensor(data: dict) -> dict:  # type: ignore[type-arg]
+    data["can"]["sensor"] = {
+        "kind": "canopen",
+        "node_id": 3,
+        "eds": str(DRIVERS / "sensors" / "stagectl-force404.eds"),
+        "sign": -1,
+        "newton_per_count": 0.001,
+        "tare": "fixed",
+        "bias_counts": [112, 0, 0, 0, 0, 0],
+        "max_age_s": 0.004,
+    }
+    return data
+
+
+def test_a_canopen_force_sensor_gives_the_force_in_its_tpdo() -> None:
+    run = run_can(_canopen_sensor(can_demo(1.0)), 3 * RATE_HZ)
+    assert run.sup.fault is Fault.NONE, run.fault_events()
+    assert abs(np.mean(run.rows[-RATE_HZ:, ROW["force_n"]]) - 20.0) < 1.0
+    assert run.health["sensor_samples"] > 2.5 * RATE_HZ
+
+
+def test_a_silent_canopen_force_sensor_retracts() -> None:
+    faults = [{"kind": "sensor_silent", "at_s": 0.6}]
+    run = run_can(_canopen_sensor(can_demo(2.0, faults)), int(1.4 * RATE_HZ))
+    assert run.sup.fault is Fault.SENSOR_TIMEOUT and run.health["sensor_missing"] > 0
+
+
+def test_startup_tare_averages_the_unloaded_gauges() -> None:
+    data = can_demo(1.0)
+    data["run"]["start_position_mm"] = data["generator"]["fixed"]["reference_mm"] = 0.05
+    data["can"]["sensor"]["tare"] = "startup"
+    cfg = parse_config(data)
+    driver = create_driver(cfg)
+    try:
+        driver.configure()
+        bias = driver._sensor.bias  # type: ignore[attr-defined]
+        # Before the first SYNC the emulated cell holds one sample: the tare is its gauges,
+        # which are the cell's offsets plus that sample's noise (0.05 N ≈ 10 counts).
+        np.testing.assert_array_equal(bias, driver._companion.sensor.gauges())  # type: ignore[attr-defined]
+        offsets = cfg.can.emulator.gauge_offset_counts  # type: ignore[union-attr]
+        np.testing.assert_allclose(bias, offsets, atol=30)
+    finally:
+        driver.close()

@@ -45,7 +45,7 @@ class CanSensorSection(Strict):
     sign: Literal[1, -1] = 1  # +1 if the chosen axis reads positive when the tool presses
     max_age_s: Positive = 0.005  # an older sample is treated as missing
     # -- ATI Net CANOEM (DBC-described request/response frames) --
-    dbc: str = "../drivers/ati-canoem.dbc"
+    dbc: str = "../drivers/sensors/ati-canoem.dbc"
     base_id: Annotated[int, Field(ge=0, le=0x7F)] = 0x20
     # "read": ask the sensor for its calibration matrix and counts at start-up.
     calibration: (
@@ -57,9 +57,10 @@ class CanSensorSection(Strict):
     tare: Literal["startup", "fixed"] = "startup"
     tare_samples: Annotated[int, Field(ge=1, le=10000)] = 50
     bias_counts: Annotated[list[float], Field(min_length=6, max_length=6)] = [0.0] * 6
-    # -- CANopen (CiA 404 style): the force in a TPDO on SYNC --
+    # -- CANopen (CiA 404 style): the force in counts at 0x6130sub1, in a TPDO on SYNC;
+    # tare = "fixed" takes bias_counts[0] as its zero --
     node_id: NodeId = 3
-    eds: str = "../drivers/stagectl-force404.eds"
+    eds: str = "../drivers/sensors/stagectl-force404.eds"
     newton_per_count: Positive = 0.001
 
     @model_validator(mode="after")

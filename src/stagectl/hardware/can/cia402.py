@@ -15,7 +15,7 @@ statusword TPDO it waits for TPDOs that only come when SYNC runs, and SYNC is
 the control loop's, which is not running yet (../shared/CAN.md).
 
 Cyclic (:meth:`send`, the TPDO callback) is a struct pack/unpack per frame:
-the layout is the one this module mapped and verified.
+the layout is the one :func:`.pdo.map_pdos` mapped and verified.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from canopen.emcy import EmcyError
 
 from stagectl.config.can_schema import CanAxisSection
 from stagectl.hardware.can import protocol as p
+from stagectl.hardware.can.pdo import map_pdos
 from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.interface import DriverError
 
@@ -153,7 +154,13 @@ class Cia402Axis:
         lo, hi = sorted(self.scale.to_counts(x) for x in limits_mm)
         self.write(p.SOFTWARE_LIMITS, 1, lo)
         self.write(p.SOFTWARE_LIMITS, 2, hi)
-        self._map_pdos()
+        map_pdos(
+            self.network,
+            self.node,
+            f"drive {self.name}",
+            (self.rpdo_cob, p.RPDO_ENTRIES),
+            (self.tpdo_cob, p.TPDO_ENTRIES),
+        )
         node.nmt.state = "OPERATIONAL"
 
     def _wait_heartbeat(self) -> None:
@@ -166,43 +173,6 @@ class Cia402Axis:
                     f" to {self.section.heartbeat_ms} ms"
                 )
             time.sleep(POLL_S)
-
-    def _map_pdos(self) -> None:
-        node = self.node
-        try:
-            node.rpdo.read()
-            node.tpdo.read()
-            for maps, number, cob, entries in (
-                (node.rpdo, 1, self.rpdo_cob, p.RPDO_ENTRIES),
-                (node.tpdo, 1, self.tpdo_cob, p.TPDO_ENTRIES),
-            ):
-                for n, m in maps.items():
-                    m.enabled = n == number
-                    if n != number:
-                        continue
-                    m.clear()
-                    for index, sub, bits in entries:
-                        m.add_variable(index, sub, bits)
-                    m.cob_id = cob
-                    m.trans_type = 1
-                maps.save()
-            node.rpdo.read()
-            node.tpdo.read()
-        except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
-            raise DriverError(f"drive {self.name}: PDO mapping failed: {exc}") from None
-        for maps, cob, entries in (
-            (node.rpdo, self.rpdo_cob, p.RPDO_ENTRIES),
-            (node.tpdo, self.tpdo_cob, p.TPDO_ENTRIES),
-        ):
-            m = maps[1]
-            got = tuple((v.index, v.subindex, v.length) for v in m)
-            if not m.enabled or m.cob_id != cob or got != entries or m.trans_type != 1:
-                raise DriverError(
-                    f"drive {self.name}: PDO mapping read back differs from what was written"
-                    f" (COB-ID 0x{m.cob_id or 0:X}, entries {got})"
-                )
-            # The loop decodes these itself; canopen's handlers would only add work.
-            self.network.unsubscribe(m.cob_id, m.on_message)
 
     def _wait_state(self, want: str, step: str) -> None:
         deadline = time.monotonic() + self.bringup_timeout_s

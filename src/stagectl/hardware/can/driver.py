@@ -156,7 +156,13 @@ class CanDriver(Driver):
         self._z = Cia402Axis(network, "z", c.z, ods[0], *timing)
         self._x = Cia402Axis(network, "x", c.x, ods[1], *timing)
         self._axes = [self._z, self._x]
-        self._sensor: ForceSensor = make_sensor(network, c.sensor)
+        sensor_od = None
+        if c.sensor.kind == "canopen":
+            try:
+                sensor_od = load_od(c.sensor.eds, c.sensor.node_id)
+            except EdsError as exc:
+                raise DriverError(f"can.sensor.eds: {exc}") from None
+        self._sensor: ForceSensor = make_sensor(network, c.sensor, sensor_od)
         sf = self._cfg.safety
         self._z.configure((sf.position_min_mm, sf.position_max_mm))
         self._x.configure((-1e4, 1e4))  # the feed's travel is the plate's; the drive knows it

@@ -46,6 +46,7 @@ ERROR_CODE: Final = 0x603F
 CYCLE_PERIOD: Final = 0x1006
 HEARTBEAT_PRODUCER: Final = 0x1017
 MODE_CSP: Final = 8
+AI_INPUT_PV: Final = 0x6130  # CiA 404: analogue input process value (a force sensor's)
 SUPPORTED_CSP_BIT: Final = 1 << 7
 
 CW_SHUTDOWN: Final = State402.CW_SHUTDOWN  # → READY TO SWITCH ON

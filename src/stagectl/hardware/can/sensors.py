@@ -1,5 +1,9 @@
 """The force sensor on the bus: an ATI-style 6-gauge raw-CAN cell, or a CANopen TPDO.
 
+CANopen (CiA 404 style): the sensor's TPDO1 is mapped to 0x6130sub1 (the
+force in counts), transmission type 1, so it samples at every SYNC; tare is
+an average of SDO reads at start-up, or a fixed count from the config.
+
 Both give the loop the same thing through :meth:`ForceSensor.latest`: the
 contact force in N (configured axis and sign) and a sample number that
 advances only with a fresh, complete, well-formed sample younger than
@@ -29,6 +33,7 @@ import numpy as np
 
 from stagectl.config.can_schema import FORCE_AXES, CanSensorSection
 from stagectl.hardware.can import protocol as p
+from stagectl.hardware.can.pdo import map_pdos
 from stagectl.hardware.interface import DriverError
 
 REPLY_TIMEOUT_S = 0.1
@@ -50,11 +55,22 @@ class ForceSensor:
         self.sample_ns = 0  # when the newest sample was taken (its request, for a polled one)
         self._reported = -1
         self._seen = 0
+        # Samples carry no time stamp: the n-th sample answers the n-th request (or
+        # SYNC), so a sample is as old as the request it answers. A dropped request
+        # makes later samples look older than they are, which errs on the safe side.
+        self._requested: deque[int] = deque(maxlen=64)
 
     def configure(self) -> None: ...
 
     def request(self) -> None:
-        """Called once per tick after SYNC (a polled sensor asks for its sample here)."""
+        """Called once per tick right after SYNC: the moment this tick's sample is taken."""
+        self._requested.append(time.monotonic_ns())
+
+    def _sampled(self, force_n: float) -> None:
+        """A fresh, complete sample arrived (notifier thread)."""
+        self.force_n = force_n
+        self.sample_ns = self._requested.popleft() if self._requested else 0
+        self.samples += 1
 
     def latest(self, now_ns: int) -> tuple[float, int]:
         """(force in N, sample number) as the loop should see them now.
@@ -110,10 +126,6 @@ class AtiCanoemSensor(ForceSensor):
         for k in range(3):
             network.subscribe(p.ati_id(self.base, p.ATI_READ_MATRIX + k), self._on_frame)
         self._request_gauges = p.ati_id(self.base, p.ATI_READ_GAUGES)
-        # Replies carry no time stamp: the n-th reply answers the n-th request, so a
-        # sample is as old as the request it answers. A dropped request makes later
-        # replies look older than they are, which errs on the safe side.
-        self._requested: deque[int] = deque(maxlen=64)
 
     # -- start-up -----------------------------------------------------------
     def _ask(self, opcode: int, data: bytes, replies: tuple[int, ...]) -> dict[int, Any]:
@@ -168,7 +180,7 @@ class AtiCanoemSensor(ForceSensor):
 
     # -- per tick (notifier thread, then the loop) -----------------------------
     def request(self) -> None:
-        self._requested.append(time.monotonic_ns())
+        super().request()
         self.network.send_message(self._request_gauges, b"\x00")
 
     def _on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -202,12 +214,55 @@ class AtiCanoemSensor(ForceSensor):
             self.malformed += 1
             return
         sg = np.array((sg0, v["SG1"], sg2, v["SG3"], sg4, v["SG5"]), dtype=float)
-        self.force_n = float(self._row @ (sg - self.bias))
-        self.sample_ns = self._requested.popleft() if self._requested else 0
-        self.samples += 1
+        self._sampled(float(self._row @ (sg - self.bias)))
 
 
-def make_sensor(network: canopen.Network, section: CanSensorSection) -> ForceSensor:
+class CanopenForceSensor(ForceSensor):
+    """A CiA 404-style measuring device: the force in counts at 0x6130sub1, TPDO on SYNC."""
+
+    kind = "canopen"
+    ENTRIES = ((p.AI_INPUT_PV, 1, 32),)
+
+    def __init__(
+        self, network: canopen.Network, section: CanSensorSection, od: canopen.ObjectDictionary
+    ) -> None:
+        super().__init__(section)
+        self.network = network
+        self.node = canopen.RemoteNode(section.node_id, od)
+        network.add_node(self.node)
+        self.cob = p.TPDO1_BASE + section.node_id
+        self.scale = section.sign * section.newton_per_count
+        self.bias = section.bias_counts[0]
+        network.subscribe(self.cob, self._on_tpdo)
+
+    def configure(self) -> None:
+        what = f"force sensor (node {self.node.id})"
+        try:
+            self.node.nmt.state = "PRE-OPERATIONAL"
+            map_pdos(self.network, self.node, what, None, (self.cob, self.ENTRIES))
+            if self.section.tare == "startup":
+                counts = [
+                    int(self.node.sdo[p.AI_INPUT_PV][1].raw)
+                    for _ in range(self.section.tare_samples)
+                ]
+                self.bias = float(np.mean(counts))
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
+            raise DriverError(f"{what}: SDO failed: {exc}") from None
+        self.node.nmt.state = "OPERATIONAL"
+
+    def _on_tpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) != 4:
+            self.malformed += 1
+            return
+        counts = int.from_bytes(data, "little", signed=True)
+        self._sampled(self.scale * (counts - self.bias))
+
+
+def make_sensor(
+    network: canopen.Network, section: CanSensorSection, od: canopen.ObjectDictionary | None
+) -> ForceSensor:
+    """The configured sensor; ``od`` is the sensor's object dictionary (CANopen kind)."""
     if section.kind == "ati_canoem":
         return AtiCanoemSensor(network, section, Path(section.dbc))
-    raise DriverError(f"can.sensor.kind {section.kind!r} is not built yet")
+    assert od is not None
+    return CanopenForceSensor(network, section, od)

@@ -2,16 +2,14 @@
 
 canopen's LocalNode gives the SDO server, NMT slave, heartbeat producer and
 EMCY producer; the 402 behaviour is ours, in its read/write callbacks:
-- synchronous RPDOs are stored on reception and take effect at the next SYNC,
-  as CiA 301 says for transmission types 1–240;
 - the state machine follows the controlword (CiA 402 Fig. 5), including the
   fault reset edge and quick stop;
 - in OPERATION ENABLED with mode 8 (CSP) the drive follows the target taken at
   SYNC; in any other state it holds the position it had when it stopped;
 - the following error (0x6065 window, 0x6066 time-out) latches a fault, and
   faults go out as EMCY with 0x603F and the error register set.
-The PDO mapping is whatever the master wrote through SDO, read from the data
-store when the node goes OPERATIONAL, so a wrong mapping shows up as wrong data.
+The PDO service is :class:`EmulatedNode`'s: the mapping is whatever the master
+wrote by SDO, so a wrong mapping shows up as wrong data.
 """
 
 from __future__ import annotations
@@ -22,20 +20,14 @@ from typing import Any
 import canopen
 
 from stagectl.hardware.can import protocol as p
+from stagectl.hardware.can_emulator.node import EmulatedNode
 
 ERROR_REGISTER = 0x1001
-_LIVE = (p.STATUSWORD, p.POSITION_ACTUAL, p.MODES_DISPLAY, p.ERROR_CODE, ERROR_REGISTER)
 
 
-class EmulatedDrive:
+class EmulatedDrive(EmulatedNode):
     def __init__(self, network: canopen.Network, node_id: int, eds_path: str) -> None:
-        self.node = canopen.LocalNode(node_id, canopen.import_od(eds_path, node_id))
-        self.id = node_id
-        self.network = network
-        network.add_node(self.node)
-        self.node.add_read_callback(self._on_read)
-        self.node.add_write_callback(self._on_write)
-        network.subscribe(0, self._on_nmt)
+        super().__init__(network, node_id, eds_path)
         self.state = "SWITCH ON DISABLED"
         self.mode = 0
         self.controlword = 0
@@ -46,58 +38,10 @@ class EmulatedDrive:
         self.following_ticks = 0
         self.refuse_enable = False  # injected: enabling never completes
         self.sdo_abort_index: int | None = None  # injected: writes to this object abort
-        self.silent = False  # injected: sends nothing any more
-        self._rpdos: list[tuple[int, list[tuple[int, int, int]]]] = []
-        self._tpdos: list[tuple[int, int, list[tuple[int, int, int]]]] = []
-        self._pending: dict[int, bytes] = {}
-        self.syncs = 0
 
-    # -- boot and NMT ----------------------------------------------------
-    def boot(self, position_counts: int) -> None:
+    def boot(self, position_counts: int = 0) -> None:
         self.actual_counts = self.hold_counts = self.target_counts = position_counts
-        self.node.nmt.state = "INITIALISING"  # sends the boot-up message
-        self.node.nmt.state = "PRE-OPERATIONAL"
-
-    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if len(data) == 2 and data[1] in (0, self.id) and data[0] == 1:
-            self._load_pdo_config()
-
-    def stop_heartbeat(self) -> None:
-        self.node.nmt.stop_heartbeat()
-
-    @property
-    def operational(self) -> bool:
-        return self.node.nmt.state == "OPERATIONAL"
-
-    def _stored(self, index: int, sub: int) -> int:
-        raw = self.node.get_data(index, sub)
-        return int.from_bytes(raw, "little")
-
-    def _entries(self, map_index: int) -> list[tuple[int, int, int]]:
-        out = []
-        for sub in range(1, self._stored(map_index, 0) + 1):
-            v = self._stored(map_index, sub)
-            out.append((v >> 16, (v >> 8) & 0xFF, v & 0xFF))
-        return out
-
-    def _load_pdo_config(self) -> None:
-        """Read the mapping the master wrote; an invalid COB-ID (bit 31) means unused."""
-        od = self.node.object_dictionary
-        self._rpdos, self._tpdos = [], []
-        for n in range(512):
-            if 0x1400 + n not in od:
-                break
-            cob = self._stored(0x1400 + n, 1)
-            if not cob & 0x80000000:
-                self._rpdos.append((cob & 0x7FF, self._entries(0x1600 + n)))
-                self.network.subscribe(cob & 0x7FF, self._on_rpdo)
-        for n in range(512):
-            if 0x1800 + n not in od:
-                break
-            cob = self._stored(0x1800 + n, 1)
-            if not cob & 0x80000000:
-                every = self._stored(0x1800 + n, 2)
-                self._tpdos.append((cob & 0x7FF, every, self._entries(0x1A00 + n)))
+        super().boot()
 
     # -- object dictionary callbacks --------------------------------------
     def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
@@ -178,18 +122,7 @@ class EmulatedDrive:
     # -- per SYNC --------------------------------------------------------
     def on_sync(self, window_counts: int, timeout_syncs: int) -> int:
         """Apply the RPDOs, check the following error; returns the position to drive to."""
-        self.syncs += 1
-        for cob, entries in self._rpdos:
-            data = self._pending.pop(cob, None)
-            if data is None:
-                continue
-            offset = 0
-            for index, sub, bits in entries:
-                size = bits // 8
-                chunk = data[offset : offset + size]
-                offset += size
-                if len(chunk) == size:
-                    self.node.set_data(index, sub, chunk)
+        self.apply_rpdos()
         if self.state != "OPERATION ENABLED" or self.mode != p.MODE_CSP:
             return self.hold_counts
         if abs(self.target_counts - self.actual_counts) > window_counts:
@@ -200,16 +133,6 @@ class EmulatedDrive:
         else:
             self.following_ticks = 0
         return self.target_counts
-
-    def transmit(self) -> None:
-        """Send the TPDOs due at this SYNC, from the live object values."""
-        if not self.operational or self.silent:
-            return
-        for cob, every, entries in self._tpdos:
-            if not 1 <= every <= 240 or self.syncs % every:
-                continue
-            data = b"".join(self.node.get_data(i, s)[: bits // 8] for i, s, bits in entries)
-            self.network.send_message(cob, data)
 
 
 _POWERED = frozenset(

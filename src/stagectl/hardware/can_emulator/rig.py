@@ -30,6 +30,7 @@ from stagectl.hardware.can import protocol as p
 from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
 from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
+from stagectl.hardware.can_emulator.force404 import EmulatedForceNode
 from stagectl.sim.rig import SimRig
 
 BRINGUP_KINDS = frozenset({"refuse_enable", "sdo_abort"})
@@ -53,13 +54,25 @@ class EmulatedRig:
         self.scale_z, self.scale_x = _scale(c.z), _scale(c.x)
         self.z = EmulatedDrive(self.network, c.z.node_id, c.z.eds)
         self.x = EmulatedDrive(self.network, c.x.node_id, c.x.eds)
-        self.sensor = EmulatedAtiSensor(
-            self.network,
-            c.sensor.base_id,
-            FORCE_AXES.index(c.sensor.force_axis),
-            c.sensor.sign,
-            list(c.emulator.gauge_offset_counts),
-        )
+        se = c.sensor
+        self.sensor: EmulatedAtiSensor | EmulatedForceNode
+        if se.kind == "ati_canoem":
+            self.sensor = EmulatedAtiSensor(
+                self.network,
+                se.base_id,
+                FORCE_AXES.index(se.force_axis),
+                se.sign,
+                list(c.emulator.gauge_offset_counts),
+            )
+        else:
+            self.sensor = EmulatedForceNode(
+                self.network,
+                se.node_id,
+                se.eds,
+                se.newton_per_count,
+                se.sign,
+                c.emulator.gauge_offset_counts[0],
+            )
         self.faults: list[CanFaultInjection] = []
         self._fired: set[int] = set()
         self._t0_ns: int | None = None
@@ -77,12 +90,15 @@ class EmulatedRig:
         self.z.boot(self.scale_z.to_counts(float(st.z.position_mm)))
         self._x_last_counts = self.scale_x.to_counts(float(st.feed_mm))
         self.x.boot(self._x_last_counts)
+        if isinstance(self.sensor, EmulatedForceNode):
+            self.sensor.boot()
         self.sensor.sample(self.physics.sense()[0])
 
     def stop(self) -> None:
         """Idempotent, and safe before start(): the bus is released either way."""
-        for d in (self.z, self.x):
-            d.stop_heartbeat()
+        for d in (self.z, self.x, self.sensor):
+            if isinstance(d, EmulatedDrive | EmulatedForceNode):
+                d.stop_heartbeat()
         if self.network.bus is not None:
             self.network.disconnect()
 
@@ -109,7 +125,7 @@ class EmulatedRig:
 
     def _apply_faults(self, now_s: float) -> None:
         sensor = self.sensor
-        sensor.silent = sensor.malformed = False
+        sensor.silent = sensor.malformed = False  # both kinds have these three flags
         sensor.late_s = 0.0
         for i, f in enumerate(self.faults):
             active = f.at_s <= now_s <= f.at_s + f.duration_s
@@ -158,8 +174,8 @@ class EmulatedRig:
 
     # -- per SYNC -------------------------------------------------------------
     def _window(self, drive: EmulatedDrive) -> tuple[int, int]:
-        window = drive._stored(p.FOLLOWING_ERROR_WINDOW, 0)
-        timeout_ms = drive._stored(0x6066, 0)
+        window = drive.stored(p.FOLLOWING_ERROR_WINDOW, 0)
+        timeout_ms = drive.stored(0x6066, 0)
         return window, max(1, round(timeout_ms / 1000.0 / self.period_s))
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -177,6 +193,8 @@ class EmulatedRig:
             self.x.transmit()
             force, _sample = self.physics.sense()
             self.sensor.sample(force)
+            if isinstance(self.sensor, EmulatedForceNode):
+                self.sensor.on_sync()
             due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
             steps = max(1, due)
             feed_mm_per_s = self.scale_x.to_mm(x_goal - self._x_last_counts) / (
