@@ -159,4 +159,4 @@ def test_bad_config_exits_2_with_one_line(tmp_path: Path) -> None:
     cfg = write_toml(tmp_path / "bad.toml", data)
     proc = run_cli("serve", "--config", str(cfg))
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
-    assert "driver.backend" in proc.stderr
+    assert "daemon.autostart: only allowed on the simulator" in proc.stderr

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,10 @@ def _describe(err: dict[str, Any]) -> str:
     return msg.removeprefix("Value error, ")
 
 
+#: A whole-config rule names its field at the start of its message ("daemon.autostart: …").
+_NAMED = re.compile(r"^([a-z_]+(?:\.[a-z_0-9]+)*): (.+)$", re.DOTALL)
+
+
 def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
     """Validate a parsed TOML document, including the model-based checks."""
     try:
@@ -49,7 +54,11 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
     except ValidationError as exc:
         first = exc.errors()[0]
         loc = tuple(p for p in first.get("loc", ()) if p not in ("function-after",))
-        raise ConfigError(f"{source}: {_dotted(loc)}: {_describe(dict(first))}") from None
+        field, problem = _dotted(loc), _describe(dict(first))
+        named = _NAMED.match(problem) if not loc else None
+        if named:
+            field, problem = named.groups()
+        raise ConfigError(f"{source}: {field}: {problem}") from None
     try:
         controller_params(cfg)
         stage_params(cfg)

@@ -7,7 +7,7 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import Field, model_validator
 
-from stagectl.config.can_schema import CanSection
+from stagectl.config.can_schema import CAN_INJECTION_KINDS, CanSection
 from stagectl.config.strict import NonNegative, Positive, Strict
 
 
@@ -268,8 +268,8 @@ class RunConfig(Strict):
     def _start_at_the_reference(self) -> RunConfig:
         if abs(self.run.start_position_mm - self.generator.fixed.reference_mm) > 1e-9:
             raise ValueError(
-                "run.start_position_mm must equal generator.fixed.reference_mm: it is where the"
-                " controller's first command puts the tool"
+                "run.start_position_mm: must equal generator.fixed.reference_mm: it is where"
+                " the controller's first command puts the tool"
             )
         return self
 
@@ -278,7 +278,7 @@ class RunConfig(Strict):
         emulated = self.can is not None and self.can.emulator.enabled
         if self.daemon.autostart and self.driver.backend != "sim" and not emulated:
             raise ValueError(
-                "daemon.autostart is only allowed on the simulator or the emulated CAN rig:"
+                "daemon.autostart: only allowed on the simulator or the emulated CAN rig:"
                 " a hardware config never starts motion without an operator command"
             )
         return self
@@ -286,9 +286,18 @@ class RunConfig(Strict):
     @model_validator(mode="after")
     def _can_needs_its_section(self) -> RunConfig:
         if self.driver.backend == "can" and self.can is None:
-            raise ValueError('driver.backend = "can" needs a [can] section')
+            raise ValueError('can: missing: driver.backend = "can" needs a [can] section')
         return self
 
     @property
     def duration_s(self) -> float:
         return sum(s.duration_s for s in self.stages)
+
+
+def injection_kinds(cfg: RunConfig) -> tuple[str, ...]:
+    """Faults the configured backend can inject: the simulator's, the emulated rig's, or none."""
+    if cfg.driver.backend == "sim":
+        return INJECTION_KINDS
+    if cfg.driver.backend == "can" and cfg.can is not None and cfg.can.emulator.enabled:
+        return CAN_INJECTION_KINDS
+    return ()

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from stagectl.config.schema import INJECTION_KINDS, RunConfig
+from stagectl.config.schema import RunConfig, injection_kinds
 from stagectl.core.generators import GENERATOR_NAMES
 from stagectl.core.run_state import RunState
 from stagectl.daemon.events import Fault, Op, Source
@@ -101,10 +101,11 @@ class StageBridge:
         self._send(Command(Op.SET_FORCE, source, stage, float(force_desired_n)))
 
     def inject(self, kind: str, source: Source = Source.API, **params: float) -> None:
-        if self.cfg.driver.backend != "sim":
-            raise CommandRejected("fault injection exists only on the simulated stage")
-        if kind not in INJECTION_KINDS:
-            raise CommandRejected(f"unknown fault {kind!r}; known: {list(INJECTION_KINDS)}")
+        kinds = injection_kinds(self.cfg)
+        if not kinds:
+            raise CommandRejected("fault injection exists only on the simulated or emulated stage")
+        if kind not in kinds:
+            raise CommandRejected(f"unknown fault {kind!r}; known: {list(kinds)}")
         with self._lock:
             self._commands.send(("inject", kind, params, int(source)))
 

@@ -12,6 +12,7 @@ exception. It stops the axes and closes the driver; each step is isolated.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -107,6 +108,15 @@ def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
         sup.raise_fault(Fault(int(msg[1])))
 
 
+def _note(notes: Connection | None, time_ns: int, step: str, exc: Exception) -> None:
+    """Say why the driver failed, for the log (off the normal path: only on a failure)."""
+    if notes is None:
+        return
+    # if the parent is gone, the fault itself is still in the events
+    with contextlib.suppress(OSError, ValueError):
+        notes.send((time_ns, f"driver {step}: {type(exc).__name__}: {exc}"))
+
+
 def run_loop(
     cfg: RunConfig,
     driver: Driver,
@@ -117,12 +127,15 @@ def run_loop(
     commands: Connection,
     parent_pid: int | None,
     max_ticks: int | None = None,
+    notes: Connection | None = None,
 ) -> None:
     period_ns = round(1e9 / cfg.run.rate_hz)
     overruns = Overruns()
     deadline = time.monotonic_ns() + period_ns
     ticks = 0
     nan = math.nan
+    _health(status, driver)  # the status has the backend's figures before the first tick
+    last_fault = sup.fault
     while True:
         woke = wait_until(deadline)
         lateness = woke - deadline
@@ -138,15 +151,20 @@ def run_loop(
                 break
         try:
             reading = driver.read(deadline)
-        except Exception:  # noqa: BLE001 - a backend error is a fault, not a crash
+        except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
             sup.raise_fault(Fault.DRIVER_ERROR)
+            _note(notes, deadline, "read", exc)
             reading = StageReading(deadline, nan, -1, nan, nan, 1)
         out = sup.step(reading, overruns.streak)
         try:
             apply_output(driver, out, deadline)
-        except Exception:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001
             sup.raise_fault(Fault.DRIVER_ERROR)
+            _note(notes, deadline, "write", exc)
             driver.safe_stop()
+        if sup.fault is not last_fault:
+            last_fault = sup.fault
+            _health(status, driver)  # the counters at the fault, before the recorder sees it
         # A tick's events go out before its row (the recorder relies on that order).
         for e in sup.events:
             events.push((e.time_ns, e.kind, e.code, e.stage, e.value, e.source))
@@ -202,6 +220,7 @@ def control_main(
     event_capacity: int,
     commands: Connection,
     replies: Connection,
+    notes: Connection | None = None,
 ) -> None:
     """Entry point of the control process (spawned by `stagectl serve`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
@@ -232,7 +251,7 @@ def control_main(
                 "notes": driver.startup_report(),
             }
         )
-        run_loop(cfg, driver, sup, ring, events, status, commands, parent)
+        run_loop(cfg, driver, sup, ring, events, status, commands, parent, notes=notes)
         replies.send({"ok": True, "faults": [f.label for f in sup.faults_seen]})
     except Exception as exc:  # noqa: BLE001 - report, then the shutdown path
         replies.send(

@@ -34,6 +34,8 @@ def describe_event(row: tuple[float, ...], cfg: RunConfig) -> tuple[str, str, st
     if kind is EventKind.CONTACT:
         return "contact", "contact" if code else "lift-off", source, {"force_n": value, **detail}
     if kind is EventKind.FAULT:
+        if int(value):
+            detail["backend_code"] = f"0x{int(value):04X}"  # e.g. the drive's EMCY code
         return "fault", Fault(code).label, source, detail
     if kind is EventKind.STATE:
         return "state", RunState(code).name, source, detail

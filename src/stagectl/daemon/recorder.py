@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +28,11 @@ from stagectl import __version__
 from stagectl.config.schema import RunConfig
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
-from stagectl.recording.schema import STATE_NAMES, STATS_TOPIC
+from stagectl.recording.schema import HEALTH_TOPIC, STATE_NAMES, STATS_TOPIC
 from stagectl.recording.writer import RunWriter
 
 STATS_PERIOD_NS = 100_000_000  # 10 Hz
+HEALTH_EVERY = 5  # backend health with every 5th statistics message: 2 Hz
 LATENESS_BINS_US = (10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
 
 
@@ -60,6 +62,8 @@ class Recorder(threading.Thread):
         on_error: Callable[[str], None],
         *,
         poll_s: float = 0.05,
+        health: Callable[[], dict[str, float]] | None = None,
+        notes: Connection | None = None,
     ) -> None:
         super().__init__(name="recorder", daemon=True)
         self.cfg = cfg
@@ -68,6 +72,12 @@ class Recorder(threading.Thread):
         self.runs_dir = runs_dir
         self.on_error = on_error
         self.poll_s = poll_s
+        self.health = health  # the backend's counters, so a fault's circumstances are logged
+        self._stats_written = 0
+        self._last_stats = (0, 0.0)
+        self.notes_in = notes  # (time_ns, text) from the control process: why a driver failed
+        self.notes: list[str] = []
+        self._pending_notes: list[tuple[int, str]] = []
         self.flush_s = cfg.daemon.flush_interval_s
         self._config = cfg.model_dump(mode="json")
         self._stop_event = threading.Event()
@@ -103,6 +113,7 @@ class Recorder(threading.Thread):
     def poll(self) -> None:
         # Rows first, then events: the loop pushes a tick's events before its row,
         # so every event up to the newest row read is in the event read that follows.
+        self._read_notes()  # before the events: a note is sent before its tick's events
         block = self.ring.read(self._row_seen)
         self._row_seen = block.first + block.rows.shape[0]
         self.lost_rows += block.lost
@@ -119,6 +130,16 @@ class Recorder(threading.Thread):
                     self._last_flush = time.monotonic()
             except OSError as exc:
                 self._fail(exc)
+
+    def _read_notes(self) -> None:
+        if self.notes_in is None:
+            return
+        with contextlib.suppress(EOFError, OSError):
+            while self.notes_in.poll(0):
+                time_ns, text = self.notes_in.recv()
+                self._pending_notes.append((int(time_ns), str(text)))
+                if len(self.notes) < 100:
+                    self.notes.append(str(text))
 
     def _fail(self, exc: OSError) -> None:
         where = self._writer.path if self._writer is not None else self.runs_dir
@@ -187,6 +208,17 @@ class Recorder(threading.Thread):
             else:
                 keep.append(row)
         self._pending_events = keep
+        later: list[tuple[int, str]] = []
+        for time_ns, text in self._pending_notes:
+            if time_ns <= upto_ns:
+                t_s = (time_ns - self._run_start_ns) / 1e9
+                detail = {"message": text}
+                self._writer.write_event(
+                    time_ns, "note", "driver_error", source="daemon", detail=detail, t_s=t_s
+                )
+            else:
+                later.append((time_ns, text))
+        self._pending_notes = later
 
     def _stats(self, part: np.ndarray) -> None:
         assert self._writer is not None
@@ -211,8 +243,21 @@ class Recorder(threading.Thread):
         if self.cfg.daemon.record_lateness:
             body["lateness_us"] = np.round(rows[:, ROW["lateness_ns"]] / 1e3, 2).tolist()
         self._writer.write_json(STATS_TOPIC, int(t_last), body)
+        self._stats_written += 1
+        self._last_stats = (int(t_last), float(body["t_s"]))
+        if self._stats_written % HEALTH_EVERY == 0:
+            self._write_health()
+
+    def _write_health(self) -> None:
+        values = self.health() if self.health is not None else {}
+        if values and self._writer is not None:
+            time_ns, t_s = self._last_stats
+            self._writer.write_json(HEALTH_TOPIC, time_ns, {"t_s": t_s, **values})
 
     def _close(self) -> None:
+        if self._writer is not None:
+            with contextlib.suppress(OSError):
+                self._write_health()  # the counters as the run ended: after any fault
         writer, self._writer = self._writer, None
         if writer is None:
             return

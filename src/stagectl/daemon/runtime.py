@@ -40,6 +40,7 @@ class DaemonRuntime:
         self.status = StatusBlock(None, len(cfg.stages), create=True)
         ctx = mp.get_context("spawn")
         cmd_recv, cmd_send = ctx.Pipe(duplex=False)
+        notes_recv, notes_send = ctx.Pipe(duplex=False)  # why the driver failed, for the log
         self._replies, reply_send = ctx.Pipe(duplex=False)
         self.process = ctx.Process(
             target=control_main,
@@ -53,14 +54,27 @@ class DaemonRuntime:
                 EVENT_CAPACITY,
                 cmd_recv,
                 reply_send,
+                notes_send,
             ),
         )
-        self.recorder = Recorder(cfg, self.ring, self.events, self.runs_dir, self._recording_failed)
+        self.recorder = Recorder(
+            cfg,
+            self.ring,
+            self.events,
+            self.runs_dir,
+            self._recording_failed,
+            health=self._health,
+            notes=notes_recv,
+        )
         self.bridge = StageBridge(
             cfg, cmd_send, self.ring, self.status, self.recorder, events=self.events
         )
         self.final: dict[str, Any] = {}
         self._stopped = False
+
+    def _health(self) -> dict[str, float]:
+        names = self.bridge.health_fields
+        return dict(zip(names, self.status.health(len(names)).tolist(), strict=True))
 
     def _recording_failed(self, message: str) -> None:
         self.say(f"error: {message}; stopping the stage")

@@ -28,6 +28,8 @@ from stagectl.core.run_state import RunState
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
 from stagectl.daemon.runtime import STOP_TIMEOUT_S, DaemonRuntime
+from stagectl.hardware.interface import DriverError
+from stagectl.hardware.registry import preflight
 
 
 class AlreadyRunning(Exception):  # noqa: N818
@@ -90,6 +92,10 @@ def serve(
     else:
         cfg = load_config(config_path)
         identity = str(Path(config_path).resolve())
+        try:
+            preflight(cfg)  # device descriptions and bus load: bad input, not a failed start
+        except DriverError as exc:
+            raise ConfigError(f"{config_path}: {exc}") from None
     runs_dir = Path(cfg.daemon.runs_dir)
     _check_runs_dir(runs_dir)
     lock = _lock(identity)
@@ -136,6 +142,8 @@ def serve(
         faults = runtime.final.get("faults", [])
         for path in runtime.recorder.paths:
             say(f"recorded {path}")
+        for note in runtime.recorder.notes:
+            say(f"fault detail: {note}")
         if runtime.recorder.error:
             say(f"error: {runtime.recorder.error}")
             exit_code = exit_code or 1

@@ -32,6 +32,7 @@ _BACKEND_FAULTS = {
     "silent": Fault.DRIVE_SILENT,
     "bus": Fault.BUS_ERROR,
 }
+_BACKEND_FAULT_SET = frozenset(_BACKEND_FAULTS.values())
 
 ARRIVED_MM = 1e-4  # positioning moves end within 0.1 µm (the command)
 ARRIVED_TOLERANCE_MM = 5e-3  # and the axis within 5 µm (it may be in contact, under load)
@@ -217,12 +218,16 @@ class Supervisor:
         self._set_state(RunState.ESTOP)
         self._end_run()
 
-    def raise_fault(self, fault: Fault) -> None:
-        """Latch a fault (from a check here, or from the loop: overrun, recording, driver)."""
+    def raise_fault(self, fault: Fault, code: int = 0) -> None:
+        """Latch a fault (from a check here, or from the loop: overrun, recording, driver).
+
+        ``code`` is the backend's own fault code (a CiA 301 EMCY code on CAN), kept
+        in the event so the log says what the drive said, not only our name for it.
+        """
         if fault in self.faults_seen and self.state in (RunState.FAULT, RunState.ESTOP):
             return
         self.faults_seen.append(fault)
-        self._emit(EventKind.FAULT, fault)
+        self._emit(EventKind.FAULT, fault, code)
         if self.state is RunState.ESTOP:
             return
         if self.fault is Fault.NONE:
@@ -279,7 +284,7 @@ class Supervisor:
         if self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
             found = self._check(r, overrun_streak)
             if found is not Fault.NONE:
-                self.raise_fault(found)
+                self.raise_fault(found, r.drive_fault if found in _BACKEND_FAULT_SET else 0)
         else:
             self._check(r, 0)  # keep the sensor watchdog's bookkeeping current
         reactivate, self._reactivate = self._reactivate, False

@@ -19,6 +19,18 @@ BACKENDS: dict[str, tuple[str, str]] = {
 }
 
 
+def preflight(cfg: RunConfig) -> None:
+    """The backend's own checks of the config that need no device: raise DriverError.
+
+    For CAN: each EDS parses and holds what the backend needs, the DBC loads,
+    the bus load fits. Run before anything starts, so bad input is one line.
+    """
+    if cfg.driver.backend == "can":
+        from stagectl.hardware.can.driver import preflight as can_preflight
+
+        can_preflight(cfg)
+
+
 def create_can_driver(cfg: RunConfig) -> Driver:
     """The CAN backend, with the emulated rig on its bus if the config asks for one."""
     from stagectl.hardware.can.driver import CanDriver

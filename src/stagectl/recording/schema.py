@@ -21,6 +21,7 @@ from google.protobuf import descriptor_pb2
 STATE_TOPIC = "/stage/state"
 EVENT_TOPIC = "/stage/events"
 STATS_TOPIC = "/loop/stats"  # the daemon's loop statistics, 10 Hz
+HEALTH_TOPIC = "/backend/health"  # the backend's counters (bus load, error frames…), 2 Hz
 STATE_SCHEMA_NAME = "stagectl.State"
 EVENT_SCHEMA_NAME = "stagectl.Event"
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import uvicorn
 
-from stagectl.config.schema import INJECTION_KINDS
+from stagectl.config.schema import injection_kinds
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.index import RunIndex
@@ -95,7 +95,7 @@ def live_dashboard(
         port=port,
         actions=bridge,
         token=token,
-        injections=INJECTION_KINDS if cfg.driver.backend == "sim" else (),
+        injections=injection_kinds(cfg),
         scene_hz=scene_hz,
     )
 

@@ -190,8 +190,14 @@ class Cia402Axis:
 
     def enable(self) -> None:
         """Fault reset if needed, target := actual, then up to OPERATION ENABLED in CSP."""
-        if p.state_name(self.read(p.STATUSWORD)) == "FAULT":
+        state = p.state_name(self.read(p.STATUSWORD))
+        if state == "FAULT":
             self.reset_fault()
+        elif state not in ("SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON"):
+            # e.g. QUICK STOP ACTIVE after a safe stop: only "disable voltage" leaves it
+            # toward the start of the enable sequence (CiA 402 transition 12).
+            self.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
+            self._wait_state("SWITCH ON DISABLED", "DISABLE VOLTAGE → SWITCH ON DISABLED")
         actual = self.read(p.POSITION_ACTUAL)
         self.write(p.TARGET_POSITION, None, actual)
         self.position_counts = self.target_counts = actual

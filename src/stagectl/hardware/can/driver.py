@@ -29,7 +29,7 @@ from stagectl.hardware.can.bus import BUS_STATE_NAMES, BusMonitor, open_bus
 from stagectl.hardware.can.busload import BusLoad, Frame, bus_load
 from stagectl.hardware.can.cia402 import Cia402Axis
 from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
-from stagectl.hardware.can.sensors import ForceSensor, make_sensor
+from stagectl.hardware.can.sensors import ForceSensor, load_dbc, make_sensor
 from stagectl.hardware.interface import (
     Driver,
     DriverError,
@@ -75,6 +75,43 @@ def check_bus_load(cfg: RunConfig) -> BusLoad:
             " this bus: lower run.rate_hz or raise can.bitrate"
         )
     return load
+
+
+def drive_od(field: str, eds: str, node_id: int) -> canopen.ObjectDictionary:
+    """A drive's object dictionary, refused (naming the object) if the backend cannot use it."""
+    try:
+        od = load_od(eds, node_id)
+    except EdsError as exc:
+        raise DriverError(f"{field}: {exc}") from None
+    errors = [f for f in check_drive_od(od) if f.severity == "error"]
+    if errors:
+        raise DriverError(f"{field}: {Path(eds).name}: {errors[0]}")
+    return od
+
+
+def sensor_od(cfg: RunConfig) -> canopen.ObjectDictionary | None:
+    assert cfg.can is not None
+    se = cfg.can.sensor
+    if se.kind != "canopen":
+        return None
+    try:
+        od = load_od(se.eds, se.node_id)
+    except EdsError as exc:
+        raise DriverError(f"can.sensor.eds: {exc}") from None
+    if p.AI_INPUT_PV not in od:
+        raise DriverError(f"can.sensor.eds: {Path(se.eds).name}: 0x6130 AI input PV: missing")
+    return od
+
+
+def preflight(cfg: RunConfig) -> None:
+    assert cfg.can is not None
+    c = cfg.can
+    drive_od("can.z.eds", c.z.eds, c.z.node_id)
+    drive_od("can.x.eds", c.x.eds, c.x.node_id)
+    sensor_od(cfg)
+    if c.sensor.kind == "ati_canoem":
+        load_dbc(Path(c.sensor.dbc))
+    check_bus_load(cfg)
 
 
 class CanDriver(Driver):
@@ -125,19 +162,9 @@ class CanDriver(Driver):
         return lines
 
     # -- lifecycle ------------------------------------------------------------
-    def _od(self, field: str, eds: str, node_id: int) -> canopen.ObjectDictionary:
-        try:
-            od = load_od(eds, node_id)
-        except EdsError as exc:
-            raise DriverError(f"{field}: {exc}") from None
-        errors = [f for f in check_drive_od(od) if f.severity == "error"]
-        if errors:
-            raise DriverError(f"{field}: {Path(eds).name}: {errors[0]}")
-        return od
-
     def _configure(self) -> None:
         c = self._can
-        ods = [self._od(f"can.{n}.eds", a.eds, a.node_id) for n, a in (("z", c.z), ("x", c.x))]
+        ods = [drive_od(f"can.{n}.eds", a.eds, a.node_id) for n, a in (("z", c.z), ("x", c.x))]
         if self._companion is not None:
             self._companion.start()
         bus = open_bus(c)
@@ -156,13 +183,7 @@ class CanDriver(Driver):
         self._z = Cia402Axis(network, "z", c.z, ods[0], *timing)
         self._x = Cia402Axis(network, "x", c.x, ods[1], *timing)
         self._axes = [self._z, self._x]
-        sensor_od = None
-        if c.sensor.kind == "canopen":
-            try:
-                sensor_od = load_od(c.sensor.eds, c.sensor.node_id)
-            except EdsError as exc:
-                raise DriverError(f"can.sensor.eds: {exc}") from None
-        self._sensor: ForceSensor = make_sensor(network, c.sensor, sensor_od)
+        self._sensor: ForceSensor = make_sensor(network, c.sensor, sensor_od(self._cfg))
         sf = self._cfg.safety
         self._z.configure((sf.position_min_mm, sf.position_max_mm))
         self._x.configure((-1e4, 1e4))  # the feed's travel is the plate's; the drive knows it
@@ -177,9 +198,10 @@ class CanDriver(Driver):
         self._fault_code = 0
 
     def _deactivate(self) -> None:
+        """Disable voltage: from any state but FAULT, back to SWITCH ON DISABLED."""
         for axis in self._axes:
-            axis.controlword = p.CW_SHUTDOWN
-            axis.write(p.CONTROLWORD, None, p.CW_SHUTDOWN, check=False)
+            axis.controlword = p.CW_DISABLE_VOLTAGE
+            axis.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
 
     def _close(self) -> None:
         try:

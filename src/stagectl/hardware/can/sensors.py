@@ -39,6 +39,25 @@ from stagectl.hardware.interface import DriverError
 REPLY_TIMEOUT_S = 0.1
 
 
+def load_dbc(path: Path) -> cantools.database.can.Database:
+    """The sensor's DBC, refused with one line if it does not load or lacks a reply."""
+    try:
+        db = cantools.database.load_file(str(path))
+    except (OSError, cantools.database.errors.Error, ValueError) as exc:
+        raise DriverError(f"can.sensor.dbc: {path.name}: {exc}") from None
+    if not isinstance(db, cantools.database.can.Database):
+        raise DriverError(f"can.sensor.dbc: {path.name}: not a CAN database")
+    for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B, p.ATI_COUNTS, 2, 3, 4):
+        try:
+            db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, op))
+        except KeyError:
+            raise DriverError(
+                f"can.sensor.dbc: {path.name}: no message for opcode 0x{op:X}"
+                f" (frame 0x{p.ati_id(p.ATI_DBC_BASE, op):03X})"
+            ) from None
+    return db
+
+
 class ForceSensor:
     """What the CAN driver needs of any force sensor."""
 
@@ -97,11 +116,8 @@ class AtiCanoemSensor(ForceSensor):
         super().__init__(section)
         self.network = network
         self.base = section.base_id
+        self.db = load_dbc(dbc)
         try:
-            db = cantools.database.load_file(str(dbc))
-            if not isinstance(db, cantools.database.can.Database):
-                raise DriverError(f"can.sensor.dbc: {dbc}: not a CAN database")
-            self.db = db
             self._msgs = {
                 op: self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, op))
                 for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B, p.ATI_COUNTS)
@@ -110,8 +126,8 @@ class AtiCanoemSensor(ForceSensor):
                 self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, p.ATI_READ_MATRIX + k))
                 for k in range(3)
             ]
-        except (OSError, KeyError, cantools.database.errors.Error) as exc:
-            raise DriverError(f"can.sensor.dbc: {dbc}: {exc}") from None
+        except KeyError as exc:
+            raise DriverError(f"can.sensor.dbc: {dbc.name}: no message for {exc}") from None
         self.axis = FORCE_AXES.index(section.force_axis)
         self.calibration = np.eye(6)
         self.per_unit = np.ones(6)

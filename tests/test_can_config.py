@@ -1,0 +1,79 @@
+"""Bad CAN configs and device files: one line naming the field (and the object), exit 2."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+
+from can_support import DRIVERS, can_demo
+from conftest import ROOT, run_cli, write_toml
+from stagectl.config import load_config
+from stagectl.hardware.registry import preflight
+
+EDS = (DRIVERS / "stagectl-cia402.eds").read_text()
+
+
+def _serve(tmp_path: Path, data: dict) -> tuple[int, str]:  # type: ignore[type-arg]
+    data = copy.deepcopy(data)
+    data["daemon"]["runs_dir"] = str(tmp_path / "runs")
+    proc = run_cli("serve", "--config", str(write_toml(tmp_path / "can.toml", data)), timeout=60)
+    assert "Traceback" not in proc.stderr + proc.stdout
+    return proc.returncode, proc.stderr.strip()
+
+
+def test_the_shipped_can_config_finds_its_device_files_from_any_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # paths are relative to the config file, not the cwd
+    cfg = load_config(ROOT / "configs" / "can-emulated.toml")
+    assert cfg.can is not None and Path(cfg.can.z.eds) == DRIVERS / "stagectl-cia402.eds"
+    preflight(cfg)  # the EDS and DBC pass the backend's checks, the bus load fits
+
+
+def test_a_missing_eds_file_names_the_field(tmp_path: Path) -> None:
+    data = can_demo()
+    data["can"]["z"]["eds"] = "no-such.eds"
+    rc, err = _serve(tmp_path, data)
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "can.z.eds: no such file" in err
+
+
+@pytest.mark.parametrize(
+    ("edit", "expect"),
+    [
+        (lambda t: t.replace("DefaultValue=0x00000080", "DefaultValue=0x00000001"), "0x6502"),
+        (lambda t: t.replace("[607A]", "[Garbage", 1), "not a valid EDS"),
+    ],
+)
+def test_an_eds_lacking_csp_or_not_parsing_is_refused_at_start_up(
+    tmp_path: Path,
+    edit,
+    expect: str,  # type: ignore[no-untyped-def]
+) -> None:
+    eds = tmp_path / "drive.eds"
+    eds.write_text(edit(EDS))
+    data = can_demo()
+    data["can"]["x"]["eds"] = str(eds)
+    rc, err = _serve(tmp_path, data)
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert "can.x.eds" in err and expect in err
+
+
+def test_a_bus_load_above_100_percent_is_refused(tmp_path: Path) -> None:
+    data = can_demo()
+    data["can"]["bitrate"] = 250_000  # 830 bits × 500 Hz = 415 kbit/s
+    rc, err = _serve(tmp_path, data)
+    assert rc == 2 and "refusing to start" in err and "bus load 166" in err
+
+
+def test_a_dbc_without_the_gauge_replies_is_refused(tmp_path: Path) -> None:
+    dbc = tmp_path / "bad.dbc"
+    dbc.write_text(
+        (DRIVERS / "sensors" / "ati-canoem.dbc").read_text().replace("BO_ 513", "BO_ 600")
+    )
+    data = can_demo()
+    data["can"]["sensor"]["dbc"] = str(dbc)
+    rc, err = _serve(tmp_path, data)
+    assert rc == 2 and "can.sensor.dbc" in err and "opcode 0x1" in err

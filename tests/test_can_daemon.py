@@ -1,0 +1,66 @@
+"""The daemon over the CAN backend: a drive's EMCY fault, in the status and in the MCAP."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from can_support import can_demo
+from stagectl.config import parse_config
+from stagectl.daemon.events import Source
+from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.recording.reader import read_run
+from stagectl.recording.schema import HEALTH_TOPIC
+
+
+def _until(check, timeout: float = 15.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if check():
+            return
+        time.sleep(0.02)
+    raise AssertionError("condition not reached")
+
+
+def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_path: Path) -> None:
+    data = can_demo(2.0, [{"kind": "drive_fault", "at_s": 2.0, "value": 0x2310}])
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=True)
+    cfg = parse_config(data)
+    said: list[str] = []
+    with DaemonRuntime(cfg, said.append) as rt:
+        b = rt.bridge
+        hello_health = b.status()["backend_health"]
+        assert hello_health["bus_load_pct"] > 40  # the bus load is in the status API
+        _until(lambda: b.status()["fault"] == "drive_fault")
+        st = b.status()
+        assert st["state"] == "FAULT"
+        _until(lambda: b.status()["backend_health"]["last_emcy_code"] == 0x2310)  # 10 Hz
+        _until(lambda: not st["run_active"] or not b.status()["run_active"])
+        _until(lambda: rt.recorder.current is None)
+        b.reset_fault(Source.API)  # fault reset edge on the drive, then enable again
+        _until(lambda: b.status()["state"] == "IDLE")
+        _until(lambda: int(b.status()["backend_health"]["z_statusword"]) & 0x6F == 0x27)
+        [path] = rt.recorder.paths
+    log = read_run(path)
+    [fault] = [e for e in log.events if e["kind"] == "fault"]
+    assert fault["name"] == "drive_fault" and fault["detail"]["backend_code"] == "0x2310"
+    health = log.topics[HEALTH_TOPIC]
+    assert health and health[-1]["emcy_count"] >= 1 and health[0]["bus_load_pct"] > 40
+
+
+def test_a_driver_error_says_why_in_the_mcap(tmp_path: Path) -> None:
+    """A drive that cannot be re-enabled after a reset: driver_error, and the reason logged."""
+    data = can_demo(2.0, [{"kind": "drive_fault", "at_s": 1.0}])
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=True)
+    data["can"]["bringup_timeout_s"] = 0.3
+    cfg = parse_config(data)
+    with DaemonRuntime(cfg, lambda _m: None) as rt:
+        b = rt.bridge
+        _until(lambda: b.status()["fault"] == "drive_fault")
+        _until(lambda: rt.recorder.current is None)
+        b.inject("refuse_enable", Source.API)  # the z drive will not enable again
+        b.reset_fault(Source.API)
+        _until(lambda: b.status()["fault"] == "driver_error")
+        _until(lambda: bool(rt.recorder.notes))
+        notes = list(rt.recorder.notes)
+    assert any("refused ENABLE OPERATION" in n for n in notes), notes
