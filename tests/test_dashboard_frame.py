@@ -61,3 +61,14 @@ def test_force_arrow_colour_goes_from_green_to_red_with_the_error() -> None:
     ok, bad = error_colour(20.0, 20.0), error_colour(30.0, 20.0)
     assert ok[1] > ok[0] and bad[0] > bad[1]
     assert error_colour(float("nan"), 20.0) == (128, 128, 128)
+
+
+def test_backend_counters_read_as_an_operator_reads_them() -> None:
+    from stagectl.web.dashboard.displays import health_text
+
+    assert health_text("last_emcy_code", 0x2310) == "0x2310"
+    assert health_text("drive_fault_code", 0) == "none"
+    assert health_text("z_statusword", 0x1237) == "0x1237"
+    assert health_text("bus_state", 3) == "BUS-OFF"
+    assert health_text("bus_load_pct", 41.63) == "41.6 %"
+    assert health_text("error_frames", 2) == "2.00"

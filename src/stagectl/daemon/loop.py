@@ -17,6 +17,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 import traceback
 from multiprocessing.connection import Connection
@@ -27,11 +28,12 @@ from stagectl.config.schema import RunConfig
 from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.supervisor import Command, Supervisor, TickOutput
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
-from stagectl.daemon.timing import Overruns, make_realtime, wait_until
+from stagectl.daemon.timing import Overruns, make_realtime, realtime_helpers, wait_until
 from stagectl.hardware.interface import Driver, StageReading
 from stagectl.hardware.registry import create_driver
 
 PARENT_CHECK_TICKS = 50
+SWITCH_INTERVAL_S = 0.0002
 
 
 class Shutdown:
@@ -241,6 +243,11 @@ def control_main(
         if cfg.daemon.autostart:
             sup.submit(Command(Op.START, Source.DAEMON))
         rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu)
+        if rt.fifo_priority is not None:
+            rt.warnings.extend(realtime_helpers(rt.fifo_priority))
+        # Threads that deliver the backend's frames share the GIL with the loop; the
+        # default 5 ms switch interval would let one of them hold the loop that long.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         replies.send(
             {
                 "ok": True,

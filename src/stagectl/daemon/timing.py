@@ -8,8 +8,10 @@ process on this class of machine, versus ~350 µs p99 for sleep alone).
 from __future__ import annotations
 
 import ctypes
+import errno
 import gc
 import os
+import threading
 import time
 from typing import NamedTuple
 
@@ -52,6 +54,34 @@ def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
     gc.freeze()
     gc.disable()
     return RealtimeSetup(granted, pinned, warnings)
+
+
+def realtime_helpers(priority: int) -> list[str]:
+    """SCHED_FIFO one below the loop for this process's other threads; warnings if refused.
+
+    A backend's receive threads (python-can's notifier, canopen's callbacks, an
+    emulated rig) deliver what the loop reads. Left at SCHED_OTHER they queue
+    behind anything else on the machine (a browser drawing the dashboard in
+    software), and the loop finds stale data although it ran on time itself.
+    They keep their CPU mask, so they can run beside the pinned loop.
+    """
+    if priority <= 1 or not hasattr(os, "sched_setscheduler"):
+        return []
+    me = threading.get_native_id()
+    warnings: list[str] = []
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return ["cannot list this process's threads; helpers stay SCHED_OTHER"]
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority - 1))
+        except OSError as exc:
+            if exc.errno != errno.ESRCH:  # a thread that just ended is no matter
+                warnings.append(f"helper thread {tid}: SCHED_FIFO refused ({exc.strerror})")
+    return warnings
 
 
 def _lock_memory() -> bool:

@@ -113,8 +113,8 @@ class SimDriver(Driver):
 
     def _advance_to(self, time_ns: int) -> None:
         periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
-        for _ in range(periods):
-            self._rig.step(self._target_mm, self._feed_mm_per_s)
+        if periods:
+            self._rig.step(self._target_mm, self._feed_mm_per_s, periods)
         self._last_ns += periods * self._period_ns
 
     def _read(self, time_ns: int) -> StageReading:

@@ -201,5 +201,4 @@ class EmulatedRig:
                 steps * self.period_s
             )
             self._x_last_counts = x_goal
-            for _ in range(steps):
-                self.physics.step(self.scale_z.to_mm(z_goal), feed_mm_per_s)
+            self.physics.step(self.scale_z.to_mm(z_goal), feed_mm_per_s, steps)

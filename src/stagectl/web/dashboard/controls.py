@@ -128,7 +128,7 @@ class ClientControls:
         self.inject_kind: viser.GuiDropdownHandle[str] | None = None
         if actions is not None and injections:
             with gui.add_folder(
-                "Simulator faults", order=ORDER_PANELS + 0.35, expand_by_default=False
+                "Fault injection", order=ORDER_PANELS + 0.35, expand_by_default=False
             ):
                 self.inject_kind = gui.add_dropdown("fault", injections, disabled=True)
                 inject = gui.add_button("Inject", disabled=True)

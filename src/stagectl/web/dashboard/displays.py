@@ -220,6 +220,25 @@ def loop_panel(frame: Frame) -> str:
     )
 
 
+#: CAN controller states as the CAN backend numbers them (error-active … bus-off).
+BUS_STATES = ("error-active", "error-warning", "error-passive", "BUS-OFF")
+
+
+def health_text(key: str, value: float | None) -> str:
+    """A backend counter as an operator reads it: codes in hex, the bus state by name."""
+    if value is None:
+        return "—"
+    if key.endswith("_code"):
+        return "none" if not value else f"0x{int(value):04X}"
+    if key.endswith("_statusword"):
+        return f"0x{int(value):04X}"
+    if key == "bus_state" and 0 <= int(value) < len(BUS_STATES):
+        return BUS_STATES[int(value)]
+    if key.endswith("_pct"):
+        return f"{value:.1f} %"
+    return fmt(value, 2)
+
+
 def backend_panel(frame: Frame, backend: str) -> str:
     lines = [f"backend **{backend}**", "", "| | |", "|---|---|"]
     active = [
@@ -228,11 +247,7 @@ def backend_panel(frame: Frame, backend: str) -> str:
     for key, value in frame.health.items():
         if key.startswith("active_"):
             continue
-        if key == "drive_fault_code":
-            text = "none" if not value else f"0x{int(value):04X}"
-        else:
-            text = fmt(value, 2)
-        lines.append(f"| {key} | {text} |")
+        lines.append(f"| {key} | {health_text(key, value)} |")
     if any(k.startswith("active_") for k in frame.health):
         lines.append(f"| injected now | {', '.join(active) or 'none'} |")
     return "\n".join(lines)
