@@ -33,7 +33,7 @@ from stagectl.hardware.interface import Driver, StageReading
 from stagectl.hardware.registry import create_driver
 
 PARENT_CHECK_TICKS = 50
-SWITCH_INTERVAL_S = 0.0002
+SWITCH_INTERVAL_S = 0.001
 
 
 class Shutdown:
@@ -247,6 +247,8 @@ def control_main(
             rt.warnings.extend(realtime_helpers(rt.fifo_priority))
         # Threads that deliver the backend's frames share the GIL with the loop; the
         # default 5 ms switch interval would let one of them hold the loop that long.
+        # Shorter (0.2 ms) made the GIL change hands so often at 1 kHz over CAN that
+        # the receive threads fell behind (benchmarks/can_path.py, issue #5 note).
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         replies.send(
             {

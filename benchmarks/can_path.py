@@ -1,0 +1,217 @@
+"""The CAN path against the sim path, and frames through the stack (issue #5 benchmark).
+
+1. Control-loop lateness p50/p99/max and CPU of `stagectl serve` on the CAN
+   backend (against the emulated rig) and on the sim backend, at 1 kHz and at
+   500 Hz, interleaved in rounds in one run (the machine is shared and noisy:
+   compare medians over rounds). The recipe is one long adaptive + ILC stage
+   of configs/can-emulated.toml; the web server is off. CPU is split by
+   thread: the loop's own thread, and the rest of the control process (on
+   CAN: python-can/canopen receive threads of the host and of the emulated
+   rig, which a real rig would not have, and heartbeat timers).
+2. Frames per second through the stack against raw python-can on the same
+   virtual bus: a burst of 6-byte frames sent from one bus, received on
+   another (a) with `bus.recv()` and (b) through canopen's Network, its
+   notifier thread and the host's TPDO callback (the backend's receive path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def _thread_cpu_s(pid: int) -> dict[int, float]:
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _config(backend: str, rate_hz: int, seconds: float, runs: Path) -> dict[str, Any]:
+    from conftest import config_dict
+
+    data = config_dict("can-emulated")
+    data["run"]["rate_hz"] = rate_hz
+    period = 1.0 / rate_hz
+    data["ilc"].update(cycle_period_s=period, lead_s=period)
+    data["stages"] = [dict(data["stages"][1], duration_s=seconds + 60.0)]
+    data["driver"] = {"backend": backend}
+    data["daemon"].update(runs_dir=str(runs), record_lateness=True, autostart=True)
+    data["safety"]["overrun_streak_max"] = 100000  # measure, do not stop
+    data["web"] = {"enabled": False}
+    can = data["can"]
+    can["channel"] = f"bench-{uuid.uuid4().hex[:8]}"
+    drivers = ROOT / "drivers"
+    can["z"]["eds"] = can["x"]["eds"] = str(drivers / "stagectl-cia402.eds")
+    can["sensor"]["dbc"] = str(drivers / "sensors" / "ati-canoem.dbc")
+    return data
+
+
+def _serve(backend: str, rate_hz: int, seconds: float) -> dict[str, Any]:
+    from conftest import write_toml
+    from stagectl.recording.reader import read_run
+
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = Path(tmp) / "runs"
+        cfg = write_toml(Path(tmp) / "bench.toml", _config(backend, rate_hz, seconds, runs))
+        log = Path(tmp) / "serve.log"
+        with open(log, "w") as fh:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "stagectl", "serve", "--config", str(cfg)],
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+            )
+            deadline = time.monotonic() + 120
+            while "run started" not in log.read_text():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"serve did not start:\n{log.read_text()}")
+                time.sleep(0.1)
+            control = int(re.search(r"control pid (\d+)", log.read_text()).group(1))  # type: ignore[union-attr]
+            time.sleep(1.0)  # past the first ticks
+            c0, w0 = _thread_cpu_s(control), time.monotonic()
+            time.sleep(seconds)
+            c1, wall = _thread_cpu_s(control), time.monotonic() - w0
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(60)
+        text = log.read_text()
+        run = read_run(next(runs.glob("*.mcap")))
+    stats = run.topics["/loop/stats"]
+    t_first = stats[0]["t_s"]
+    # A run that faulted stops early: its statistics cover what ran.
+    kept = [np.asarray(s["lateness_us"]) for s in stats if s["t_s"] - t_first > 1.0]
+    lat = np.concatenate(kept or [np.asarray(s["lateness_us"]) for s in stats] or [np.zeros(1)])
+    loop = (c1.get(control, 0.0) - c0.get(control, 0.0)) / wall
+    total = sum(c1[t] - c0.get(t, 0.0) for t in c1) / wall
+    return {
+        "p50": float(np.percentile(lat, 50)),
+        "p99": float(np.percentile(lat, 99)),
+        "max": float(np.max(lat)),
+        "loop_cpu": loop,
+        "other_cpu": total - loop,
+        "faults": re.findall(r"fault: (\w+)", text),
+    }
+
+
+def _frames(count: int) -> dict[str, float]:
+    import can
+    import canopen
+
+    def burst(receive: Any, send: Any) -> float:
+        t0 = time.perf_counter()
+        sender = threading.Thread(target=send)
+        sender.start()
+        receive()
+        sender.join()
+        return count / (time.perf_counter() - t0)
+
+    channel = f"frames-{uuid.uuid4().hex[:8]}"
+    data = bytes(6)
+    tx = can.Bus(interface="virtual", channel=channel)
+    rx = can.Bus(interface="virtual", channel=channel)
+
+    def send_raw() -> None:
+        for _ in range(count):
+            tx.send(can.Message(arbitration_id=0x181, data=data, is_extended_id=False))
+
+    def recv_raw() -> None:
+        for _ in range(count):
+            rx.recv(5.0)
+
+    raw = burst(recv_raw, send_raw)
+    rx.shutdown()
+
+    from stagectl.config import parse_config
+    from stagectl.hardware.can.cia402 import Cia402Axis
+    from stagectl.hardware.can.eds import load_od
+
+    cfg = parse_config(_config("can", 500, 1.0, Path(tempfile.gettempdir())))
+    assert cfg.can is not None
+    net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    net.connect()
+    od = load_od(cfg.can.z.eds, cfg.can.z.node_id)
+    axis = Cia402Axis(net, "z", cfg.can.z, od, 0.002, 0.3, 2.0, 3.0, 10)
+    done = threading.Event()
+    start = axis.tpdos
+
+    def recv_stack() -> None:
+        while axis.tpdos - start < count and not done.wait(0.001):
+            pass
+
+    stack = burst(recv_stack, send_raw)
+    net.disconnect()
+    tx.shutdown()
+    return {"raw": raw, "stack": stack}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="per phase")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=50_000)
+    args = parser.parse_args()
+
+    phases = [("sim", 1000), ("can", 1000), ("sim", 500), ("can", 500)]
+    results: dict[tuple[str, int], list[dict[str, Any]]] = {p: [] for p in phases}
+    for r in range(args.rounds):
+        for backend, rate in phases:
+            res = _serve(backend, rate, args.seconds)
+            results[(backend, rate)].append(res)
+            print(
+                f"round {r + 1} {backend:<3} {rate:>4} Hz: p50 {res['p50']:6.1f} µs  "
+                f"p99 {res['p99']:7.1f} µs  max {res['max']:8.0f} µs  "
+                f"CPU loop {100 * res['loop_cpu']:5.1f} %  other threads "
+                f"{100 * res['other_cpu']:5.1f} %  faults {res['faults'] or 'none'}",
+                flush=True,
+            )
+    print("\nmedians over rounds:")
+    med: dict[tuple[str, int], dict[str, float]] = {}
+    for p, rs in results.items():
+        med[p] = {
+            k: float(np.median([x[k] for x in rs]))
+            for k in ("p50", "p99", "max", "loop_cpu", "other_cpu")
+        }
+        m = med[p]
+        print(
+            f"  {p[0]:<3} {p[1]:>4} Hz: p99 {m['p99']:7.1f} µs  max {m['max']:8.0f} µs  "
+            f"CPU loop {100 * m['loop_cpu']:5.1f} %  other {100 * m['other_cpu']:5.1f} %"
+        )
+    for rate in (1000, 500):
+        c, s = med[("can", rate)], med[("sim", rate)]
+        print(
+            f"  {rate} Hz, CAN / sim: p99 ×{c['p99'] / max(s['p99'], 1e-9):.2f}, "
+            f"loop CPU ×{c['loop_cpu'] / max(s['loop_cpu'], 1e-9):.2f}, "
+            f"process CPU ×{(c['loop_cpu'] + c['other_cpu']) / max(s['loop_cpu'] + s['other_cpu'], 1e-9):.2f}"
+        )
+    fr = [_frames(args.frames) for _ in range(args.rounds)]
+    raw = float(np.median([f["raw"] for f in fr]))
+    stack = float(np.median([f["stack"] for f in fr]))
+    print(
+        f"\nframes through the stack: raw python-can {raw:,.0f} frames/s, canopen + the host's"
+        f" TPDO decode {stack:,.0f} frames/s (×{stack / raw:.2f}); one 500 Hz cycle needs"
+        f" 4 received frames = 2,000 frames/s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
