@@ -11,7 +11,8 @@
 2. Frames per second through the stack against raw python-can on the same
    virtual bus: a burst of 6-byte frames sent from one bus, received on
    another (a) with `bus.recv()` and (b) through canopen's Network, its
-   notifier thread and the host's TPDO callback (the backend's receive path).
+   notifier thread and the host's TPDO callback (the backend's receive path),
+   each timed from a full queue (the burst is sent first).
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -113,54 +113,45 @@ def _serve(backend: str, rate_hz: int, seconds: float) -> dict[str, Any]:
 
 
 def _frames(count: int) -> dict[str, float]:
+    """Receive throughput from a full queue: the burst is sent first, then received."""
     import can
     import canopen
-
-    def burst(receive: Any, send: Any) -> float:
-        t0 = time.perf_counter()
-        sender = threading.Thread(target=send)
-        sender.start()
-        receive()
-        sender.join()
-        return count / (time.perf_counter() - t0)
-
-    channel = f"frames-{uuid.uuid4().hex[:8]}"
-    data = bytes(6)
-    tx = can.Bus(interface="virtual", channel=channel)
-    rx = can.Bus(interface="virtual", channel=channel)
-
-    def send_raw() -> None:
-        for _ in range(count):
-            tx.send(can.Message(arbitration_id=0x181, data=data, is_extended_id=False))
-
-    def recv_raw() -> None:
-        for _ in range(count):
-            rx.recv(5.0)
-
-    raw = burst(recv_raw, send_raw)
-    rx.shutdown()
 
     from stagectl.config import parse_config
     from stagectl.hardware.can.cia402 import Cia402Axis
     from stagectl.hardware.can.eds import load_od
 
+    channel = f"frames-{uuid.uuid4().hex[:8]}"
+    tx = can.Bus(interface="virtual", channel=channel)
+    msg = can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=False)
+
+    def send_burst() -> float:
+        t0 = time.perf_counter()
+        for _ in range(count):
+            tx.send(msg)
+        return count / (time.perf_counter() - t0)
+
+    rx = can.Bus(interface="virtual", channel=channel)
+    sent = send_burst()
+    t0 = time.perf_counter()
+    for _ in range(count):
+        rx.recv(5.0)
+    raw = count / (time.perf_counter() - t0)
+    rx.shutdown()
+
     cfg = parse_config(_config("can", 500, 1.0, Path(tempfile.gettempdir())))
     assert cfg.can is not None
     net = canopen.Network(can.Bus(interface="virtual", channel=channel))
-    net.connect()
-    od = load_od(cfg.can.z.eds, cfg.can.z.node_id)
-    axis = Cia402Axis(net, "z", cfg.can.z, od, 0.002, 0.3, 2.0, 3.0, 10)
-    done = threading.Event()
-    start = axis.tpdos
-
-    def recv_stack() -> None:
-        while axis.tpdos - start < count and not done.wait(0.001):
-            pass
-
-    stack = burst(recv_stack, send_raw)
+    axis = Cia402Axis(net, "z", cfg.can.z, load_od(cfg.can.z.eds, 1), 0.002, 0.3, 2.0, 3.0, 10)
+    send_burst()  # queued before the notifier runs
+    t0 = time.perf_counter()
+    net.connect()  # the notifier thread: canopen dispatch, then the host's TPDO decode
+    while axis.tpdos < count:
+        time.sleep(0.0005)
+    stack = count / (time.perf_counter() - t0)
     net.disconnect()
     tx.shutdown()
-    return {"raw": raw, "stack": stack}
+    return {"send": sent, "raw": raw, "stack": stack}
 
 
 def main() -> int:
@@ -197,18 +188,18 @@ def main() -> int:
         )
     for rate in (1000, 500):
         c, s = med[("can", rate)], med[("sim", rate)]
+        process = (c["loop_cpu"] + c["other_cpu"]) / max(s["loop_cpu"] + s["other_cpu"], 1e-9)
         print(
             f"  {rate} Hz, CAN / sim: p99 ×{c['p99'] / max(s['p99'], 1e-9):.2f}, "
             f"loop CPU ×{c['loop_cpu'] / max(s['loop_cpu'], 1e-9):.2f}, "
-            f"process CPU ×{(c['loop_cpu'] + c['other_cpu']) / max(s['loop_cpu'] + s['other_cpu'], 1e-9):.2f}"
+            f"process CPU ×{process:.2f}"
         )
     fr = [_frames(args.frames) for _ in range(args.rounds)]
-    raw = float(np.median([f["raw"] for f in fr]))
-    stack = float(np.median([f["stack"] for f in fr]))
+    raw, stack, sent = (float(np.median([f[k] for f in fr])) for k in ("raw", "stack", "send"))
     print(
-        f"\nframes through the stack: raw python-can {raw:,.0f} frames/s, canopen + the host's"
-        f" TPDO decode {stack:,.0f} frames/s (×{stack / raw:.2f}); one 500 Hz cycle needs"
-        f" 4 received frames = 2,000 frames/s"
+        f"\nframes received from a full queue: raw python-can recv() {raw:,.0f} frames/s;"
+        f" canopen's notifier + the host's TPDO decode {stack:,.0f} frames/s (×{stack / raw:.2f})."
+        f" Sending: {sent:,.0f} frames/s. A 500 Hz cycle receives 4 frames (2,000/s)."
     )
     return 0
 

@@ -12,3 +12,5 @@ echo "== replay of an hour at 1 kHz: index vs loading the file (issue #4)"
 "$py" benchmarks/replay_index.py --minutes "${REPLAY_MINUTES:-60}"
 echo "== dashboard: sample-to-browser latency, loop lateness with 0/1/3 browsers (issue #4)"
 "$py" benchmarks/dashboard_latency.py
+echo "== CAN path vs sim path at 1 kHz and 500 Hz; frames through the stack (issue #5)"
+"$py" benchmarks/can_path.py --seconds "${CAN_SECONDS:-40}" --rounds "${CAN_ROUNDS:-3}"

@@ -241,3 +241,14 @@ def test_startup_tare_averages_the_unloaded_gauges() -> None:
         np.testing.assert_allclose(bias, offsets, atol=30)
     finally:
         driver.close()
+
+
+def test_start_up_reports_the_bus_load_and_warns_above_70_percent() -> None:
+    from stagectl.hardware.can.driver import CanDriver
+
+    data = can_demo()
+    assert CanDriver(parse_config(data)).startup_report()[0].startswith("bus load 41.6 %")
+    data["run"]["rate_hz"] = 1000
+    data["ilc"].update(cycle_period_s=0.001, lead_s=0.001)
+    lines = CanDriver(parse_config(data)).startup_report()
+    assert lines[0].startswith("bus load 83.1 %") and "warning: bus load above 70 %" in lines[1]
