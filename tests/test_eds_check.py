@@ -1,7 +1,8 @@
 """`stagectl eds-check`: does a drive's EDS/DCF hold what the CiA 402 CAN backend needs?
 
 Variants are edited copies of the project's own drivers/stagectl-cia402.eds, written into
-tmp_path; the two third-party vendor files are read in place from the shared folder.
+tmp_path. The third-party vendor files stay outside the project: the team's outside check
+(../shared/checks/eds-check) runs the command on them.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from stagectl.hardware.can.eds import (
 )
 
 PROJECT_EDS = ROOT / "drivers" / "stagectl-cia402.eds"
-SHARED_EDS = Path(__file__).resolve().parents[2] / "shared" / "eds"
 
 # canopen 2.4.1 calls the deprecated Logger.warn() on a file without [DeviceInfo].
 pytestmark = pytest.mark.filterwarnings("ignore:The 'warn' method is deprecated:DeprecationWarning")
@@ -285,17 +285,3 @@ def test_cli_errors_exit_1_and_are_named(tmp_path: Path) -> None:
 def test_cli_bad_node_id_exits_2() -> None:
     r = run_cli("eds-check", str(PROJECT_EDS), "--node-id", "200")
     assert r.returncode == 2 and "outside 1..127" in r.stderr and "Traceback" not in r.stderr
-
-
-def test_vendor_files() -> None:
-    """Real vendor files: a CSP-capable one is accepted, Technosoft's (no CSP bit) is not."""
-    ok = run_cli("eds-check", str(SHARED_EDS / "cia402_slave.eds"))
-    assert ok.returncode == 0, ok.stdout + ok.stderr
-    assert ok.stdout.splitlines()[-1].startswith("cia402_slave.eds: usable by the CAN backend")
-    bad = run_cli("eds-check", str(SHARED_EDS / "technosoft.eds"))
-    assert bad.returncode == 1, bad.stdout + bad.stderr
-    assert "error: 0x6502 Supported drive modes: CSP (bit 7) not set" in bad.stdout
-    assert bad.stdout.splitlines()[-1] == (
-        "technosoft.eds: NOT usable by the CAN backend: 1 error, 2 warnings"
-    )
-    assert "Traceback" not in ok.stdout + ok.stderr + bad.stdout + bad.stderr
