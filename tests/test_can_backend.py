@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -53,8 +55,6 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
         assert rig.z._rpdos and rig.z._tpdos
         # the calibration matrix came over the bus, row by row, as float32
         np.testing.assert_allclose(driver._sensor.calibration, CALIBRATION, rtol=1e-6)  # type: ignore[attr-defined]
-        import time
-
         t = time.monotonic_ns()
         goal = cfg.run.start_position_mm + 0.015
         for _ in range(400):
@@ -144,7 +144,6 @@ def test_random_frames_on_the_bus_are_counted_and_change_nothing() -> None:
 
 def test_a_drive_that_refuses_to_enable_fails_bring_up_by_name() -> None:
     cfg = parse_config(can_demo(faults=[{"kind": "refuse_enable", "axis": "x"}]))
-    cfg.can.model_copy()  # type: ignore[union-attr]
     driver = create_driver(cfg)
     try:
         driver.configure()
