@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from can_support import DRIVERS, can_demo, run_can
+from can_support import DRIVERS, CanRun, can_demo, run_can
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.events import Fault
@@ -47,14 +47,14 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
     try:
         driver.configure()
         driver.activate()
-        rig = driver._companion  # type: ignore[attr-defined]
+        rig = driver._companion
         assert rig.z.state == rig.x.state == "OPERATION ENABLED" and rig.z.mode == 8
         # what the host wrote by SDO is in the drive: CSP period, heartbeat, mapping
         assert rig.z.stored(0x60C2, 1) == 2 and rig.z.stored(0x1006, 0) == 2000
         assert rig.z.stored(0x1017, 0) == cfg.can.z.heartbeat_ms
         assert rig.z._rpdos and rig.z._tpdos
         # the calibration matrix came over the bus, row by row, as float32
-        np.testing.assert_allclose(driver._sensor.calibration, CALIBRATION, rtol=1e-6)  # type: ignore[attr-defined]
+        np.testing.assert_allclose(driver._sensor.calibration, CALIBRATION, rtol=1e-6)
         t = time.monotonic_ns()
         goal = cfg.run.start_position_mm + 0.015
         for _ in range(400):
@@ -85,7 +85,7 @@ def test_a_recipe_runs_through_the_can_path() -> None:
     assert run.health["bus_load_pct"] == pytest.approx(41.6, abs=0.1)  # 830 bits + heartbeats
 
 
-def _faulted(kind: str, expect: Fault, **fault: float | str) -> object:
+def _faulted(kind: str, expect: Fault, **fault: float | str) -> CanRun:
     run = run_can(can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}]), int(1.4 * RATE_HZ))
     assert run.sup.fault is expect, (run.sup.fault, run.fault_events())
     assert run.sup.state is RunState.FAULT
@@ -95,23 +95,23 @@ def _faulted(kind: str, expect: Fault, **fault: float | str) -> object:
 
 def test_heartbeat_loss_stops_the_stage_in_place() -> None:
     run = _faulted("heartbeat_loss", Fault.HEARTBEAT_LOST)
-    assert run.driver.stopped  # type: ignore[attr-defined]
-    assert run.drive_states["z"] == "QUICK STOP ACTIVE"  # type: ignore[attr-defined]
+    assert run.driver.stopped
+    assert run.drive_states["z"] == "QUICK STOP ACTIVE"
 
 
 def test_an_emcy_drive_fault_is_named_and_counted() -> None:
     run = _faulted("drive_fault", Fault.DRIVE_FAULT, value=0x2310)
-    h = run.health  # type: ignore[attr-defined]
+    h = run.health
     assert h["emcy_count"] >= 1 and h["last_emcy_code"] == 0x2310
-    assert run.drive_states["z"] == "FAULT"  # type: ignore[attr-defined]
-    assert run.drive_states["x"] == "QUICK STOP ACTIVE"  # type: ignore[attr-defined]
+    assert run.drive_states["z"] == "FAULT"
+    assert run.drive_states["x"] == "QUICK STOP ACTIVE"
 
 
 @pytest.mark.parametrize(("kind", "state"), [("bus_off", 3), ("bus_error_passive", 2)])
 def test_bus_errors_stop_the_stage(kind: str, state: int) -> None:
     run = _faulted(kind, Fault.BUS_ERROR)
-    assert run.health["bus_state"] == state and run.health["error_frames"] >= 1  # type: ignore[attr-defined]
-    assert run.driver.stopped  # type: ignore[attr-defined]
+    assert run.health["bus_state"] == state and run.health["error_frames"] >= 1
+    assert run.driver.stopped
 
 
 @pytest.mark.parametrize(
@@ -126,10 +126,10 @@ def test_missing_late_or_malformed_sensor_frames_retract(
     kind: str, counter: str, value: float
 ) -> None:
     run = _faulted(kind, Fault.SENSOR_TIMEOUT, value=value)
-    h = run.health  # type: ignore[attr-defined]
+    h = run.health
     assert h[counter] > 0
     # a sensor fault retracts (the drives are fine): Z is commanded up, not stopped
-    rows = run.rows  # type: ignore[attr-defined]
+    rows = run.rows
     assert (
         rows[-1, ROW["position_command_mm"]] < rows[int(0.6 * RATE_HZ), ROW["position_command_mm"]]
     )
@@ -139,6 +139,7 @@ def test_random_frames_on_the_bus_are_counted_and_change_nothing() -> None:
     run = run_can(can_demo(2.0, [{"kind": "random_frames", "at_s": 0.2, "value": 8}]), RATE_HZ)
     assert run.sup.fault is Fault.NONE, run.fault_events()
     assert run.health["unknown_frames"] > 100
+    assert run.health["pdo_malformed"] > 50  # wrong-size TPDOs and heartbeats: dropped
     assert run.sup.state is RunState.IN_CONTACT
 
 
@@ -163,8 +164,8 @@ def test_a_drive_that_aborts_an_sdo_fails_bring_up_naming_the_object() -> None:
         driver.close()
 
 
-def _stage_means(run: object, stages: int) -> list[float]:
-    rows = run.rows  # type: ignore[attr-defined]
+def _stage_means(run: CanRun, stages: int) -> list[float]:
+    rows = run.rows
     stage, force = rows[:, ROW["stage_index"]], rows[:, ROW["force_n"]]
     out = []
     for k in range(stages):
@@ -189,12 +190,12 @@ def test_the_recipe_gives_the_sim_backends_forces_over_can() -> None:
 
 
 def test_a_silent_drive_stops_the_stage_within_the_pdo_timeout() -> None:
-    run = _faulted("drive_silent", Fault.DRIVE_SILENT, axis="x")  # type: ignore[arg-type]
-    rows = run.rows  # type: ignore[attr-defined]
+    run = _faulted("drive_silent", Fault.DRIVE_SILENT, axis="x")
+    rows = run.rows
     first = int(np.argmax(rows[:, ROW["fault"]] > 0))
     t_fault = rows[first, ROW["t_s"]] - rows[0, ROW["t_s"]]
     assert t_fault < 0.6 + 0.1  # 10 ticks of 2 ms after the drive went quiet, plus slack
-    assert run.driver.stopped  # type: ignore[attr-defined]
+    assert run.driver.stopped
 
 
 def _canopen_sensor(data: dict) -> dict:  # type: ignore[type-arg]
@@ -232,10 +233,10 @@ def test_startup_tare_averages_the_unloaded_gauges() -> None:
     driver = create_driver(cfg)
     try:
         driver.configure()
-        bias = driver._sensor.bias  # type: ignore[attr-defined]
+        bias = driver._sensor.bias
         # Before the first SYNC the emulated cell holds one sample: the tare is its gauges,
         # which are the cell's offsets plus that sample's noise (0.05 N ≈ 10 counts).
-        np.testing.assert_array_equal(bias, driver._companion.sensor.gauges())  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(bias, driver._companion.sensor.gauges())
         offsets = cfg.can.emulator.gauge_offset_counts  # type: ignore[union-attr]
         np.testing.assert_allclose(bias, offsets, atol=30)
     finally:

@@ -55,6 +55,7 @@ class EmulatedRig:
         self.z = EmulatedDrive(self.network, c.z.node_id, c.z.eds)
         self.x = EmulatedDrive(self.network, c.x.node_id, c.x.eds)
         se = c.sensor
+        self.base_id = se.base_id
         self.sensor: EmulatedAtiSensor | EmulatedForceNode
         if se.kind == "ati_canoem":
             self.sensor = EmulatedAtiSensor(
@@ -162,15 +163,50 @@ class EmulatedRig:
         msg = can.Message(arbitration_id=can_id, data=data, is_error_frame=True)
         self.bus.send(msg)
 
+    def _own_ids(self) -> set[int]:
+        """Every 11-bit ID this rig's devices or the host use: other traffic avoids them."""
+        ati = p.ati_id(self.base_id, 0)
+        ids = {0, p.SYNC_ID, *range(ati, ati + 16)}
+        for node in (self.z.id, self.x.id, getattr(self.sensor, "id", 0)):
+            ids |= {
+                base + node
+                for base in (
+                    0x080,
+                    0x180,
+                    0x200,
+                    0x280,
+                    0x300,
+                    0x380,
+                    0x400,
+                    0x480,
+                    0x500,
+                    0x580,
+                    0x600,
+                    0x700,
+                )
+            }
+        return ids
+
     def _random_frames(self, count: int) -> None:
+        """Other nodes' traffic (random IDs, never ours), plus malformed frames on ours.
+
+        A well-formed frame on a device's own ID cannot be told from the device, so
+        "random" traffic keeps off them; what arrives on them here is the wrong size
+        for its protocol (a TPDO, a heartbeat), which the host must drop and count.
+        """
+        own = self._own_ids()
         for _ in range(count):
             extended = random.random() < 0.3
-            msg = can.Message(
-                arbitration_id=random.getrandbits(29 if extended else 11),
-                is_extended_id=extended,
-                data=bytes(random.getrandbits(8) for _ in range(random.randint(0, 8))),
-            )
-            self.bus.send(msg)
+            can_id = random.getrandbits(29 if extended else 11)
+            while not extended and can_id in own:
+                can_id = random.getrandbits(11)
+            data = bytes(random.getrandbits(8) for _ in range(random.randint(0, 8)))
+            self.bus.send(can.Message(arbitration_id=can_id, is_extended_id=extended, data=data))
+        drive = random.choice((self.z, self.x))
+        target, size = random.choice(((0x180, random.choice((0, 2, 5, 8))), (0x700, 2)))
+        self.bus.send(
+            can.Message(arbitration_id=target + drive.id, is_extended_id=False, data=bytes(size))
+        )
 
     # -- per SYNC -------------------------------------------------------------
     def _window(self, drive: EmulatedDrive) -> tuple[int, int]:
