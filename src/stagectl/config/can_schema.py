@@ -70,36 +70,21 @@ class CanSensorSection(Strict):
         return self
 
 
-CAN_INJECTION_KINDS = (
-    "heartbeat_loss",  # the drive stops sending heartbeats
-    "drive_silent",  # the drive stops sending anything (TPDOs and heartbeats)
-    "drive_fault",  # EMCY + statusword fault bit (value: EMCY code, 0 = 0x7300)
-    "bus_off",  # the controller reports bus-off (SocketCAN error frame)
-    "bus_error_passive",  # error counters above 127
-    "sensor_silent",  # the sensor stops answering
-    "sensor_late",  # the sensor answers `value` seconds late
-    "sensor_malformed",  # the sensor's frames have the wrong length
-    "random_frames",  # random IDs and payloads at `value` frames per tick
-    "refuse_enable",  # bring-up: the drive never reaches OPERATION ENABLED
-    "sdo_abort",  # bring-up: the drive aborts SDO writes to object `value`
-)
-
-
 class CanFaultInjection(Strict):
     """A fault the emulated rig injects at ``at_s`` of run time (bring-up kinds: at once)."""
 
     kind: Literal[
-        "heartbeat_loss",
-        "drive_silent",
-        "drive_fault",
-        "bus_off",
-        "bus_error_passive",
-        "sensor_silent",
-        "sensor_late",
-        "sensor_malformed",
-        "random_frames",
-        "refuse_enable",
-        "sdo_abort",
+        "heartbeat_loss",  # the drive stops sending heartbeats
+        "drive_silent",  # the drive stops sending anything (TPDOs and heartbeats)
+        "drive_fault",  # EMCY + statusword fault bit (value: EMCY code, 0 = 0x7300)
+        "bus_off",  # the controller reports bus-off (SocketCAN error frame)
+        "bus_error_passive",  # error counters above 127
+        "sensor_silent",  # the sensor stops answering
+        "sensor_late",  # the sensor answers `value` seconds late
+        "sensor_malformed",  # the sensor's frames have the wrong length
+        "random_frames",  # `value` frames a tick of other traffic, and one malformed of ours
+        "refuse_enable",  # bring-up: the drive never reaches OPERATION ENABLED
+        "sdo_abort",  # bring-up: the drive aborts SDO writes to object `value`
     ]
     at_s: NonNegative = 0.0
     duration_s: NonNegative = 1e9  # most faults last; 0 = one shot
@@ -107,7 +92,8 @@ class CanFaultInjection(Strict):
     value: float = 0.0
 
 
-assert get_args(CanFaultInjection.model_fields["kind"].annotation) == CAN_INJECTION_KINDS
+#: Faults the emulated rig injects, in the order the dashboard lists them.
+CAN_INJECTION_KINDS: tuple[str, ...] = get_args(CanFaultInjection.model_fields["kind"].annotation)
 
 
 class CanEmulatorSection(Strict):

@@ -234,8 +234,9 @@ class CanDriver(Driver):
     # -- per tick -------------------------------------------------------------
     def _read(self, time_ns: int) -> StageReading:
         now = time.monotonic_ns()
-        codes = (self._monitor.fault_code, self._z.fault_code(now), self._x.fault_code(now))
-        code = next((c for c in codes if c), 0)
+        # Both axes every tick: fault_code also keeps each one's TPDO watchdog counting.
+        z, x = self._z.fault_code(now), self._x.fault_code(now)
+        code = self._monitor.fault_code or z or x
         if code and not self._fault_code:
             self._fault_code = code  # latched: a fault that clears itself still stopped us
         force, sample = self._sensor.latest(now)

@@ -37,22 +37,24 @@ def map_pdos(
     rpdo: tuple[int, Entries] | None,
     tpdo: tuple[int, Entries],
 ) -> None:
-    """``rpdo``/``tpdo`` are (COB-ID, entries); ``what`` names the device in errors."""
-    wanted = [(node.tpdo, *tpdo)] + ([(node.rpdo, *rpdo)] if rpdo is not None else [])
+    """``rpdo``/``tpdo`` are (COB-ID, entries), ``rpdo`` None for a node that only sends;
+    ``what`` names the device in errors."""
+    plan: list[tuple[PdoBase, int, Entries | None]] = [
+        (node.rpdo, *(rpdo or (0, None))),
+        (node.tpdo, *tpdo),
+    ]
     try:
-        for maps in (node.rpdo, node.tpdo):
-            if len(maps):
+        for maps, cob, entries in plan:
+            if len(maps):  # the PDOs this node's object dictionary has
                 maps.read()
-        _write(node.tpdo, *tpdo)
-        if len(node.rpdo):
-            _write(node.rpdo, *(rpdo if rpdo is not None else (0, None)))
-            node.rpdo.save()
-        node.tpdo.save()
-        for maps, _cob, _entries in wanted:
-            maps.read()
+                _write(maps, cob, entries)
+                maps.save()
+                maps.read()
     except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
         raise DriverError(f"{what}: PDO mapping failed: {exc}") from None
-    for maps, cob, entries in wanted:
+    for maps, cob, entries in plan:
+        if entries is None:
+            continue
         m = maps[1]
         got = tuple((v.index, v.subindex, v.length) for v in m)
         if not m.enabled or m.cob_id != cob or got != entries or m.trans_type != 1:

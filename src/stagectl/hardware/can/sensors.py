@@ -106,8 +106,6 @@ class ForceSensor:
         self._seen = self.samples
         return self.force_n, self._reported
 
-    def close(self) -> None: ...
-
 
 class AtiCanoemSensor(ForceSensor):
     kind = "ati_canoem"
@@ -116,28 +114,21 @@ class AtiCanoemSensor(ForceSensor):
         super().__init__(section)
         self.network = network
         self.base = section.base_id
-        self.db = load_dbc(dbc)
-        try:
-            self._msgs = {
-                op: self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, op))
-                for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B, p.ATI_COUNTS)
-            }
-            self._matrix_msgs = [
-                self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, p.ATI_READ_MATRIX + k))
-                for k in range(3)
-            ]
-        except KeyError as exc:
-            raise DriverError(f"can.sensor.dbc: {dbc.name}: no message for {exc}") from None
+        self.db = load_dbc(dbc)  # checked: it has every reply this class decodes
+        self._gauge_msgs = {
+            op: self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, op))
+            for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B)
+        }
         self.axis = FORCE_AXES.index(section.force_axis)
         self.calibration = np.eye(6)
         self.per_unit = np.ones(6)
         self.bias = np.array(section.bias_counts, dtype=float)
-        self.status = 0
         self._half: tuple[int, int, int, int] | None = None
+        self._asking = False  # a start-up request is waiting for its replies
         self._replies: dict[int, bytes] = {}
         self._reply_event = threading.Event()
         self._row = np.zeros(6)  # the chosen axis' calibration row / counts, for the hot path
-        for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B, p.ATI_COUNTS, p.ATI_FIRMWARE):
+        for op in (p.ATI_READ_GAUGES, p.ATI_GAUGES_B, p.ATI_COUNTS):
             network.subscribe(p.ati_id(self.base, op), self._on_frame)
         for k in range(3):
             network.subscribe(p.ati_id(self.base, p.ATI_READ_MATRIX + k), self._on_frame)
@@ -147,15 +138,19 @@ class AtiCanoemSensor(ForceSensor):
     def _ask(self, opcode: int, data: bytes, replies: tuple[int, ...]) -> dict[int, Any]:
         self._replies = {}
         self._reply_event.clear()
-        self.network.send_message(p.ati_id(self.base, opcode), data)
-        deadline = time.monotonic() + REPLY_TIMEOUT_S
-        while not all(r in self._replies for r in replies):
-            if not self._reply_event.wait(max(0.0, deadline - time.monotonic())):
-                raise DriverError(
-                    f"force sensor (ATI CANOEM, base 0x{self.base:02X}): no reply to opcode"
-                    f" 0x{opcode:X} within {REPLY_TIMEOUT_S * 1000:g} ms"
-                )
-            self._reply_event.clear()
+        self._asking = True
+        try:
+            self.network.send_message(p.ati_id(self.base, opcode), data)
+            deadline = time.monotonic() + REPLY_TIMEOUT_S
+            while not all(r in self._replies for r in replies):
+                if not self._reply_event.wait(max(0.0, deadline - time.monotonic())):
+                    raise DriverError(
+                        f"force sensor (ATI CANOEM, base 0x{self.base:02X}): no reply to opcode"
+                        f" 0x{opcode:X} within {REPLY_TIMEOUT_S * 1000:g} ms"
+                    )
+                self._reply_event.clear()
+        finally:
+            self._asking = False
         out: dict[int, Any] = {}
         for r in replies:
             msg = self.db.get_message_by_frame_id(p.ati_id(p.ATI_DBC_BASE, r))
@@ -208,12 +203,12 @@ class AtiCanoemSensor(ForceSensor):
             self._reply_event.set()
 
     def _on_gauges(self, opcode: int, data: bytes | bytearray) -> None:
-        msg = self._msgs[opcode]
+        msg = self._gauge_msgs[opcode]
         if len(data) != msg.length:
             self.malformed += 1
             self._half = None
             return
-        if self._reply_event is not None:
+        if self._asking:  # tare at start-up reads the gauges through _ask
             self._replies[opcode] = bytes(data)
             self._reply_event.set()
         v: Any = msg.decode(bytes(data), decode_choices=False, scaling=False)
@@ -225,7 +220,6 @@ class AtiCanoemSensor(ForceSensor):
             return
         status, sg0, sg2, sg4 = self._half
         self._half = None
-        self.status = status
         if status & p.ATI_STATUS_ANY_ERROR:
             self.malformed += 1
             return

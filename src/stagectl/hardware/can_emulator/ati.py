@@ -55,7 +55,6 @@ class EmulatedAtiSensor:
         self.silent = False
         self.late_s = 0.0
         self.malformed = False
-        self.requests = 0
         for opcode in (p.ATI_READ_GAUGES, p.ATI_READ_MATRIX, p.ATI_COUNTS, p.ATI_FIRMWARE):
             network.subscribe(p.ati_id(base_id, opcode), self._on_request)
 
@@ -72,7 +71,6 @@ class EmulatedAtiSensor:
     def _on_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) > 1:
             return  # a reply of another board on a shared ID; requests carry 0 or 1 byte
-        self.requests += 1
         if self.silent:
             return
         frames = self._replies(can_id & 0xF, data)

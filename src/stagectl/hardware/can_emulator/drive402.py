@@ -106,10 +106,8 @@ class EmulatedDrive(EmulatedNode):
             self._enter("SWITCHED ON" if self.refuse_enable else "OPERATION ENABLED")
 
     def _enter(self, state: str) -> None:
-        if state != "OPERATION ENABLED":
-            self.hold_counts = (
-                self.actual_counts if self.state == "OPERATION ENABLED" else (self.hold_counts)
-            )
+        if self.state == "OPERATION ENABLED" and state != self.state:
+            self.hold_counts = self.actual_counts  # stop following: hold where it is
         self.state = state
 
     def fault(self, code: int) -> None:

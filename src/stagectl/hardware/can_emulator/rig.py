@@ -31,6 +31,7 @@ from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
 from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
 from stagectl.hardware.can_emulator.force404 import EmulatedForceNode
+from stagectl.hardware.can_emulator.node import EmulatedNode
 from stagectl.sim.rig import SimRig
 
 BRINGUP_KINDS = frozenset({"refuse_enable", "sdo_abort"})
@@ -79,7 +80,6 @@ class EmulatedRig:
         self._t0_ns: int | None = None
         self._x_last_counts = 0
         self._lock = threading.Lock()
-        self.syncs = 0
         self.network.subscribe(p.SYNC_ID, self._on_sync)
         for f in c.emulator.faults:
             self.add_fault(f)
@@ -98,7 +98,7 @@ class EmulatedRig:
     def stop(self) -> None:
         """Idempotent, and safe before start(): the bus is released either way."""
         for d in (self.z, self.x, self.sensor):
-            if isinstance(d, EmulatedDrive | EmulatedForceNode):
+            if isinstance(d, EmulatedNode):  # the ATI board is no CANopen node
                 d.stop_heartbeat()
         if self.network.bus is not None:
             self.network.disconnect()
