@@ -18,10 +18,8 @@
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,18 +31,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-
-
-def _thread_cpu_s(pid: int) -> dict[int, float]:
-    tick = os.sysconf("SC_CLK_TCK")
-    out = {}
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            fields = Path(f"/proc/{pid}/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        out[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
-    return out
 
 
 def _config(backend: str, rate_hz: int, seconds: float, runs: Path) -> dict[str, Any]:
@@ -69,31 +55,20 @@ def _config(backend: str, rate_hz: int, seconds: float, runs: Path) -> dict[str,
 
 def _serve(backend: str, rate_hz: int, seconds: float) -> dict[str, Any]:
     from conftest import write_toml
+    from daemon_process import Daemon, thread_cpu_seconds
     from stagectl.recording.reader import read_run
 
     with tempfile.TemporaryDirectory() as tmp:
         runs = Path(tmp) / "runs"
         cfg = write_toml(Path(tmp) / "bench.toml", _config(backend, rate_hz, seconds, runs))
-        log = Path(tmp) / "serve.log"
-        with open(log, "w") as fh:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "stagectl", "serve", "--config", str(cfg)],
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-            )
-            deadline = time.monotonic() + 120
-            while "run started" not in log.read_text():
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"serve did not start:\n{log.read_text()}")
-                time.sleep(0.1)
-            control = int(re.search(r"control pid (\d+)", log.read_text()).group(1))  # type: ignore[union-attr]
-            time.sleep(1.0)  # past the first ticks
-            c0, w0 = _thread_cpu_s(control), time.monotonic()
-            time.sleep(seconds)
-            c1, wall = _thread_cpu_s(control), time.monotonic() - w0
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(60)
-        text = log.read_text()
+        d = Daemon(Path(tmp), "--config", str(cfg))
+        control = int(d.wait_for(r"control pid (\d+)[\s\S]*run started", 120).group(1))
+        time.sleep(1.0)  # past the first ticks
+        c0, w0 = thread_cpu_seconds(control), time.monotonic()
+        time.sleep(seconds)
+        c1, wall = thread_cpu_seconds(control), time.monotonic() - w0
+        d.stop(signal.SIGTERM, 60)
+        text = d.output()
         run = read_run(next(runs.glob("*.mcap")))
     stats = run.topics["/loop/stats"]
     t_first = stats[0]["t_s"]

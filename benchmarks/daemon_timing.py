@@ -18,9 +18,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import re
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,11 +28,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-
-
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _bare(seconds: float, out: mp.Queue) -> None:  # type: ignore[type-arg]
@@ -112,6 +105,7 @@ def main() -> int:
     _stats("bare+nb", late_b, missed_b, {"loop": cpu_b})
 
     from conftest import write_toml
+    from daemon_process import Daemon, cpu_seconds
     from stage_support import demo
     from stagectl.recording.reader import read_run
 
@@ -121,23 +115,15 @@ def main() -> int:
         data["daemon"].update(runs_dir=str(Path(tmp) / "runs"), record_lateness=True)
         data["safety"]["overrun_streak_max"] = 100000  # measure, do not stop
         cfg = write_toml(Path(tmp) / "bench.toml", data)
-        log = Path(tmp) / "serve.log"
-        with open(log, "w") as fh:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "stagectl", "serve", "--config", str(cfg)],
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-            )
-            while "run started" not in log.read_text():
-                time.sleep(0.1)
-            control = int(re.search(r"control pid (\d+)", log.read_text()).group(1))  # type: ignore[union-attr]
-            c0 = {"main": _cpu_s(proc.pid), "control": _cpu_s(control)}
-            w0 = time.monotonic()
-            time.sleep(seconds)
-            wall = time.monotonic() - w0
-            c1 = {"main": _cpu_s(proc.pid), "control": _cpu_s(control)}
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(60)
+        d = Daemon(Path(tmp), "--config", str(cfg))
+        control = int(d.wait_for(r"control pid (\d+)[\s\S]*run started", 120).group(1))
+        stat = {"main": f"/proc/{d.proc.pid}/stat", "control": f"/proc/{control}/stat"}
+        c0 = {k: cpu_seconds(v) for k, v in stat.items()}
+        w0 = time.monotonic()
+        time.sleep(seconds)
+        wall = time.monotonic() - w0
+        c1 = {k: cpu_seconds(v) for k, v in stat.items()}
+        d.stop(signal.SIGTERM, 60)
         run = read_run(next((Path(tmp) / "runs").glob("*.mcap")))
         stats = run.topics["/loop/stats"]
         lat = np.concatenate([np.asarray(s["lateness_us"]) for s in stats])

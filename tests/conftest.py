@@ -5,7 +5,9 @@ from __future__ import annotations
 import copy
 import subprocess
 import sys
+import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +41,16 @@ def short(data: dict[str, Any], seconds: float) -> dict[str, Any]:
     for stage in out["stages"]:
         stage["duration_s"] = seconds
     return out
+
+
+def until(check: Callable[[], object], timeout: float = 10.0, what: str = "condition") -> None:
+    """Poll ``check`` until it is true; fail the test after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if check():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"{what} not reached within {timeout:g} s")
 
 
 def run_cli(

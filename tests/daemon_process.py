@@ -1,7 +1,11 @@
-"""`stagectl serve` started as users start it, in a real process, with its output watched."""
+"""`stagectl serve` started as users start it, in a real process, with its output watched.
+
+Also the CPU time of a process or of each of its threads, from /proc (benchmarks).
+"""
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -40,3 +44,20 @@ class Daemon:
         rc = self.proc.wait(timeout)
         self.fh.close()
         return rc
+
+
+def cpu_seconds(stat_path: str) -> float:
+    """User + system CPU seconds from a /proc/<pid>[/task/<tid>]/stat file."""
+    fields = Path(stat_path).read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def thread_cpu_seconds(pid: int) -> dict[int, float]:
+    """CPU seconds of each live thread of ``pid``, by thread id."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(tid)] = cpu_seconds(f"/proc/{pid}/task/{tid}/stat")
+        except OSError:
+            continue  # the thread ended between the listing and the read
+    return out

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import pytest
 
+from conftest import until
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.bridge import CommandRejected
@@ -15,22 +15,13 @@ from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
 
 
-def _until(check, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if check():
-            return
-        time.sleep(0.01)
-    raise AssertionError("condition not reached")
-
-
 def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None:
     data = live_demo(tmp_path / "runs", 3.0, autostart=False)
     cfg = parse_config(data)
     messages: list[str] = []
     with DaemonRuntime(cfg, messages.append) as rt:
         b = rt.bridge
-        _until(lambda: b.status()["ticks"] > 10)
+        until(lambda: b.status()["ticks"] > 10)
         st = b.status()
         assert st["state"] == "IDLE" and st["fault"] is None and not st["run_active"]
         assert [s["name"] for s in st["stages"]] == [s.name for s in cfg.stages]
@@ -41,32 +32,32 @@ def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None
         with pytest.raises(CommandRejected, match="generator must be"):
             b.set_generator(1, "magic")
         b.set_ilc(0, True, Source.API)  # before the run: kept for it
-        _until(lambda: b.status()["stages"][0]["ilc"])
+        until(lambda: b.status()["stages"][0]["ilc"])
         b.start(source=Source.CLI)
-        _until(lambda: b.status()["state"] == "IN_CONTACT")
+        until(lambda: b.status()["state"] == "IN_CONTACT")
         b.set_generator(1, "fixed", Source.DASHBOARD)
         b.set_force(1, 25.0, Source.DASHBOARD)
-        _until(lambda: b.status()["stages"][1]["force_desired_n"] == 25.0)
+        until(lambda: b.status()["stages"][1]["force_desired_n"] == 25.0)
         assert b.status()["stages"][1]["generator"] == "fixed"
         telemetry = b.status()["telemetry"]
         assert telemetry["force_n"] > 1.0 and telemetry["run_state"] == 3
         assert b.status()["loop"]["ticks"] > 100
         b.estop(Source.DASHBOARD)
-        _until(lambda: b.status()["state"] == "ESTOP")
+        until(lambda: b.status()["state"] == "ESTOP")
         with pytest.raises(CommandRejected, match="during ESTOP"):
             b.set_ilc(1, False)
         b.reset_fault(Source.API)
-        _until(lambda: b.status()["state"] == "IDLE")
+        until(lambda: b.status()["state"] == "IDLE")
         # a second run, ended by an injected force spike
         b.start()
-        _until(lambda: b.status()["state"] == "IN_CONTACT")
+        until(lambda: b.status()["state"] == "IN_CONTACT")
         with pytest.raises(CommandRejected, match="unknown fault"):
             b.inject("gremlins")
         b.inject("force_spike", Source.DASHBOARD, value=150.0, duration_s=0.002)
-        _until(lambda: b.status()["fault"] == "force_limit")
+        until(lambda: b.status()["fault"] == "force_limit")
         assert b.status()["state"] == "FAULT"
-        _until(lambda: not b.status()["run_active"])
-        _until(lambda: rt.recorder.current is None)
+        until(lambda: not b.status()["run_active"])
+        until(lambda: rt.recorder.current is None)
         files = list(rt.recorder.paths)
     assert len(files) == 2
     faulted = read_run(files[1])

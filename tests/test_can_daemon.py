@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import time
+import functools
 from pathlib import Path
 
 from can_support import can_demo
+from conftest import until
 from stagectl.config import parse_config
 from stagectl.daemon.events import Source
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
 from stagectl.recording.schema import HEALTH_TOPIC
 
-
-def _until(check, timeout: float = 15.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if check():
-            return
-        time.sleep(0.02)
-    raise AssertionError("condition not reached")
+_until = functools.partial(until, timeout=15.0)
 
 
 def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_path: Path) -> None:
