@@ -29,7 +29,7 @@ def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_p
         st = b.status()
         assert st["state"] == "FAULT"
         _until(lambda: b.status()["backend_health"]["last_emcy_code"] == 0x2310)  # 10 Hz
-        _until(lambda: not st["run_active"] or not b.status()["run_active"])
+        _until(lambda: not b.status()["run_active"])  # a fault in place ends the run
         _until(lambda: rt.recorder.current is None)
         b.reset_fault(Source.API)  # fault reset edge on the drive, then enable again
         _until(lambda: b.status()["state"] == "IDLE")

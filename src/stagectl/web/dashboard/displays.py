@@ -220,7 +220,8 @@ def loop_panel(frame: Frame) -> str:
     )
 
 
-#: CAN controller states as the CAN backend numbers them (error-active … bus-off).
+#: CAN controller states as the CAN backend numbers them (stagectl.hardware.can.bus;
+#: the web layer sees only the numbers, and may not import the hardware layer).
 BUS_STATES = ("error-active", "error-warning", "error-passive", "BUS-OFF")
 
 
