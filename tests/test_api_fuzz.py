@@ -42,6 +42,12 @@ def test_no_server_errors_anywhere_in_the_api(tmp_path: Path) -> None:
                     "30",
                     "--request-timeout",
                     "10",
+                    # Health checks judge hypothesis's generators, not the API: a
+                    # header that is an enum or absent makes "filter_too_much" fire
+                    # on some seeds (a CI run failed on it with 737 of 737 requests
+                    # passing). A real failure still prints its seed for a rerun.
+                    "--suppress-health-check",
+                    "filter_too_much,too_slow",
                 ],
                 capture_output=True,
                 text=True,
