@@ -95,7 +95,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"{report['run']}: contact at {_fmt(report['contact_time_s'])} s")
+    table = Table(
+        title=f"{report['run']}: contact at {_fmt(report['contact_time_s'])} s,"
+        f" peak {_fmt(report['contact_peak_n'])} N ({_fmt(report['contact_peak_ratio'])}·f_d)"
+    )
     cols = [
         ("stage", "name"),
         ("gen", "generator"),
@@ -217,6 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     from stagectl.web.ctl import add_parser as add_ctl
 
     add_ctl(sub).set_defaults(func=cmd_ctl)
+
+    from stagectl.study.commands import add_parsers as add_study
+
+    add_study(sub)
 
     rec = sub.add_parser("recover", help="rewrite a cut MCAP into a valid one")
     rec.add_argument("run", help="cut MCAP file")

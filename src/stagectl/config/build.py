@@ -12,7 +12,13 @@ import math
 import numpy as np
 
 from stagectl.config.schema import EnvironmentSection, ProfileSection, RunConfig
-from stagectl.core.controller import ControllerParams, StageSettings
+from stagectl.core.baselines import (
+    BaselineParams,
+    JungGains,
+    SerajiGains,
+    jung_sigma_bound,
+)
+from stagectl.core.controller import CONTACT_STRATEGIES, ControllerParams, StageSettings
 from stagectl.core.convergence import ConvergenceReport, ServoModel, ilc_margin
 from stagectl.core.generators import GENERATOR_NAMES, AdaptiveGains, check_gain_matrix
 from stagectl.core.ilc import design_ilc
@@ -73,6 +79,39 @@ def controller_params(cfg: RunConfig) -> ControllerParams:
         0.5 * cfg.run.contact_threshold_n,
         cfg.run.force_ramp_n_per_s * ts,
         math.exp(-ts / cfg.run.blend_time_s),
+        baseline_params(cfg),
+        CONTACT_STRATEGIES.index(cfg.contact.strategy),
+        cfg.contact.approach_velocity_mm_per_s * ts,
+        max(s.force_desired_n for s in cfg.stages) / cfg.contact.force_ramp_s * ts,
+    )
+
+
+def baseline_params(cfg: RunConfig) -> BaselineParams:
+    ts = period_s(cfg)
+    imp = cfg.impedance
+    sj = cfg.generator.seraji
+    bound = jung_sigma_bound(imp.mass_n_s2_per_mm, imp.damping_n_s_per_mm, ts)
+    return BaselineParams(
+        SerajiGains(
+            sj.weight_error,
+            sj.weight_rate_s,
+            sj.delta1_mm_per_n_s,
+            sj.delta2_mm_per_n,
+            sj.alpha1_mm_per_n3_s,
+            sj.alpha2_mm_per_n3,
+            sj.beta1_mm_s_per_n3,
+            sj.beta2_mm_s2_per_n3,
+            sj.kp0_mm_per_n,
+            sj.kv0_mm_s_per_n,
+            math.exp(-2.0 * math.pi * sj.derivative_cutoff_hz * ts),
+        ),
+        JungGains(
+            cfg.generator.jung.sigma_fraction_of_bound * bound,
+            imp.damping_n_s_per_mm,
+            design_impedance(imp.mass_n_s2_per_mm, imp.damping_n_s_per_mm, 0.0, ts),
+        ),
+        cfg.generator.integral.gain_mm_per_n_s,
+        ts,
     )
 
 

@@ -9,6 +9,7 @@ from pydantic import Field, model_validator
 
 from stagectl.config.can_schema import CAN_INJECTION_KINDS, CanSection
 from stagectl.config.strict import NonNegative, Positive, Strict
+from stagectl.core.generators import GeneratorName
 
 
 class RunSection(Strict):
@@ -56,9 +57,53 @@ class AdaptiveGeneratorSection(Strict):
         return self
 
 
+class SerajiSection(Strict):
+    """Seraji & Colbaugh (1997) direct adaptive force tracking (core/baselines.py)."""
+
+    weight_error: NonNegative = 1.0
+    weight_rate_s: NonNegative = 0.0
+    delta1_mm_per_n_s: NonNegative = 0.004
+    delta2_mm_per_n: NonNegative = 0.0
+    alpha1_mm_per_n3_s: NonNegative = 1.0e-7
+    alpha2_mm_per_n3: NonNegative = 0.0
+    beta1_mm_s_per_n3: NonNegative = 0.0
+    beta2_mm_s2_per_n3: NonNegative = 0.0
+    kp0_mm_per_n: NonNegative = 2.0e-5
+    kv0_mm_s_per_n: NonNegative = 0.0
+    derivative_cutoff_hz: Positive = 20.0
+
+
+class JungSection(Strict):
+    """Jung, Hsia & Bonitz (2004): σ as a fraction of its bound b·T/(m + b·T)."""
+
+    # 0.5 of the bound rings (ζ ≈ 0.13 on paper-fig6); 0.1 settles in ~10 s
+    sigma_fraction_of_bound: Annotated[float, Field(gt=0, lt=1)] = 0.1
+
+
+class IntegralSection(Strict):
+    gain_mm_per_n_s: Positive = 0.004
+
+
 class GeneratorSection(Strict):
     fixed: FixedGeneratorSection
     adaptive: AdaptiveGeneratorSection
+    seraji: SerajiSection = SerajiSection()
+    jung: JungSection = JungSection()
+    integral: IntegralSection = IntegralSection()
+
+
+class ContactSection(Strict):
+    """How the tool goes from free space into contact (core/controller.py).
+
+    ``paper`` is the paper as printed (the ILC learns in free space too);
+    ``gated`` learns only in settled contact; ``approach`` also moves in at a
+    limited speed and ramps the force up from first contact.
+    """
+
+    # "gated" is what every config did before the choice existed
+    strategy: Literal["paper", "gated", "approach"] = "gated"
+    approach_velocity_mm_per_s: Positive = 0.02
+    force_ramp_s: Positive = 1.0  # from 0 to f_d, once, after first contact
 
 
 class IlcSection(Strict):
@@ -165,7 +210,7 @@ class StageSection(Strict):
     name: str = Field(min_length=1, max_length=80)
     duration_s: Positive
     force_desired_n: Positive
-    generator: Literal["fixed", "adaptive"]
+    generator: GeneratorName
     ilc: bool = False
     feed_velocity_mm_per_s: float = 0.0
 
@@ -252,6 +297,7 @@ class RunConfig(Strict):
     impedance: ImpedanceSection
     generator: GeneratorSection
     ilc: IlcSection
+    contact: ContactSection = ContactSection()
     servo: ServoSection = ServoSection()
     feed: FeedSection = FeedSection()
     environment: EnvironmentSection

@@ -15,6 +15,21 @@ Bumpless switching (stage changes and operator commands):
 
 The estimator runs in contact whichever generator is selected, so a switch
 from fixed to adaptive starts from warm estimates.
+
+Contact transition (``contact_strategy``), chosen per recipe:
+
+* ``CONTACT_PAPER``: the paper as printed. Eq 15 learns from the first tick,
+  in free space too, so the ILC memory integrates the approach's force error,
+  and x_r steps to eq 7's value at the first estimate (no blend): the
+  printed Fig. 6 overshoot, about 2·f_d.
+* ``CONTACT_GATED``: the ILC learns only after ``settle`` ticks of unbroken
+  contact; the impedance and the generator act from the first tick.
+* ``CONTACT_APPROACH``: before first contact x_r moves toward the surface at
+  a limited speed with the impedance input held at zero (a pure, slow
+  position move: the momentum at impact is bounded by that speed). On
+  contact the selected generator takes over bumplessly and f_d ramps from
+  the force measured at contact to the stage's f_d at its own (slower) rate,
+  which gives the estimator time to learn k_e before the force rises.
 """
 
 from __future__ import annotations
@@ -23,9 +38,22 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stagectl.core.baselines import (
+    BaselineParams,
+    BaselineState,
+    initial_baseline,
+    integral_reference_mm,
+    integral_step,
+    jung_step,
+    seraji_step,
+)
 from stagectl.core.generators import (
     GENERATOR_ADAPTIVE,
     GENERATOR_FIXED,
+    GENERATOR_INTEGRAL,
+    GENERATOR_JUNG,
+    GENERATOR_SERAJI,
+    SOURCE_APPROACH,
     AdaptiveGains,
     EstimatorState,
     adaptive_reference_mm,
@@ -35,6 +63,11 @@ from stagectl.core.generators import (
 from stagectl.core.ilc import IlcParams, IlcState, ilc_step, initial_ilc
 from stagectl.core.impedance import ImpedanceFilter, ImpedanceState, impedance_step
 from stagectl.jit import jitable
+
+CONTACT_PAPER = 0
+CONTACT_GATED = 1
+CONTACT_APPROACH = 2
+CONTACT_STRATEGIES = ("paper", "gated", "approach")
 
 
 class ControllerParams(NamedTuple):
@@ -46,13 +79,17 @@ class ControllerParams(NamedTuple):
     contact_off_n: float
     force_ramp_n_per_tick: float
     blend_decay_per_tick: float  # exp(−Ts/τ_blend)
+    baselines: BaselineParams
+    contact_strategy: int  # CONTACT_PAPER | CONTACT_GATED | CONTACT_APPROACH
+    approach_step_mm: float  # approach speed × Ts
+    contact_ramp_n_per_tick: float  # f_d ramp after first contact (approach strategy)
 
 
 class StageSettings(NamedTuple):
     """What the active stage (or the operator) asks for this tick."""
 
     force_desired_n: float
-    generator: int  # GENERATOR_FIXED | GENERATOR_ADAPTIVE
+    generator: int  # an index into GENERATOR_NAMES
     ilc_enabled: bool
 
 
@@ -61,7 +98,9 @@ class ControllerState(NamedTuple):
     in_contact: bool
     contact_ticks: int
     estimator: EstimatorState
-    generator: int  # the generator x_r came from last tick
+    generator: int  # the generator x_r came from last tick (or SOURCE_APPROACH)
+    touched: bool  # first contact has happened (the approach is over)
+    baseline: BaselineState
     reference_raw_mm: float  # generator output before blending
     blend_offset_mm: float
     reference_mm: float  # x_r
@@ -72,12 +111,15 @@ class ControllerState(NamedTuple):
 
 def initial_controller(params: ControllerParams, settings: StageSettings) -> ControllerState:
     x_r = params.fixed_reference_mm
+    approach = params.contact_strategy == CONTACT_APPROACH
     return ControllerState(
-        float(settings.force_desired_n),
+        0.0 if approach else float(settings.force_desired_n),
         False,
         0,
         initial_estimator(params.adaptive),
-        int(settings.generator),
+        SOURCE_APPROACH if approach else int(settings.generator),
+        False,
+        initial_baseline(x_r),
         x_r,
         0.0,
         x_r,
@@ -106,22 +148,55 @@ def controller_step(
     position_mm: float,
 ) -> ControllerState:
     """Read force and position, return the state holding the new command x_c."""
-    f_d = _ramp(state.force_desired_n, settings.force_desired_n, params.force_ramp_n_per_tick)
-
     if state.in_contact:
         in_contact = force_n > params.contact_off_n
     else:
         in_contact = force_n > params.contact_on_n
     contact_ticks = state.contact_ticks + 1 if in_contact else 0
+    touched = state.touched or in_contact
+    approach = params.contact_strategy == CONTACT_APPROACH
+
+    target = settings.force_desired_n
+    if approach and not touched:
+        f_d = force_n  # so that the ramp after contact starts from the force measured there
+    elif approach and 0 < contact_ticks * params.contact_ramp_n_per_tick <= target:
+        # the first ramp after contact (as long as a full ramp from 0 would take)
+        f_d = _ramp(state.force_desired_n, target, params.contact_ramp_n_per_tick)
+    else:
+        f_d = _ramp(state.force_desired_n, target, params.force_ramp_n_per_tick)
+    force_error_n = f_d - force_n
 
     est = estimator_step(params.adaptive, state.estimator, position_mm, force_n, in_contact)
 
-    use_adaptive = settings.generator == GENERATOR_ADAPTIVE and est.ready
-    raw = adaptive_reference_mm(est, f_d) if use_adaptive else params.fixed_reference_mm
-    source = GENERATOR_ADAPTIVE if use_adaptive else GENERATOR_FIXED
-    offset = state.blend_offset_mm * params.blend_decay_per_tick
-    imp = state.impedance
+    gen = settings.generator
+    if approach and not touched:
+        source = SOURCE_APPROACH
+    elif gen == GENERATOR_ADAPTIVE and not est.ready:
+        source = GENERATOR_FIXED  # nothing estimated yet: hold the fixed reference
+    else:
+        source = gen
+    base = state.baseline
     if source != state.generator:
+        base = initial_baseline(state.reference_raw_mm)  # a baseline starts where x_r was
+    imp = state.impedance
+    if source == SOURCE_APPROACH:
+        raw = state.reference_raw_mm + params.approach_step_mm
+    elif source == GENERATOR_ADAPTIVE:
+        raw = adaptive_reference_mm(est, f_d)
+    elif source == GENERATOR_INTEGRAL:
+        base = integral_step(params.baselines, base, force_error_n)
+        raw = integral_reference_mm(base)
+    elif source == GENERATOR_SERAJI:
+        base, r = seraji_step(params.baselines, base, force_error_n)
+        raw = base.base_mm + r
+    elif source == GENERATOR_JUNG:
+        raw = base.base_mm  # with null stiffness x_r does not set the force
+    else:
+        raw = params.fixed_reference_mm
+    offset = state.blend_offset_mm * params.blend_decay_per_tick
+    # The paper steps x_r to eq 7's value at the estimator's first estimate.
+    printed = params.contact_strategy == CONTACT_PAPER and not state.estimator.ready
+    if source != state.generator and not printed:
         # keep x_c continuous across the switch: the jump goes into a decaying offset
         offset += state.reference_raw_mm - raw
         if source == GENERATOR_ADAPTIVE:
@@ -132,13 +207,32 @@ def controller_step(
             imp = ImpedanceState(0.0, 0.0)
     x_r = raw + offset
 
-    force_error_n = f_d - force_n
-    imp = impedance_step(params.impedance, imp, force_error_n)
+    if source == SOURCE_APPROACH:
+        imp = impedance_step(params.impedance, imp, 0.0)  # a pure position move
+    elif source == GENERATOR_JUNG:
+        base, imp = jung_step(params.baselines, base, imp, force_error_n)
+    else:
+        imp = impedance_step(params.impedance, imp, force_error_n)
 
-    learn = in_contact and contact_ticks >= params.ilc.settle_ticks
+    if params.contact_strategy == CONTACT_PAPER:
+        learn = True  # eq 15 as printed: no gate, free space included
+    else:
+        learn = in_contact and contact_ticks >= params.ilc.settle_ticks
     ilc = ilc_step(params.ilc, state.ilc, ilc_memory, force_error_n, settings.ilc_enabled, learn)
 
     x_c = x_r + imp.offset_mm + ilc.correction_mm
     return ControllerState(
-        f_d, in_contact, contact_ticks, est, source, raw, offset, x_r, imp, ilc, x_c
+        f_d,
+        in_contact,
+        contact_ticks,
+        est,
+        source,
+        touched,
+        base,
+        raw,
+        offset,
+        x_r,
+        imp,
+        ilc,
+        x_c,
     )

@@ -40,13 +40,23 @@ that f̂ = f at once and x_r starts from where the tool actually is.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 from stagectl.jit import jitable
 
 GENERATOR_FIXED = 0
 GENERATOR_ADAPTIVE = 1
-GENERATOR_NAMES = ("fixed", "adaptive")
+GENERATOR_SERAJI = 2  # baselines.py
+GENERATOR_JUNG = 3
+GENERATOR_INTEGRAL = 4
+#: What a stage may select, by index; the config, API and dashboard take the names.
+GENERATOR_NAMES = ("fixed", "adaptive", "seraji", "jung", "integral")
+GeneratorName = Literal["fixed", "adaptive", "seraji", "jung", "integral"]
+#: Not selectable: the contact transition's approach move (controller.py).
+SOURCE_APPROACH = 5
+
+
+assert get_args(GeneratorName) == GENERATOR_NAMES
 
 
 class AdaptiveGains(NamedTuple):

@@ -13,6 +13,11 @@ Definitions, per stage, with f the measured force and f_d the stage's target:
 * ``overshoot_pct``: max(0, max f − f_d)/f_d · 100.
 * ``settling_time_s``: from the same start as the RMS, the time after which
   f stays within ±2 % of f_d until the stage ends; null if it never does.
+
+Run-wide: ``contact_peak_n`` is the largest f from first contact to the end
+of the stage it happens in (the free-to-contact transition's peak, before any
+later stage or stiffness step), and ``contact_peak_ratio`` that over the
+stage's f_d.
 """
 
 from __future__ import annotations
@@ -104,9 +109,21 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
             }
             entry.update(stage_metrics(t[a:b], st["force_n"][a:b], f_d, period, contact_t))
             stages.append(entry)
+    peak: float | None = None
+    ratio: float | None = None
+    if contact_idx.size:
+        first = int(contact_idx[0])
+        same = np.nonzero(index[first:] != index[first])[0]
+        end = first + int(same[0]) if same.size else t.size
+        peak = float(np.max(st["force_n"][first:end]))
+        for entry in stages:
+            if entry["index"] == int(index[first]):
+                ratio = peak / entry["force_desired_n"]
     report: dict[str, Any] = {
         "run": str(log.config.get("run", {}).get("name", log.path.stem)),
         "contact_time_s": contact_t,
+        "contact_peak_n": peak,
+        "contact_peak_ratio": ratio,
         "duration_s": float(t[-1] + period) if t.size else 0.0,
         "ticks": int(t.size),
         "complete": log.complete,

@@ -1,0 +1,1 @@
+"""Studies over many simulated runs: methods side by side (compare) and gain sweeps (tune)."""
