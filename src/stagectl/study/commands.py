@@ -57,8 +57,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         ]
         for title, _ in cols:
             table.add_column(title, justify="right")
-        for name, m in result.metrics.items():
-            table.add_row(name, *(_fmt(m[key]) for _, key in cols[1:] if key is not None))
+        for name, numbers in result.metrics.items():
+            table.add_row(name, *(_fmt(numbers[key]) for _, key in cols[1:] if key is not None))
         console.print(table)
         best = best_ss_method(result)
         console.print(f"lowest ss error: {best}")
