@@ -17,13 +17,17 @@ from typing import Any
 import numpy as np
 
 from stagectl.config.schema import RunConfig, injection_kinds
-from stagectl.core.generators import GENERATOR_NAMES
+from stagectl.core.generators import GENERATOR_NAMES, GeneratorName
 from stagectl.core.run_state import RunState
 from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.supervisor import Command, reject_reason
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
+
+#: What an operator may select per stage; the web layer takes it from here.
+GENERATOR_CHOICES = GENERATOR_NAMES
+GeneratorChoice = GeneratorName
 
 
 class CommandRejected(Exception):  # noqa: N818 - reads better at the call site

@@ -48,7 +48,9 @@ def _operator_detail(op: Op, stage: int, value: float) -> dict[str, Any]:
     if op is Op.SET_ILC:
         return {"ilc": bool(value)}
     if op is Op.SET_GENERATOR:
-        return {"generator": GENERATOR_NAMES[int(value)] if int(value) in (0, 1) else value}
+        index = int(value)
+        known = 0 <= index < len(GENERATOR_NAMES)
+        return {"generator": GENERATOR_NAMES[index] if known else value}
     if op is Op.SET_FORCE:
         return {"force_desired_n": value}
     if op is Op.INJECT:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -102,3 +103,113 @@ def add_parsers(sub: Any) -> None:
         help="override the scenarios' contact transition",
     )
     cmp.set_defaults(func=cmd_compare)
+
+    tune = sub.add_parser(
+        "tune", help="sweep the gains over environments (vectorised) for the stable, Pareto-best"
+    )
+    tune.add_argument("config", help="base run config (TOML): servo, plate, f_d, contact")
+    tune.add_argument(
+        "--sweep", help="sweep spec (TOML, see study/sweep.py); default: around the config"
+    )
+    tune.add_argument("--out", default="tune", help="folder for tune.json, tuned.toml and the PNGs")
+    tune.add_argument("--threads", type=int, default=1, help="chunks run at once (default 1)")
+    tune.add_argument("--show", type=int, default=15, help="Pareto rows to print")
+    tune.set_defaults(func=cmd_tune)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from stagectl.config import ConfigError, load_config
+    from stagectl.study.sweep import load_sweep
+    from stagectl.study.tune import OBJECTIVES, config_snippet, sweep
+    from stagectl.study.tune_plots import write_heatmap, write_pareto_plot
+
+    cfg = load_config(args.config)
+    spec = load_sweep(args.sweep)
+    if cfg.ilc.cycle_period_s > 1.5 / cfg.run.rate_hz:
+        raise ConfigError(f"{args.config}: ilc.cycle_period_s: tune sweeps a one-sample ILC cycle")
+    try:
+        result = sweep(cfg, spec, threads=args.threads)
+    except ValueError as exc:
+        raise ConfigError(f"{args.config}: servo.ideal: {exc}") from None
+    console = Console(width=max(Console().width, 160))
+    rows = result.rows
+    n_eq16 = sum(r["stable_eq16"] for r in rows)
+    n_sim = sum(r["stable_sim"] for r in rows)
+    both = sum(r["stable_eq16"] and r["stable_sim"] for r in rows)
+    console.print(
+        f"{cfg.run.name}: {len(result.settings)} settings × {len(result.environments)} environments"
+        f" = {result.scenario_steps:,} scenario-steps in {result.wall_s:.1f} s"
+        f" ({result.scenario_steps / result.wall_s / 1e6:.2f} M/s)"
+    )
+    console.print(
+        f"stable region: {n_eq16} by eq 16, {n_sim} by simulation, {both} by both"
+        f" (of {len(rows)}; {sum(not r['gamma_positive_definite'] for r in rows)} fail eq 21)"
+    )
+    table = Table(title="Pareto-best settings (worst case over the environments)")
+    cols = [
+        ("λ1", "lambda1"),
+        ("λ2", "lambda2"),
+        ("λ3", "lambda3"),
+        ("k0 mm/N", "k0_mm_per_n"),
+        ("m", "mass_n_s2_per_mm"),
+        ("b", "damping_n_s_per_mm"),
+        ("k", "stiffness_n_per_mm"),
+        ("Q Hz", "q_cutoff_hz"),
+        ("ss err N", "ss_error_n"),
+        ("overshoot %", "overshoot_pct"),
+        ("settle s", "settling_s"),
+        ("eq16", "stable_eq16"),
+    ]
+    for title, _ in cols:
+        table.add_column(title, justify="right")
+    ordered = sorted(result.pareto, key=lambda i: rows[i]["ss_error_n"])
+    for i in ordered[: args.show]:
+        mark = " *" if i == result.best else ""
+        table.add_row(
+            *(_fmt(rows[i][key]) for _, key in cols[:-1]), f"{rows[i]['stable_eq16']}{mark}"
+        )
+    console.print(table)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {
+        "config": str(args.config),
+        "objectives": list(OBJECTIVES),
+        "environments": [e._asdict() for e in result.environments],
+        "scenario_steps": result.scenario_steps,
+        "wall_s": result.wall_s,
+        "stable_eq16": n_eq16,
+        "stable_sim": n_sim,
+        "settings": rows,
+        "pareto": result.pareto,
+        "best": result.best,
+    }
+    if result.best is not None:
+        best = rows[result.best]
+        snippet = config_snippet(best)
+        console.print("suggested (*), paste over the same keys of the config:")
+        console.print(snippet, markup=False, highlight=False)
+        (out / "tuned.toml").write_text(snippet)
+        ks = [e.stiffness_n_per_mm for e in result.environments]
+        heat = write_heatmap(cfg, best, (min(ks), max(ks) * spec.environments.step_factor), out)
+        summary["heatmap"] = str(heat)
+        console.print(f"wrote {heat}")
+    else:
+        console.print("no setting was stable in simulation over all environments")
+    pareto_png = write_pareto_plot(rows, result.pareto, result.best, cfg.run.name, out)
+    console.print(f"wrote {pareto_png}")
+
+    def clean(value: Any) -> Any:
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [clean(v) for v in value]
+        return value
+
+    (out / "tune.json").write_text(json.dumps(clean(summary), indent=1))
+    console.print(f"wrote {out / 'tune.json'}")
+    return EXIT_OK if result.best is not None else 1

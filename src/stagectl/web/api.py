@@ -27,7 +27,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from stagectl import __version__
-from stagectl.daemon.bridge import CommandRejected, StageBridge
+from stagectl.daemon.bridge import CommandRejected, GeneratorChoice, StageBridge
 from stagectl.daemon.events import Source
 from stagectl.daemon.telemetry import ROW_FIELDS
 
@@ -47,7 +47,7 @@ class IlcBody(_Body):
 
 
 class GeneratorBody(_Body):
-    generator: Literal["fixed", "adaptive"]
+    generator: GeneratorChoice
 
 
 class ForceBody(_Body):

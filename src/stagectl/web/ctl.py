@@ -14,6 +14,8 @@ import urllib.error
 import urllib.request
 from typing import Any
 
+from stagectl.daemon.bridge import GENERATOR_CHOICES
+
 DEFAULT_URL = "http://127.0.0.1:8081"
 SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset")
 
@@ -49,7 +51,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     ilc.add_argument("value", choices=("on", "off"))
     gen = actions.add_parser("generator", help="choose a stage's reference generator")
     gen.add_argument("stage", type=int)
-    gen.add_argument("value", choices=("fixed", "adaptive"))
+    gen.add_argument("value", choices=GENERATOR_CHOICES)
     force = actions.add_parser("force", help="set a stage's desired force f_d in N")
     force.add_argument("stage", type=int)
     force.add_argument("value", type=float)

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import viser
 
-from stagectl.daemon.bridge import CommandRejected
+from stagectl.daemon.bridge import GENERATOR_CHOICES, CommandRejected
 from stagectl.daemon.events import Source
 from stagectl.web.dashboard.displays import (
     ORDER_BANNER,
@@ -27,7 +27,7 @@ from stagectl.web.dashboard.displays import (
 )
 from stagectl.web.dashboard.frame import Frame
 
-GENERATORS = ("fixed", "adaptive")
+GENERATORS = GENERATOR_CHOICES
 
 
 class Actions(Protocol):
