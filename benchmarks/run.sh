@@ -14,3 +14,5 @@ echo "== dashboard: sample-to-browser latency, loop lateness with 0/1/3 browsers
 "$py" benchmarks/dashboard_latency.py
 echo "== CAN path vs sim path at 1 kHz and 500 Hz; frames through the stack (issue #5)"
 "$py" benchmarks/can_path.py --seconds "${CAN_SECONDS:-40}" --rounds "${CAN_ROUNDS:-3}"
+echo "== tune: vectorised sweep vs the single-scenario simulator, scenario-steps/s (issue #6)"
+"$py" benchmarks/tune_sweep.py --rounds "${TUNE_ROUNDS:-3}"

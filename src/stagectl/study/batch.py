@@ -76,6 +76,10 @@ class Outcome(NamedTuple):
     frozen: Array  # bool: the estimator left its bounds
 
 
+#: Normals drawn once per batch for the sensor noise (see simulate_batch).
+NOISE_POOL = 1 << 21
+
+
 def _ramp(value: Array, target: float, step: float | Array) -> Array:
     return np.minimum(np.maximum(target, value - step), value + step)
 
@@ -130,10 +134,21 @@ def simulate_batch(sc: Scenarios, common: Common, seed: int = 0) -> Outcome:
     ke = sc.stiffness_n_per_mm
     xe = sc.location_mm
     noisy = bool(np.any(sc.noise_std_n > 0))
+    # Sensor noise: drawing N normals every tick cost a third of the sweep's
+    # time, so each tick takes a window of a pool drawn once, at an offset
+    # drawn per tick. A scenario's samples across ticks come from unrelated
+    # places in the pool, so they are white; scenarios may share samples at
+    # different ticks, which no statistic of one scenario can see.
+    pool = rng.standard_normal(max(NOISE_POOL, 4 * n)) if noisy else np.zeros(1)
+    offsets = rng.integers(0, pool.shape[0] - n + 1, size=ticks) if noisy else None
     for tick in range(ticks):
         if tick == step_tick - 1:  # as stage_step: the environment at the period's end
             ke = sc.step_stiffness_n_per_mm
-        force = f + sc.noise_std_n * rng.standard_normal(n) if noisy else f
+        if offsets is not None:
+            at = int(offsets[tick])
+            force = f + sc.noise_std_n * pool[at : at + n]
+        else:
+            force = f
         pos = x
         # contact and f_d
         in_c = np.where(in_c, force > cp.contact_off_n, force > cp.contact_on_n)
