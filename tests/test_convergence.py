@@ -44,6 +44,7 @@ def _one_stage(ke: float, k0: float, generator: str):  # type: ignore[no-untyped
     data = config_dict("paper-fig6")
     data["stages"] = [dict(data["stages"][0], duration_s=6.0, generator=generator)]
     data["environment"]["steps"] = []
+    data["contact"] = {"strategy": "gated"}  # the learning gate below is the test's own
     data["environment"]["stiffness_n_per_mm"] = ke
     data["ilc"].update(gain_k0_mm_per_n=k0, allow_nonconvergent=True, settle_s=3.0)
     return parse_config(data)

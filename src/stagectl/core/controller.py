@@ -196,7 +196,17 @@ def controller_step(
     offset = state.blend_offset_mm * params.blend_decay_per_tick
     # The paper steps x_r to eq 7's value at the estimator's first estimate.
     printed = params.contact_strategy == CONTACT_PAPER and not state.estimator.ready
-    if source != state.generator and not printed:
+    if (
+        source != state.generator
+        and state.generator == SOURCE_APPROACH
+        and source == GENERATOR_FIXED
+    ):
+        # The operator's fixed x_r may lie short of the surface (the paper's 0.09 mm):
+        # the approach's travel past it becomes the impedance's offset, as if the
+        # filter had brought the tool there, so it relaxes at the filter's own pace
+        # instead of a blend pulling the tool off the plate.
+        imp = ImpedanceState(imp.offset_mm + state.reference_raw_mm - raw, imp.rate_mm_per_s)
+    elif source != state.generator and not printed:
         # keep x_c continuous across the switch: the jump goes into a decaying offset
         offset += state.reference_raw_mm - raw
         if source == GENERATOR_ADAPTIVE:
