@@ -211,3 +211,26 @@ def test_invalid_commands_are_refused_with_a_reason(state_cmds, cmd, phrase) -> 
     r = trace.driver.read(10_000_000)
     trace.sup.step(r)
     assert any(e.kind is EventKind.REJECTED for e in trace.sup.events)
+
+
+def test_an_approach_holds_while_paused_then_touches_within_1_10_fd() -> None:
+    """The approach contact transition through the supervisor, with a pause in free space."""
+    data = demo(3.0)
+    data["run"]["start_position_mm"] = 0.05
+    data["generator"]["fixed"]["reference_mm"] = 0.05
+    data["contact"] = {"strategy": "approach", "approach_velocity_mm_per_s": 0.05}
+    for stage in data["stages"]:
+        stage.update(generator="adaptive", ilc=True, feed_velocity_mm_per_s=0.0)
+    at = {300: Command(Op.PAUSE, Source.API), 800: Command(Op.RESUME, Source.API)}
+    trace = drive(data, 4000, at=at)
+    paused = np.nonzero(trace.state == RunState.PAUSED)[0]
+    assert paused.size == 500
+    held = trace.position_mm[paused[50:]]
+    assert np.ptp(held) < 1e-4  # the approach stood still
+    moving = np.nonzero(trace.state == RunState.APPROACH)[0]
+    speed = np.abs(np.diff(trace.position_mm[moving[moving > paused[-1]]])) * 1000.0
+    assert 0.04 < np.median(speed) < 0.06
+    contact = np.nonzero(trace.state == RunState.IN_CONTACT)[0]
+    assert contact.size and contact[0] > paused[-1]
+    assert np.max(trace.force_true_n) <= 1.10 * 20.0
+    assert abs(np.mean(trace.force_n[-500:]) - 20.0) < 0.5

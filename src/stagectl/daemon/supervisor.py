@@ -19,7 +19,12 @@ from typing import NamedTuple
 
 from stagectl.config.build import controller_params, first_settings, schedule
 from stagectl.config.schema import RunConfig
-from stagectl.core.controller import ControllerState, controller_step, initial_controller
+from stagectl.core.controller import (
+    CONTACT_APPROACH,
+    ControllerState,
+    controller_step,
+    initial_controller,
+)
 from stagectl.core.ilc import ilc_memory
 from stagectl.core.run_state import CONTROLLING, STARTABLE, RunState
 from stagectl.core.schedule import stage_at, stage_settings
@@ -334,6 +339,9 @@ class Supervisor:
             self._emit(EventKind.STAGE, stage)
         settings = stage_settings(sched, stage)
         self.tick_time_s = self.stage_tick * self.period_s
+        if paused and not self.ctrl.touched and self.params.contact_strategy == CONTACT_APPROACH:
+            # a paused approach holds where it is; in contact, pause holds the force
+            return self.ctrl.command_mm, 0.0
         was_in_contact = self.ctrl.in_contact
         self.ctrl = controller_step(
             self.params, self.ctrl, self.memory, settings, r.force_n, r.position_mm
