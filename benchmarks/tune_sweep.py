@@ -3,7 +3,7 @@
 Issue #6 benchmark. In one process, interleaved over ``--rounds`` rounds:
 
 * sweep: the scenarios of ``stagectl tune configs/paper-fig6.toml --sweep
-  configs/tune-fig6.toml`` (every gain setting × environment, half of them
+  configs/sweeps/tune-fig6.toml`` (every gain setting × environment, half of them
   with sensor noise), advanced together by study/batch.py, numpy only;
 * single, compiled: the headless kernel (numba) running paper-fig6 alone,
   no log: the fastest way to run one scenario;
@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(ROOT / "configs" / "paper-fig6.toml"))
-    parser.add_argument("--sweep", default=str(ROOT / "configs" / "tune-fig6.toml"))
+    parser.add_argument("--sweep", default=str(ROOT / "configs" / "sweeps" / "tune-fig6.toml"))
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -73,3 +74,18 @@ def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None
     force = next(e for e in log.events if e["name"] == "set_force")
     assert force["detail"] == {"stage": 1, "force_desired_n": 25.0}
     assert any(e["kind"] == "state" and e["name"] == "ESTOP" for e in log.events)
+
+
+def test_the_runtime_gives_the_cpu_back_when_it_stops(tmp_path: Path) -> None:
+    """While it runs the main process keeps off the control CPU; after, it has them all again.
+
+    Before this, a process that embedded the runtime (this test session) stayed
+    on one core, and every program it started later (Chromium, `stagectl serve`)
+    inherited that one core: the browser tests ran 4× slower after it.
+    """
+    before = os.sched_getaffinity(0)
+    data = live_demo(tmp_path / "runs", 1.0, autostart=False)
+    with DaemonRuntime(parse_config(data), lambda _m: None):
+        during = os.sched_getaffinity(0)
+    assert during < before or len(before) == 1  # this machine pins the loop (2 cores)
+    assert os.sched_getaffinity(0) == before

@@ -33,6 +33,7 @@ class DaemonRuntime:
     def __init__(self, cfg: RunConfig, say: Callable[[str], None]) -> None:
         self.cfg = cfg
         self.say = say
+        self._affinity_before: set[int] | None = None  # restored by stop()
         self.runs_dir = Path(cfg.daemon.runs_dir)
         capacity = int(RING_SECONDS * cfg.run.rate_hz)
         self.ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
@@ -97,10 +98,12 @@ class DaemonRuntime:
         """Keep this process (recorder, web server) off the control process's CPU."""
         if control_cpu is None or not hasattr(os, "sched_setaffinity"):
             return
-        others = set(os.sched_getaffinity(0)) - {control_cpu}
+        before = set(os.sched_getaffinity(0))
+        others = before - {control_cpu}
         if others:
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(0, others)
+                self._affinity_before = before
 
     @property
     def alive(self) -> bool:
@@ -127,6 +130,12 @@ class DaemonRuntime:
         for shm in (self.ring, self.events, self.status):
             shm.close()
             shm.unlink()
+        if self._affinity_before is not None:
+            # Give the CPU back: a process that embeds the runtime (a test session,
+            # a script) and starts programs after it must not leave them one core.
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, self._affinity_before)
+            self._affinity_before = None
 
     def __enter__(self) -> DaemonRuntime:
         self.start()
