@@ -150,7 +150,7 @@ def method_metrics(
 
 
 class ScenarioResult(NamedTuple):
-    name: str
+    name: str  # the file's stem: configs may share a run name (sim.toml is paper-fig8)
     source: str
     metrics: dict[str, dict[str, Any]]  # by method name
     traces: dict[str, np.ndarray]  # by method name: columns t, f, f_d (decimated)
@@ -173,7 +173,7 @@ def compare_scenario(
         stride = max(1, clean.shape[0] // 5000)
         cols = [COLUMN["t_s"], COLUMN["force_n"], COLUMN["force_desired_n"]]
         traces[method.name] = clean[::stride, cols]
-    return ScenarioResult(cfg.run.name, source, metrics, traces)
+    return ScenarioResult(Path(source).stem, source, metrics, traces)
 
 
 def scenario_files(path: Path) -> list[Path]:

@@ -1,7 +1,8 @@
 """What `stagectl tune` sweeps: gain settings × environments, from a small TOML spec.
 
 Every axis is either a list of values or a range ``{min, max, n, log}``. A
-missing gain axis keeps the base config's value; the environment axes
+missing gain axis keeps the base config's value (with no ``[gains]`` at all,
+k0 × 0.25…32, λ × 0.5/1/2 and b × 0.5/1/2 around the config); the environment axes
 default to the base config's plate with ±20 % stiffness, ±5 µm location
 uncertainty and two noise levels. The spec file (all keys optional)::
 
@@ -138,8 +139,20 @@ class Environment(NamedTuple):
     noise_std_n: float
 
 
+#: With no [gains] at all: the config's gains × these factors (k0, λ together, b).
+AROUND_K0 = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+AROUND_LAMBDA = (0.5, 1.0, 2.0)
+AROUND_DAMPING = (0.5, 1.0, 2.0)
+
+
 def settings(spec: SweepSpec, cfg: RunConfig) -> list[Setting]:
     g, ad, imp = spec.gains, cfg.generator.adaptive, cfg.impedance
+    if g == GainAxes():  # nothing given: a sweep around the config's own gains
+        g = GainAxes(
+            lambda_scale=list(AROUND_LAMBDA),
+            k0_mm_per_n=[f * cfg.ilc.gain_k0_mm_per_n for f in AROUND_K0],
+            impedance_damping_n_s_per_mm=[f * imp.damping_n_s_per_mm for f in AROUND_DAMPING],
+        )
     scales = _values(g.lambda_scale, 1.0)
     grid = itertools.product(
         scales,
