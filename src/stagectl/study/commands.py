@@ -123,7 +123,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from stagectl.config import ConfigError, load_config
     from stagectl.study.sweep import load_sweep
-    from stagectl.study.tune import OBJECTIVES, config_snippet, sweep
+    from stagectl.study.tune import OBJECTIVES, config_snippet, simulated_points, sweep
     from stagectl.study.tune_plots import write_heatmap, write_pareto_plot
 
     cfg = load_config(args.config)
@@ -193,7 +193,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
         console.print(snippet, markup=False, highlight=False)
         (out / "tuned.toml").write_text(snippet)
         ks = [e.stiffness_n_per_mm for e in result.environments]
-        heat = write_heatmap(cfg, best, (min(ks), max(ks) * spec.environments.step_factor), out)
+        heat = write_heatmap(
+            cfg,
+            best,
+            (min(ks), max(ks) * spec.environments.step_factor),
+            out,
+            simulated_points(result, result.best),
+        )
         summary["heatmap"] = str(heat)
         console.print(f"wrote {heat}")
     else:

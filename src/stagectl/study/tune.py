@@ -43,6 +43,8 @@ class SweepResult(NamedTuple):
     best: int | None
     scenario_steps: int
     wall_s: float
+    run_rows: list[int]  # the row of each simulated setting, in simulation order
+    scenario_stable: np.ndarray  # bool [simulated setting, environment]
 
 
 def _q_alpha(cutoff_hz: float, period_s: float) -> float:
@@ -149,6 +151,13 @@ def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
     period = common.period_s
     k_range = (min(e.stiffness_n_per_mm for e in envs), max(e.stiffness_n_per_mm for e in envs))
     k_range = (k_range[0], k_range[1] * max(1.0, spec.environments.step_factor))
+    stable_each = (
+        out.finite
+        & ~out.frozen
+        & (out.peak_force_n < cfg.safety.force_max_n)
+        & (out.ss_error_n < 0.05 * f_d)
+    ).reshape(len(runnable), len(envs))
+    run_rows: list[int] = []
     margins: dict[tuple[float, ...], Any] = {}
     rows: list[dict[str, Any]] = []
     ne = len(envs)
@@ -186,6 +195,7 @@ def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
             continue
         part = slice(position * ne, (position + 1) * ne)
         position += 1
+        run_rows.append(len(rows))
         worst = _worst(out, part, f_d)
         stable = bool(
             np.all(out.finite[part])
@@ -207,7 +217,40 @@ def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
         span = np.ptp(fp, axis=0)
         scaled = (fp - fp.min(axis=0)) / np.where(span > 0, span, 1.0)
         best = pareto[int(np.argmin(np.linalg.norm(scaled, axis=1)))]
-    return SweepResult(grid, envs, rows, pareto, best, steps, wall)
+    return SweepResult(grid, envs, rows, pareto, best, steps, wall, run_rows, stable_each)
+
+
+def simulated_points(result: SweepResult, row: int) -> list[tuple[float, float, bool]]:
+    """(k0, k_e, stable) of every simulated scenario that shares ``row``'s other gains.
+
+    These are the simulation's verdicts on the same k0 × k_e plane as eq 16's
+    heat map (noise-free environments only: noise does not move the boundary).
+    """
+    ref = result.rows[row]
+    same = (
+        "lambda1",
+        "lambda2",
+        "lambda3",
+        "mass_n_s2_per_mm",
+        "damping_n_s_per_mm",
+        "stiffness_n_per_mm",
+        "q_cutoff_hz",
+    )
+    points = []
+    for position, r in enumerate(result.run_rows):
+        cand = result.rows[r]
+        if any(cand[k] != ref[k] for k in same):
+            continue
+        for j, env in enumerate(result.environments):
+            if env.noise_std_n == 0.0:
+                points.append(
+                    (
+                        cand["k0_mm_per_n"],
+                        env.stiffness_n_per_mm,
+                        bool(result.scenario_stable[position, j]),
+                    )
+                )
+    return points
 
 
 def config_snippet(row: dict[str, Any]) -> str:

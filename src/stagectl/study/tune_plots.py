@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,7 @@ def write_heatmap(
     best: dict[str, Any],
     ke_range: tuple[float, float],
     out: Path,
+    simulated: Sequence[tuple[float, float, bool]] = (),
 ) -> Path:
     """eq 16's margin (and the gain margin that judges a one-sample cycle) over k0 × k_e."""
     k0 = best["k0_mm_per_n"]
@@ -88,6 +90,23 @@ def write_heatmap(
         ax.set_title(title, fontsize=9)
         ax.axvline(k0, color="w", ls="--", lw=1)
         ax.axhspan(*ke_range, color="w", alpha=0.15)
+        ok = [(a, b) for a, b, s in simulated if s]
+        bad = [(a, b) for a, b, s in simulated if not s]
+        if ok:
+            ax.scatter(
+                *zip(*ok, strict=True),
+                marker="o",
+                s=22,
+                facecolors="none",
+                edgecolors="k",
+                label="simulated: stable",
+            )
+        if bad:
+            ax.scatter(
+                *zip(*bad, strict=True), marker="x", s=26, c="k", label="simulated: unstable"
+            )
+        if simulated:
+            ax.legend(fontsize=7, loc="lower left")
     fig.suptitle(
         f"{cfg.run.name}: ILC convergence over k0 and k_e "
         f"(m, b, k = {mbk[0]:g}, {mbk[1]:g}, {mbk[2]:g}; dashed: suggested k0; band: swept k_e)"
