@@ -84,3 +84,18 @@ def test_gated_leaves_the_ilc_silent_in_free_space_and_paper_does_not() -> None:
         out[strategy] = float(np.abs(s[free, COLUMN["ilc_correction_mm"]]).max())
     assert out["gated"] == 0.0
     assert out["paper"] > 1e-4  # eq 15 integrates f_d once the ILC has faded in
+
+
+def test_only_the_first_ramp_after_contact_is_slow() -> None:
+    """f_d climbs at f_d/force_ramp_s after contact; a later change ramps at the usual rate."""
+    data = config_dict("paper-fig6")
+    data["environment"]["steps"] = []
+    first = dict(data["stages"][0], duration_s=3.0)
+    data["stages"] = [first, dict(first, name="more", force_desired_n=25.0)]
+    s = _run(data)
+    fd = s[:, COLUMN["force_desired_n"]]
+    contact = int(np.nonzero(s[:, COLUMN["in_contact"]] > 0.5)[0][0])
+    slope = (fd[contact + 500] - fd[contact + 100]) / 0.4  # N/s, inside the first ramp
+    assert slope == pytest.approx(25.0 / 1.0, rel=0.01)  # the largest f_d / force_ramp_s
+    switch = int(np.nonzero(np.diff(s[:, COLUMN["stage_index"]]))[0][0]) + 1
+    assert fd[switch + 30] == pytest.approx(25.0)  # 5 N at run.force_ramp_n_per_s = 200 N/s

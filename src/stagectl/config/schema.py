@@ -103,7 +103,8 @@ class ContactSection(Strict):
     # "gated" is what every config did before the choice existed
     strategy: Literal["paper", "gated", "approach"] = "gated"
     approach_velocity_mm_per_s: Positive = 0.02
-    force_ramp_s: Positive = 1.0  # from 0 to f_d, once, after first contact
+    # the first ramp after contact runs at (the recipe's largest f_d) / force_ramp_s
+    force_ramp_s: Positive = 1.0
 
 
 class IlcSection(Strict):

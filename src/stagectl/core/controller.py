@@ -100,6 +100,7 @@ class ControllerState(NamedTuple):
     estimator: EstimatorState
     generator: int  # the generator x_r came from last tick (or SOURCE_APPROACH)
     touched: bool  # first contact has happened (the approach is over)
+    ramped: bool  # f_d has reached the stage's value once since (the first ramp is over)
     baseline: BaselineState
     reference_raw_mm: float  # generator output before blending
     blend_offset_mm: float
@@ -118,6 +119,7 @@ def initial_controller(params: ControllerParams, settings: StageSettings) -> Con
         0,
         initial_estimator(params.adaptive),
         SOURCE_APPROACH if approach else int(settings.generator),
+        False,
         False,
         initial_baseline(x_r),
         x_r,
@@ -159,11 +161,12 @@ def controller_step(
     target = settings.force_desired_n
     if approach and not touched:
         f_d = force_n  # so that the ramp after contact starts from the force measured there
-    elif approach and 0 < contact_ticks * params.contact_ramp_n_per_tick <= target:
-        # the first ramp after contact (as long as a full ramp from 0 would take)
+    elif approach and not state.ramped:
+        # the first ramp after contact; an operator's later change of f_d ramps as usual
         f_d = _ramp(state.force_desired_n, target, params.contact_ramp_n_per_tick)
     else:
         f_d = _ramp(state.force_desired_n, target, params.force_ramp_n_per_tick)
+    ramped = state.ramped or (touched and f_d >= target)
     force_error_n = f_d - force_n
 
     est = estimator_step(params.adaptive, state.estimator, position_mm, force_n, in_contact)
@@ -238,6 +241,7 @@ def controller_step(
         est,
         source,
         touched,
+        ramped,
         base,
         raw,
         offset,

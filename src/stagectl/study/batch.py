@@ -104,6 +104,7 @@ def simulate_batch(sc: Scenarios, common: Common, seed: int = 0) -> Outcome:
     in_c = np.zeros(n, bool)
     c_ticks = np.zeros(n)
     touched = np.zeros(n, bool)
+    ramped = np.zeros(n, bool)
     k_hat = np.full(n, ad.stiffness_initial_n_per_mm)
     x_hat = np.zeros(n)
     ready = np.zeros(n, bool)
@@ -155,7 +156,7 @@ def simulate_batch(sc: Scenarios, common: Common, seed: int = 0) -> Outcome:
         c_ticks = np.where(in_c, c_ticks + 1.0, 0.0)
         touched |= in_c
         if approach:
-            first_ramp = (c_ticks > 0) & (c_ticks * cp.contact_ramp_n_per_tick <= target)
+            first_ramp = ~ramped
             fd = np.where(
                 ~touched,
                 force,
@@ -165,6 +166,7 @@ def simulate_batch(sc: Scenarios, common: Common, seed: int = 0) -> Outcome:
                     _ramp(fd, target, cp.force_ramp_n_per_tick),
                 ),
             )
+            ramped |= touched & (fd >= target)
         else:
             fd = _ramp(fd, target, cp.force_ramp_n_per_tick)
         # estimator, eq 13
