@@ -99,7 +99,6 @@ class ControllerState(NamedTuple):
     contact_ticks: int
     estimator: EstimatorState
     generator: int  # the generator x_r came from last tick (or SOURCE_APPROACH)
-    touched: bool  # first contact has happened (the approach is over)
     ramped: bool  # f_d has reached the stage's value once since (the first ramp is over)
     baseline: BaselineState
     reference_raw_mm: float  # generator output before blending
@@ -119,7 +118,6 @@ def initial_controller(params: ControllerParams, settings: StageSettings) -> Con
         0,
         initial_estimator(params.adaptive),
         SOURCE_APPROACH if approach else int(settings.generator),
-        False,
         False,
         initial_baseline(x_r),
         x_r,
@@ -155,7 +153,9 @@ def controller_step(
     else:
         in_contact = force_n > params.contact_on_n
     contact_ticks = state.contact_ticks + 1 if in_contact else 0
-    touched = state.touched or in_contact
+    # First contact has happened (the approach is over) exactly when the estimator
+    # has its first estimate: it initialises at the first sample in contact.
+    touched = state.estimator.ready or in_contact
     approach = params.contact_strategy == CONTACT_APPROACH
 
     target = settings.force_desired_n
@@ -199,19 +199,17 @@ def controller_step(
     offset = state.blend_offset_mm * params.blend_decay_per_tick
     # The paper steps x_r to eq 7's value at the estimator's first estimate.
     printed = params.contact_strategy == CONTACT_PAPER and not state.estimator.ready
-    if (
-        source != state.generator
-        and state.generator == SOURCE_APPROACH
-        and source == GENERATOR_FIXED
-    ):
-        # The operator's fixed x_r may lie short of the surface (the paper's 0.09 mm):
-        # the approach's travel past it becomes the impedance's offset, as if the
-        # filter had brought the tool there, so it relaxes at the filter's own pace
-        # instead of a blend pulling the tool off the plate.
-        imp = ImpedanceState(imp.offset_mm + state.reference_raw_mm - raw, imp.rate_mm_per_s)
-    elif source != state.generator and not printed:
-        # keep x_c continuous across the switch: the jump goes into a decaying offset
-        offset += state.reference_raw_mm - raw
+    if source != state.generator and not printed:
+        jump = state.reference_raw_mm - raw
+        if state.generator == SOURCE_APPROACH:
+            # The approach's travel becomes the impedance's offset, as if the filter
+            # had brought the tool there: a fixed x_r short of the surface (the
+            # paper's 0.09 mm) then relaxes at the filter's pace instead of a blend
+            # pulling the tool off the plate (the adaptive case folds e below).
+            imp = ImpedanceState(imp.offset_mm + jump, imp.rate_mm_per_s)
+        else:
+            # keep x_c continuous across the switch: the jump goes into a decaying offset
+            offset += jump
         if source == GENERATOR_ADAPTIVE:
             # The adaptive reference is built so that e → 0; the offset the
             # impedance accumulated (on approach, or against a wrong fixed x_r)
@@ -240,7 +238,6 @@ def controller_step(
         contact_ticks,
         est,
         source,
-        touched,
         ramped,
         base,
         raw,

@@ -49,14 +49,11 @@ GENERATOR_ADAPTIVE = 1
 GENERATOR_SERAJI = 2  # baselines.py
 GENERATOR_JUNG = 3
 GENERATOR_INTEGRAL = 4
-#: What a stage may select, by index; the config, API and dashboard take the names.
-GENERATOR_NAMES = ("fixed", "adaptive", "seraji", "jung", "integral")
 GeneratorName = Literal["fixed", "adaptive", "seraji", "jung", "integral"]
+#: What a stage may select, by index; the config, API and dashboard take the names.
+GENERATOR_NAMES: tuple[str, ...] = get_args(GeneratorName)
 #: Not selectable: the contact transition's approach move (controller.py).
 SOURCE_APPROACH = 5
-
-
-assert get_args(GeneratorName) == GENERATOR_NAMES
 
 
 class AdaptiveGains(NamedTuple):

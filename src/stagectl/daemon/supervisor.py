@@ -339,7 +339,8 @@ class Supervisor:
             self._emit(EventKind.STAGE, stage)
         settings = stage_settings(sched, stage)
         self.tick_time_s = self.stage_tick * self.period_s
-        if paused and not self.ctrl.touched and self.params.contact_strategy == CONTACT_APPROACH:
+        touched = self.ctrl.estimator.ready  # it initialises at first contact
+        if paused and not touched and self.params.contact_strategy == CONTACT_APPROACH:
             # a paused approach holds where it is; in contact, pause holds the force
             return self.ctrl.command_mm, 0.0
         was_in_contact = self.ctrl.in_contact

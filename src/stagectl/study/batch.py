@@ -103,7 +103,6 @@ def simulate_batch(sc: Scenarios, common: Common, seed: int = 0) -> Outcome:
     fd = np.zeros(n) if approach else np.full(n, target)
     in_c = np.zeros(n, bool)
     c_ticks = np.zeros(n)
-    touched = np.zeros(n, bool)
     ramped = np.zeros(n, bool)
     k_hat = np.full(n, ad.stiffness_initial_n_per_mm)
     x_hat = np.zeros(n)
@@ -154,7 +153,7 @@ def simulate_batch(sc: Scenarios, common: Common, seed: int = 0) -> Outcome:
         # contact and f_d
         in_c = np.where(in_c, force > cp.contact_off_n, force > cp.contact_on_n)
         c_ticks = np.where(in_c, c_ticks + 1.0, 0.0)
-        touched |= in_c
+        touched = ready | in_c  # first contact, as in controller_step
         if approach:
             first_ramp = ~ramped
             fd = np.where(
