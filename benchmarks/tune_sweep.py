@@ -27,8 +27,8 @@ from pathlib import Path
 from stagectl.config import load_config
 from stagectl.headless.run import simulate
 from stagectl.study.batch import run_batch
-from stagectl.study.sweep import environments, load_sweep, settings
-from stagectl.study.tune import _gamma_ok, build_scenarios, common_for
+from stagectl.study.sweep import load_sweep
+from stagectl.study.tune import build_scenarios, prepare
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,10 +42,7 @@ def main() -> int:
     args = parser.parse_args()
     cfg = load_config(args.config)
     spec = load_sweep(args.sweep)
-    runnable = [s for s in settings(spec, cfg) if _gamma_ok(s)]
-    envs = environments(spec, cfg)
-    scenarios = build_scenarios(cfg, spec, runnable, envs)
-    common = common_for(cfg, spec)
+    _grid, runnable, envs, scenarios, common = prepare(cfg, spec)
     n = scenarios.stiffness_n_per_mm.shape[0]
     ticks = round(common.duration_s / common.period_s)
     one = build_scenarios(cfg, spec, runnable[:1], envs[:1])

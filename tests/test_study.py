@@ -102,8 +102,9 @@ def test_compare_prints_every_method_and_the_paper_method_wins_the_stiffness_ste
     assert ours["ss_error_n"] < 0.01
     assert ours["contact_peak_n"] <= 1.10 * 20.0
     assert len(ours["settling_after_steps_s"]) == 2
-    for m in scenario["methods"].values():
-        assert m["noise_sensitivity"] >= 0.0
+    # the ILC integrates every tick's measured error, so it passes more noise on
+    sens = {name: m["noise_sensitivity"] for name, m in scenario["methods"].items()}
+    assert 0.0 < sens["integral"] < sens["adaptive+ilc"] < 1.0
     assert Path(scenario["plot"]).stat().st_size > 10_000
 
 

@@ -65,14 +65,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _fmt(value: object, digits: int = 4) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.{digits}g}"
-    return str(value)
-
-
 def cmd_report(args: argparse.Namespace) -> int:
     from stagectl.recording.reader import read_run
     from stagectl.report.metrics import run_metrics
@@ -95,9 +87,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from stagectl.report.text import fmt
+
     table = Table(
-        title=f"{report['run']}: contact at {_fmt(report['contact_time_s'])} s,"
-        f" peak {_fmt(report['contact_peak_n'])} N ({_fmt(report['contact_peak_ratio'])}·f_d)"
+        title=f"{report['run']}: contact at {fmt(report['contact_time_s'])} s,"
+        f" peak {fmt(report['contact_peak_n'])} N ({fmt(report['contact_peak_ratio'])}·f_d)"
     )
     cols = [
         ("stage", "name"),
@@ -115,13 +109,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     for title, _ in cols:
         table.add_column(title, justify="right")
     for stage in report["stages"]:
-        table.add_row(*(_fmt(stage[key]) for _, key in cols))
+        table.add_row(*(fmt(stage[key]) for _, key in cols))
     Console(width=max(Console().width, 150)).print(table)
     conv = report.get("ilc_convergence")
     if conv:
         print(
-            f"ILC convergence ({conv['judged_by']}): eq16 margin {_fmt(conv['eq16_margin'])}, "
-            f"integral gain margin {_fmt(conv['integral_gain_margin'])}, "
+            f"ILC convergence ({conv['judged_by']}): eq16 margin {fmt(conv['eq16_margin'])}, "
+            f"integral gain margin {fmt(conv['integral_gain_margin'])}, "
             f"{'converges' if conv['converges'] else 'does NOT converge'}"
         )
     if not report["complete"]:

@@ -111,13 +111,11 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
             stages.append(entry)
     peak: float | None = None
     ratio: float | None = None
-    if contact_idx.size:
-        first = int(contact_idx[0])
-        same = np.nonzero(index[first:] != index[first])[0]
-        end = first + int(same[0]) if same.size else t.size
-        peak = float(np.max(st["force_n"][first:end]))
+    found = first_contact_peak(st["force_n"], index, st["in_contact"])
+    if found is not None:
+        contact_stage, peak = found
         for entry in stages:
-            if entry["index"] == int(index[first]):
+            if entry["index"] == contact_stage:
                 ratio = peak / entry["force_desired_n"]
     report: dict[str, Any] = {
         "run": str(log.config.get("run", {}).get("name", log.path.stem)),
@@ -135,16 +133,29 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
         import json
 
         report["ilc_convergence"] = json.loads(summary["ilc_convergence"])
-    cleaned: dict[str, Any] = _clean(report)
+    cleaned: dict[str, Any] = json_clean(report)
     return cleaned
 
 
-def _clean(obj: Any) -> Any:
-    """Replace non-finite floats by None so the JSON is standard."""
+def first_contact_peak(
+    force_n: np.ndarray, stage_index: np.ndarray, in_contact: np.ndarray
+) -> tuple[int, float] | None:
+    """(stage, largest f from first contact to the end of that stage); None: no contact."""
+    contact = np.nonzero(in_contact > 0.5)[0]
+    if not contact.size:
+        return None
+    first = int(contact[0])
+    later = np.nonzero(stage_index[first:] != stage_index[first])[0]
+    end = first + int(later[0]) if later.size else force_n.size
+    return int(stage_index[first]), float(np.max(force_n[first:end]))
+
+
+def json_clean(obj: Any) -> Any:
+    """Replace non-finite floats (and numpy floats) by standard JSON values (None)."""
     if isinstance(obj, float):
         return _finite(obj)
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_clean(v) for v in obj]
+        return {k: json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_clean(v) for v in obj]
     return obj

@@ -4,21 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
+from stagectl.report.metrics import json_clean
+from stagectl.report.text import fmt
+
 EXIT_OK = 0
-
-
-def _fmt(value: object, digits: int = 4) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.{digits}g}"
-    if isinstance(value, list):
-        return ", ".join(_fmt(v, 3) for v in value) or "-"
-    return str(value)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -44,7 +36,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         strategy = args.contact or cfg.contact.strategy
         table = Table(
             title=f"{result.name} ({path}): contact transition {strategy!r}, "
-            f"f_d {_fmt(cfg.stages[0].force_desired_n)} N"
+            f"f_d {fmt(cfg.stages[0].force_desired_n)} N"
         )
         cols = [
             ("method", None),
@@ -54,12 +46,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
             ("overshoot %", "overshoot_pct"),
             ("peak f N", "peak_force_n"),
             ("settle after steps s", "settling_after_steps_s"),
-            (f"noise sens. ({_fmt(args.noise_n)} N)", "noise_sensitivity"),
+            (f"noise sens. ({fmt(args.noise_n)} N)", "noise_sensitivity"),
         ]
         for title, _ in cols:
             table.add_column(title, justify="right")
         for name, numbers in result.metrics.items():
-            table.add_row(name, *(_fmt(numbers[key]) for _, key in cols[1:] if key is not None))
+            table.add_row(name, *(fmt(numbers[key]) for _, key in cols[1:] if key is not None))
         console.print(table)
         best = best_ss_method(result)
         console.print(f"lowest ss error: {best}")
@@ -77,7 +69,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         )
     out.mkdir(parents=True, exist_ok=True)
     path = out / "compare.json"
-    path.write_text(json.dumps(everything, indent=2, allow_nan=False))
+    path.write_text(json.dumps(json_clean(everything), indent=2, allow_nan=False))
     console.print(f"wrote {path}")
     return EXIT_OK
 
@@ -130,10 +122,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     spec = load_sweep(args.sweep)
     if cfg.ilc.cycle_period_s > 1.5 / cfg.run.rate_hz:
         raise ConfigError(f"{args.config}: ilc.cycle_period_s: tune sweeps a one-sample ILC cycle")
-    try:
-        result = sweep(cfg, spec, threads=args.threads)
-    except ValueError as exc:
-        raise ConfigError(f"{args.config}: servo.ideal: {exc}") from None
+    if cfg.servo.ideal:
+        raise ConfigError(f"{args.config}: servo.ideal: tune models the drive loop; set it false")
+    result = sweep(cfg, spec, threads=args.threads)
     console = Console(width=max(Console().width, 160))
     rows = result.rows
     n_eq16 = sum(r["stable_eq16"] for r in rows)
@@ -169,7 +160,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     for i in ordered[: args.show]:
         mark = " *" if i == result.best else ""
         table.add_row(
-            *(_fmt(rows[i][key]) for _, key in cols[:-1]), f"{rows[i]['stable_eq16']}{mark}"
+            *(fmt(rows[i][key]) for _, key in cols[:-1]), f"{rows[i]['stable_eq16']}{mark}"
         )
     console.print(table)
     out = Path(args.out)
@@ -206,16 +197,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         console.print("no setting was stable in simulation over all environments")
     pareto_png = write_pareto_plot(rows, result.pareto, result.best, cfg.run.name, out)
     console.print(f"wrote {pareto_png}")
-
-    def clean(value: Any) -> Any:
-        if isinstance(value, float) and not math.isfinite(value):
-            return None
-        if isinstance(value, dict):
-            return {k: clean(v) for k, v in value.items()}
-        if isinstance(value, list):
-            return [clean(v) for v in value]
-        return value
-
-    (out / "tune.json").write_text(json.dumps(clean(summary), indent=1))
+    (out / "tune.json").write_text(json.dumps(json_clean(summary), indent=1, allow_nan=False))
     console.print(f"wrote {out / 'tune.json'}")
     return EXIT_OK if result.best is not None else 1

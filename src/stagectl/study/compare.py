@@ -32,7 +32,7 @@ import numpy as np
 from stagectl.config import RunConfig, parse_config
 from stagectl.headless.kernel import COLUMN
 from stagectl.headless.run import simulate
-from stagectl.report.metrics import SETTLING_BAND, STEADY_FRACTION, stage_metrics
+from stagectl.report.metrics import STEADY_FRACTION, first_contact_peak, stage_metrics
 
 
 class Method(NamedTuple):
@@ -69,18 +69,17 @@ def _with_method(
 
 
 def _settling_after(
-    t: np.ndarray, f: np.ndarray, f_d: np.ndarray, t0: float, t1: float
+    t: np.ndarray, f: np.ndarray, f_d: np.ndarray, t0: float, t1: float, period_s: float
 ) -> float | None:
+    """Settling after a stiffness step at t0, until t1: the report's definition, from t0."""
     window = (t >= t0) & (t < t1)
     if not window.any():
         return None
-    err = np.abs(f[window] - f_d[window]) > SETTLING_BAND * f_d[window]
-    outside = np.nonzero(err)[0]
-    if outside.size == 0:
-        return 0.0
-    if outside[-1] == err.size - 1:
-        return None
-    return float(t[window][outside[-1] + 1] - t0)
+    target = float(f_d[window][-1])
+    settled: float | None = stage_metrics(t[window], f[window], target, period_s, None)[
+        "settling_time_s"
+    ]
+    return settled
 
 
 def _steady_true_error_rms(s: np.ndarray) -> float:
@@ -117,15 +116,15 @@ def method_metrics(
             m = stage_metrics(t[idx], f[idx], sc.force_desired_n, period, contact_t)
             stages.append({"name": sc.name, **m})
     peak_contact = None
-    if contact.size:
-        first = int(contact[0])
-        later = np.nonzero(stage[first:] != stage[first])[0]
-        end = first + int(later[0]) if later.size else t.size
-        peak_contact = float(np.max(f[first:end]))
-        f_d_contact = cfg.stages[int(stage[first])].force_desired_n
+    found = first_contact_peak(f, stage, s[:, COLUMN["in_contact"]])
+    if found is not None:
+        contact_stage, peak_contact = found
+        f_d_contact = cfg.stages[contact_stage].force_desired_n
     steps = [st.t_s for st in cfg.environment.steps]
     bounds = [*steps, cfg.duration_s]
-    settling = [_settling_after(t, f, f_d, a, b) for a, b in zip(steps, bounds[1:], strict=True)]
+    settling = [
+        _settling_after(t, f, f_d, a, b, period) for a, b in zip(steps, bounds[1:], strict=True)
+    ]
     begin = int(contact[0]) if contact.size else 0
     rms = float(np.sqrt(np.mean((f_d[begin:] - f[begin:]) ** 2)))
     ss = [st["ss_error_n"] for st in stages]

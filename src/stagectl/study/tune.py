@@ -20,6 +20,7 @@ objective to [0, 1] over the Pareto set.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -135,14 +136,27 @@ def _worst(out: Outcome, index: slice, f_d: float) -> dict[str, float]:
     }
 
 
-def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
-    import time
+class Prepared(NamedTuple):
+    """A sweep's scenarios, ready for run_batch (the benchmark runs them too)."""
 
+    grid: list[Setting]
+    runnable: list[Setting]  # the grid without the settings eq 21 rejects
+    environments: list[Environment]
+    scenarios: Scenarios
+    common: Common
+
+
+def prepare(cfg: RunConfig, spec: SweepSpec) -> Prepared:
     grid = settings(spec, cfg)
     envs = environments(spec, cfg)
     runnable = [s for s in grid if _gamma_ok(s)]
-    common = common_for(cfg, spec)
-    sc = build_scenarios(cfg, spec, runnable, envs)
+    return Prepared(
+        grid, runnable, envs, build_scenarios(cfg, spec, runnable, envs), common_for(cfg, spec)
+    )
+
+
+def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
+    grid, runnable, envs, sc, common = prepare(cfg, spec)
     started = time.perf_counter()
     out = run_batch(sc, common, seed=cfg.run.seed, threads=threads)
     wall = time.perf_counter() - started
@@ -194,16 +208,10 @@ def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
             rows.append(row)
             continue
         part = slice(position * ne, (position + 1) * ne)
+        stable = bool(np.all(stable_each[position]))
         position += 1
         run_rows.append(len(rows))
-        worst = _worst(out, part, f_d)
-        stable = bool(
-            np.all(out.finite[part])
-            and not np.any(out.frozen[part])
-            and worst["peak_force_n"] < cfg.safety.force_max_n
-            and worst["ss_error_n"] < 0.05 * f_d
-        )
-        row.update(worst, gamma_positive_definite=True, stable_sim=stable)
+        row.update(_worst(out, part, f_d), gamma_positive_definite=True, stable_sim=stable)
         rows.append(row)
     stable_rows = [i for i, r in enumerate(rows) if r["stable_sim"]]
     pareto: list[int] = []

@@ -1,0 +1,14 @@
+"""How numbers look in the command line's tables (report, compare, tune)."""
+
+from __future__ import annotations
+
+
+def fmt(value: object, digits: int = 4) -> str:
+    """A table cell: '-' for missing, 4 significant digits, lists joined by commas."""
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    if isinstance(value, list):
+        return ", ".join(fmt(v, 3) for v in value) or "-"
+    return str(value)
