@@ -9,6 +9,9 @@ lateness with 0, 1 and 3 browsers connected, all in one run of `stagectl serve`.
 - Loop lateness comes from the run's own MCAP: the daemon records every tick's
   lateness (``daemon.record_lateness``), split here by phase.
 
+Each browser shows the stage view its renderer affords (``--view`` forces
+one): on this GPU-less VM that is the drawing, not viser's WebGL scene.
+
 Phases run (0 → 1 → 3 clients) × ``--rounds``, then 0 again: this VM is
 shared and its noise comes in bursts, so each client count is judged by the
 median over its phases, and the spread is printed with it. Chromium runs
@@ -32,6 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from stagectl.web.dashboard.views import VIEW_CHOICES
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -70,6 +75,13 @@ def _start(
     raise SystemExit(f"serve did not start:\n{log.read_text()}")
 
 
+def choose_view(page: Any, view: str) -> None:
+    """Pick a stage view in the page's own dropdown, as a user would."""
+    row = page.locator("div.mantine-Flex-root", has=page.locator("label:text-is('stage view')"))
+    row.locator("input").first.click()
+    page.get_by_role("option", name=view, exact=True).click()
+
+
 def _run_time(api: str) -> float:
     import httpx
 
@@ -98,7 +110,10 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="rounds of 0, 1, 3 clients")
     parser.add_argument("--scene-hz", type=float, default=5.0, help="web.scene_hz (default 5)")
     parser.add_argument(
-        "--no-3d", action="store_true", help="each browser switches its 3D view off"
+        "--view",
+        choices=("auto", *VIEW_CHOICES),
+        default="auto",
+        help="the stage view each browser shows (auto: what its renderer affords, as users get)",
     )
     parser.add_argument(
         "--pin-browser",
@@ -131,8 +146,8 @@ def main() -> None:
                     page = browser.new_page(viewport={"width": 1400, "height": 1000})
                     page.goto(dash)
                     page.wait_for_selector("[data-stagectl=sample]", timeout=30_000)
-                    if args.no_3d:
-                        page.get_by_label("3D view").uncheck()
+                    if args.view != "auto":
+                        choose_view(page, args.view)
                     page.evaluate(PROBE_JS)
                     pages.append(page)
                 caught_up_s = [_catch_up(page) for page in pages]
@@ -188,7 +203,15 @@ def main() -> None:
     ratio = float(np.median(loop_p99[3]) / np.median(loop_p99[0]))
     print(f"loop p99 with 3 clients / with none (medians): {ratio:.2f}; goal ≤ 1.1")
     worst_latency = float(np.median(lat_p99[3]))
-    print(json.dumps({"latency_p99_ms_3_clients": worst_latency, "loop_p99_ratio_3_vs_0": ratio}))
+    print(
+        json.dumps(
+            {
+                "view": args.view,
+                "latency_p99_ms_3_clients": worst_latency,
+                "loop_p99_ratio_3_vs_0": ratio,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -68,7 +68,7 @@ class Served:
 @pytest.fixture
 def served(tmp_path: Path) -> Iterator[Served]:
     data = live_demo(tmp_path / "runs", 30.0, autostart=True)
-    data["web"].update(token=TOKEN, scene_hz=1.0)  # Chromium draws the 3D view in software
+    data["web"].update(token=TOKEN)
     cfg = write_toml(tmp_path / "serve.toml", data)
     d = Daemon(tmp_path, "--config", str(cfg))
     try:
@@ -122,9 +122,58 @@ def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, serve
     expect(page.get_by_text("IN_CONTACT").first).to_be_visible(timeout=10_000)
     expect(page.get_by_text("Force", exact=True)).to_be_visible()
     expect(page.get_by_text("Z position", exact=True)).to_be_visible()
-    assert page.locator("canvas").count() >= 3  # the 3D view and two uPlot charts
+    assert page.locator("canvas").count() >= 3  # viser's WebGL canvas and two uPlot charts
+    # This VM's Chromium draws WebGL in software: the page says so and shows the drawing.
+    expect(page.get_by_text(re.compile(r"WebGL renderer: .*SwiftShader.*no GPU"))).to_be_visible(
+        timeout=15_000
+    )
+    expect(field(page, "stage view")).to_have_value("drawing")
+    drawing = page.locator("[data-stagectl=drawing]")
+    expect(drawing).to_be_visible()
+    expect(drawing.locator("[data-stagectl=contact]")).to_have_count(1)  # in contact
+    force = drawing.locator("[data-stagectl=force] text")
+    expect(force).to_have_text(re.compile(r"f = 1\d\.\d N|f = 2\d\.\d N"))
     shot(page, "live")
     page.close()
+
+
+def choose_view(page: Page, view: str) -> None:
+    field(page, "stage view").click()
+    page.get_by_role("option", name=view, exact=True).click()
+    expect(field(page, "stage view")).to_have_value(view)
+
+
+#: What a browser with a GPU answers for WEBGL_debug_renderer_info's renderer.
+#: The one thing this machine cannot have is the GPU, so the page is given its name.
+GPU_RENDERER_JS = """
+const getParameter = WebGLRenderingContext.prototype.getParameter;
+WebGLRenderingContext.prototype.getParameter = function (p) {
+  if (p === 0x9246) return "ANGLE (NVIDIA, NVIDIA GeForce RTX 3060 Direct3D11 vs_5_0 ps_5_0)";
+  return getParameter.call(this, p);
+};
+"""
+
+
+def test_a_browser_with_a_gpu_is_given_the_webgl_view_and_keeps_its_users_choice(
+    chromium: Browser, served: Served
+) -> None:
+    context = chromium.new_context(viewport={"width": 1280, "height": 900})
+    context.add_init_script(GPU_RENDERER_JS)
+    try:
+        page = open_page(context, served.dashboard)
+        # the server's probe ran in the page, read the renderer, and the server chose 3D
+        expect(page.get_by_text(re.compile(r"WebGL renderer: .*NVIDIA.*\(GPU\)"))).to_be_visible(
+            timeout=15_000
+        )
+        expect(field(page, "stage view")).to_have_value("3D (WebGL)")
+        expect(page.locator("[data-stagectl=drawing]")).to_be_hidden()
+        choose_view(page, "drawing")  # the user's choice stands
+        expect(page.locator("[data-stagectl=drawing]")).to_be_visible()
+        time.sleep(1.0)
+        expect(field(page, "stage view")).to_have_value("drawing")
+        page.close()
+    finally:
+        context.close()
 
 
 def test_an_operator_toggles_ilc_on_stage_2_and_the_mcap_records_it(
@@ -170,12 +219,14 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: 
     expect(page.get_by_role("button", name="Stop", exact=True)).to_be_disabled()
     estop.click(force=True)  # a click on a disabled control does nothing
     page.get_by_label("ILC (stage 2)").click(force=True)
-    # The 3D view is display only: a viewer may switch it off (it saves a CPU without a GPU)
+    # The stage view is display only: a viewer may choose the WebGL scene
     view = page.locator("canvas").first
     before = view.screenshot()
-    page.get_by_label("3D view").uncheck()
-    time.sleep(1.0)
-    assert view.screenshot() != before
+    choose_view(page, "3D (WebGL)")
+    expect(page.locator("[data-stagectl=drawing]")).to_be_hidden()
+    time.sleep(1.5)
+    assert view.screenshot() != before  # the scene (tool, plate, arrow) is drawn
+    choose_view(page, "off")
     unlock(page, "not-the-token-at-all")
     expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
     expect(estop).to_be_disabled()
@@ -188,9 +239,7 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: 
 
 def test_e_stop_in_the_browser_reaches_estop(browser: BrowserContext, served: Served) -> None:
     viewer = open_page(browser, served.dashboard)  # a second browser watches
-    viewer.get_by_label("3D view").uncheck()  # two software-drawn views would crowd the CPU
     page = open_page(browser, served.dashboard)
-    page.get_by_label("3D view").uncheck()
     unlock(page)
     expect(page.get_by_role("button", name="E-STOP")).to_be_enabled(timeout=10_000)
     page.get_by_role("button", name="E-STOP").click()
@@ -235,8 +284,6 @@ def test_replay_follows_the_slider(
             str(recording),
             "--port",
             "0",
-            "--scene-hz",
-            "1",
         ],
         stdout=log,
         stderr=subprocess.STDOUT,

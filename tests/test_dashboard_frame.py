@@ -11,7 +11,7 @@ from stagectl.web.dashboard.frame import (
     decimate,
     surface_points,
 )
-from stagectl.web.dashboard.scene import error_colour
+from stagectl.web.dashboard.geometry import error_colour
 
 
 def _rows(n: int) -> np.ndarray:

@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     rpl.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
     rpl.add_argument("--port", type=int, default=8080, help="dashboard port (0: any free)")
     rpl.add_argument(
-        "--scene-hz", type=float, default=5.0, help="3D view updates per second (1 without a GPU)"
+        "--scene-hz", type=float, default=5.0, help="stage view updates per second (default 5)"
     )
     rpl.set_defaults(func=cmd_replay)
 

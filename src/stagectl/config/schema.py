@@ -278,8 +278,9 @@ class WebSection(Strict):
     port: Annotated[int, Field(ge=0, le=65535)] = 8080  # the dashboard (viser); 0: any free
     api_port: Annotated[int, Field(ge=0, le=65535)] = 8081  # the HTTP API and its WebSocket
     token: str | None = Field(default=None, min_length=16)  # None: a new one each start
-    # How often the 3D view follows the stage. Every change makes the browser
-    # redraw for 250 ms; without a GPU that costs ~0.5 s of CPU per change.
+    # How often the stage view (WebGL scene or drawing) follows the stage. Each
+    # change of the WebGL scene makes the browser redraw for 250 ms, which is why
+    # browsers without a GPU are shown the drawing (web/dashboard/views.py).
     scene_hz: Annotated[float, Field(ge=0.5, le=25)] = 5.0
 
     @model_validator(mode="after")

@@ -3,6 +3,13 @@
 The hybrid wait sleeps until ``spin_ns`` before the deadline and then spins on
 the monotonic clock (MEASURED.md: p50 0.1 µs, p99 66-161 µs in its own
 process on this class of machine, versus ~350 µs p99 for sleep alone).
+
+The spin is 100 µs. Under SCHED_FIFO a sleep here wakes 50-75 µs late (p50),
+so 100 µs still wakes on time, and it costs the control CPU 11 % instead of
+the 21 % that 200 µs costs: the dashboard's browsers share that CPU when the
+loop sleeps. Measured at 1 kHz, FIFO 50, both CPUs loaded, 3 × 10 s each,
+interleaved: p50 0.0 µs for both, p99 12-29 µs (100 µs) against 13-17 µs
+(200 µs); idle, p99 214 against 158 µs, both within this VM's run-to-run noise.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ import threading
 import time
 from typing import NamedTuple
 
-SPIN_NS = 200_000
+SPIN_NS = 100_000
 
 
 class RealtimeSetup(NamedTuple):

@@ -19,16 +19,18 @@ import viser
 
 from stagectl.web.dashboard.controls import Actions, ClientControls
 from stagectl.web.dashboard.displays import Displays
+from stagectl.web.dashboard.drawing import stage_drawing
 from stagectl.web.dashboard.frame import Frame
-from stagectl.web.dashboard.scene import StageGeometry, StageScene
+from stagectl.web.dashboard.geometry import StageGeometry
+from stagectl.web.dashboard.views import ClientView
 
 REFRESH_HZ = 20.0
 #: The charts follow every refresh. Text panels re-render as markdown, so they
-#: follow at 5 Hz, as fast as anyone reads a number. The 3D view follows at
-#: ``scene_hz``: each change makes viser's client draw continuously for 250 ms,
-#: which a browser without a GPU does in software (~0.5 s of CPU per change at
-#: 1600×1100, measured).
-PANEL_EVERY = 5
+#: follow at 5 Hz, as fast as anyone reads a number. The stage view follows at
+#: ``scene_hz``: each change of the WebGL scene makes viser's client draw for
+#: 250 ms (views.py says what that costs without a GPU). At the default 5 Hz
+#: both land on the same refreshes, so the others carry chart data only.
+PANEL_EVERY = 4
 log = logging.getLogger("stagectl.dashboard")
 
 
@@ -78,10 +80,9 @@ class Dashboard:
         build = getattr(feed, "build_gui", None)
         if build is not None:
             build(gui)  # replay's timeline
-        # One 3D view per browser, so that each can switch its own off: a browser
-        # without a GPU spends most of its CPU drawing it (see scene_hz above).
+        # One stage view per browser: each shows what its renderer can afford.
         self.geometry = StageGeometry.from_config(config)
-        self.scenes: dict[int, StageScene] = {}
+        self.views: dict[int, ClientView] = {}
         self.clients: dict[int, ClientControls] = {}
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -105,38 +106,39 @@ class Dashboard:
     def _connect(self, client: viser.ClientHandle) -> None:
         client.camera.position = (0.9, -2.6, 1.3)
         client.camera.look_at = (0.2, 0.0, 0.1)
-        scene = StageScene(client.scene, self.geometry)
+        view = ClientView(client, self.geometry)
         with self._lock:
             controls = ClientControls(
                 client, self._frame, self.actions, self.token, self.injections
             )
-            controls.on_view_3d = scene.set_visible
             controls.update(self._frame)
-            scene.update(self._frame)
+            view.update(self._frame, stage_drawing(self._frame, self.geometry))
             self.clients[client.client_id] = controls
-            self.scenes[client.client_id] = scene
+            self.views[client.client_id] = view
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self.clients.pop(client.client_id, None)
-            self.scenes.pop(client.client_id, None)
+            self.views.pop(client.client_id, None)
 
     def refresh(self) -> None:
         frame = self.feed.frame()
         with self._lock:
             self._frame = frame
             clients = list(self.clients.values())
-            scenes = [
-                scene
-                for cid, scene in self.scenes.items()
-                if cid in self.clients and self.clients[cid].view_3d
-            ]
+            views = [v for cid, v in self.views.items() if cid in self.clients]
         with self.server.atomic():
             n = self.refreshes
             self.displays.update(frame, self.backend, panels=n % PANEL_EVERY == 0)
             if n % self._scene_every == 0:
-                for scene in scenes:
-                    scene.update(frame)
+                # one drawing for every browser that shows it: it has no camera of its own
+                drawing = (
+                    stage_drawing(frame, self.geometry)
+                    if any(v.shows_drawing for v in views)
+                    else None
+                )
+                for view in views:
+                    view.update(frame, drawing)
             for c in clients:
                 c.update(frame)
         self.server.flush()  # do not wait for viser's 16 ms send window

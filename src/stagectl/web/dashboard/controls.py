@@ -111,15 +111,6 @@ class ClientControls:
                 self.message = gui.add_markdown("")
             self.estop.on_click(self._guarded(lambda _e: self._act(self._estop)))
             self.reset.on_click(self._guarded(lambda _e: self._act(self._reset)))
-        # Display only, so viewers may switch it too: no token needed.
-        self.view_3d_box = gui.add_checkbox(
-            "3D view",
-            True,
-            hint="off saves the CPU of a browser that has no GPU",
-            order=ORDER_PANELS + 0.9,
-        )
-        self.on_view_3d: Callable[[bool], None] = lambda _visible: None
-        self.view_3d_box.on_update(self._on_view_3d)
         self.stages = [StageControls(gui, s.index, s.name) for s in frame.stages]
         for index, sc in enumerate(self.stages):
             sc.ilc.on_update(self._guarded(self._stage_cb(index, "ilc")))
@@ -134,14 +125,6 @@ class ClientControls:
                 inject = gui.add_button("Inject", disabled=True)
                 inject.on_click(self._guarded(lambda _e: self._act(self._inject)))
                 self.buttons.append(inject)
-
-    @property
-    def view_3d(self) -> bool:
-        return bool(self.view_3d_box.value)
-
-    def _on_view_3d(self, event: viser.GuiEvent[Any]) -> None:
-        if event.client is not None:
-            self.on_view_3d(bool(event.target.value))
 
     # -- authorisation ---------------------------------------------------------
     def _on_unlock(self, event: viser.GuiEvent[Any]) -> None:

@@ -114,7 +114,14 @@ class Displays:
         self.probe = gui.add_html("", order=ORDER_PANELS + 1.0)
 
     def update(self, frame: Frame, backend: str, *, panels: bool = True) -> None:
-        """Charts, banner and probe every time; the text panels when ``panels``."""
+        """Charts and banner every time; text panels, status and probe when ``panels``.
+
+        A refresh that changes only the charts changes no HTML in the browser (uPlot
+        draws on its canvas); one that changes any HTML makes viser's client render
+        and lay it out again, ~3 ms more of a GPU-less Chromium's CPU (measured). So
+        every HTML change rides the panel refreshes, the latency probe included: it
+        samples those refreshes, the heaviest ones.
+        """
         t = frame.latest.get("t_s")
         alarm = alarm_text(frame)
         banner = (
@@ -129,6 +136,8 @@ class Displays:
         self._set(self.banner, "visible", alarm is not None)
         self.force.data = _chart_data(frame, FORCE_SERIES)
         self.position.data = _chart_data(frame, POSITION_SERIES)
+        if not panels:
+            return
         if t is not None:
             wall = (
                 ""
@@ -140,8 +149,6 @@ class Displays:
                 f'style="font-size:10px;color:#888">sample t = {fmt(t, 3, " s")}</span>'
             )
         self._set(self.status, "content", status_line(frame))
-        if not panels:
-            return
         self._set(self.stages, "content", stage_list(frame))
         self._set(self.estimator, "content", estimator_panel(frame))
         self._set(self.ilc, "content", ilc_panel(frame))

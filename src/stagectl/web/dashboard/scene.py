@@ -1,75 +1,27 @@
-"""The 3D view: the plate moving in X, the tool in Z, the contact, the force.
+"""The WebGL view (viser's 3D scene): the plate moving in X, the tool in Z, the
+contact, the force. World X is fixed to the tool; the plate frame moves by
+−feed. Z is up, the tool presses down; Z is exaggerated (geometry.py).
 
-Contact work happens at micrometres in Z and at centimetres in X, so the view
-scales Z so that the nominal penetration f_d / k_e shows as a visible fraction
-of the tool (the scale is printed in the view). World X is fixed to the tool;
-the plate frame moves by −feed. Z is up, the tool presses down.
+viser's client draws the scene continuously for 250 ms after every change. A
+browser without a GPU does that in software, so such browsers are shown the
+drawing (drawing.py) instead unless their operator asks for this view.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 import viser
 
 from stagectl.web.dashboard.frame import Frame
+from stagectl.web.dashboard.geometry import X_UNITS_PER_MM, StageGeometry, error_colour
 
-X_UNITS_PER_MM = 0.01  # 100 mm of plate = 1 unit
 TOOL_LENGTH = 0.6
 TOOL_TRAVEL_SHOWN = 1.5  # units above the surface; further away the tool is drawn here
 ARROW_FULL = 0.5  # arrow length at f = f_d
 ARROW_OFFSET = 0.09  # beside the tool, so the tool does not hide it
 VISIBLE = 0.004  # scene units: about a pixel in the default view; smaller moves are not sent
-
-
-class StageGeometry(NamedTuple):
-    plate_min_mm: float
-    plate_max_mm: float
-    surface_mm: float  # nominal x_e
-    z_units_per_mm: float
-    force_ref_n: float
-
-    @classmethod
-    def from_config(cls, cfg: dict[str, object]) -> StageGeometry:
-        """From a config dict (the daemon's, or a recording's stored copy)."""
-        env = _section(cfg, "environment")
-        stages = cfg.get("stages")
-        forces = [
-            float(s.get("force_desired_n", 0.0))
-            for s in (stages if isinstance(stages, list) else [])
-            if isinstance(s, dict)
-        ]
-        force_ref = max([f for f in forces if f > 0] or [10.0])
-        stiffness = float(env.get("stiffness_n_per_mm", 1000.0) or 1000.0)  # type: ignore[arg-type]
-        penetration = max(force_ref / stiffness, 1e-4)
-        lo = env.get("plate_x_min_mm")
-        hi = env.get("plate_x_max_mm")
-        return cls(
-            # a plate without edges is drawn 300 mm long, centred on the start
-            float(lo) if isinstance(lo, int | float) else -50.0,
-            float(hi) if isinstance(hi, int | float) else 250.0,
-            float(env.get("location_mm", 0.0) or 0.0),  # type: ignore[arg-type]
-            0.25 / penetration,
-            force_ref,
-        )
-
-    def z(self, x_mm: float) -> float:
-        return -(x_mm - self.surface_mm) * self.z_units_per_mm
-
-
-def _section(cfg: dict[str, object], name: str) -> dict[str, object]:
-    value = cfg.get(name)
-    return value if isinstance(value, dict) else {}
-
-
-def error_colour(force_n: float, desired_n: float) -> tuple[int, int, int]:
-    """Green at zero error, red at 20 % of f_d or more."""
-    if not (math.isfinite(force_n) and math.isfinite(desired_n)) or desired_n <= 0:
-        return (128, 128, 128)
-    r = min(1.0, abs(force_n - desired_n) / (0.2 * desired_n))
-    return (int(40 + 200 * r), int(180 - 140 * r), 60)
 
 
 class StageScene:

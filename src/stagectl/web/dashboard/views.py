@@ -1,0 +1,138 @@
+"""One browser's view of the stage: viser's WebGL scene, the drawing, or neither.
+
+viser's client redraws its WebGL scene for 250 ms after every change. With a
+GPU that is nothing; without one (a VM, a lab PC without drivers, this CI
+machine) Chromium draws it in software, about half a CPU-second per change,
+and three such browsers starve each other and the daemon's web server
+(issue #4's benchmark). So each browser is asked which WebGL renderer it has
+(web/renderer-probe.js) and starts in the view it can afford: the WebGL scene
+on a GPU, the SVG drawing (drawing.py) in software. Its user may choose either,
+or neither, at any time; viewers too, since a view changes nothing on the
+stage.
+
+A browser that never answers (the probe script missing from an installed
+package, or a viser client that has changed) stays on the drawing: the
+cheap view is the safe default, the rich one an upgrade.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+from typing import Any, Final
+
+import viser
+from viser import _messages as viser_messages
+
+from stagectl.web.dashboard.displays import ORDER_CHARTS, ChangedOnly
+from stagectl.web.dashboard.frame import Frame
+from stagectl.web.dashboard.geometry import StageGeometry
+from stagectl.web.dashboard.scene import StageScene
+
+log = logging.getLogger("stagectl.dashboard")
+
+VIEW_3D: Final = "3D (WebGL)"
+VIEW_DRAWING: Final = "drawing"
+VIEW_OFF: Final = "off"
+VIEW_CHOICES: Final = (VIEW_3D, VIEW_DRAWING, VIEW_OFF)
+ORDER_VIEW = ORDER_CHARTS - 0.5  # the drawing sits above the charts
+
+#: Renderers that mean "no GPU": Chromium's SwiftShader, Mesa's llvmpipe and
+#: softpipe, Windows' Basic Render Driver; and a browser without WebGL at all.
+_SOFTWARE = re.compile(r"swiftshader|llvmpipe|softpipe|software|basic render|^none$|^$", re.I)
+PROBE_PATH = Path(__file__).resolve().parents[4] / "web" / "renderer-probe.js"
+_UUID_SLOT = "__STAGECTL_REPORT_UUID__"
+
+
+def is_software_renderer(renderer: str) -> bool:
+    return bool(_SOFTWARE.search(renderer.strip()))
+
+
+def _probe_source() -> str | None:
+    """The probe script, read once; None (and one log line) where it is missing."""
+    global _PROBE  # noqa: PLW0603  # read once per process, on the first browser
+    if _PROBE is None:
+        try:
+            _PROBE = PROBE_PATH.read_text()
+        except OSError:
+            log.warning("%s is missing: every browser starts on the drawing", PROBE_PATH)
+            _PROBE = ""
+    return _PROBE or None
+
+
+_PROBE: str | None = None
+
+
+class ClientView:
+    """The stage view of one browser, and the choice of which one it shows."""
+
+    def __init__(self, client: viser.ClientHandle, geometry: StageGeometry) -> None:
+        gui = client.gui
+        self.scene = StageScene(client.scene, geometry)
+        self._elsewhere = client.scene.add_label(
+            "/view_note",
+            "this browser shows the stage as a drawing in the panel (choose: stage view)",
+            position=(0.0, 0.0, 0.4),
+        )
+        self.drawing = gui.add_html("", order=ORDER_VIEW)
+        self.choice = gui.add_dropdown(
+            "stage view",
+            VIEW_CHOICES,
+            initial_value=VIEW_DRAWING,
+            hint="3D needs a GPU: in software it costs this browser a CPU",
+            order=ORDER_VIEW + 0.01,
+        )
+        self.note = gui.add_markdown("WebGL renderer: not reported yet", order=ORDER_VIEW + 0.02)
+        # The probe writes the renderer's name here; it is never shown.
+        self._report = gui.add_text("webgl renderer", "", visible=False)
+        self.renderer: str | None = None
+        self.chosen_by_user = False
+        self._set = ChangedOnly()
+        self.mode = ""
+        self._show(VIEW_DRAWING)
+        self.choice.on_update(self._on_choice)
+        self._report.on_update(self._on_report)
+        source = _probe_source()
+        if source is not None:
+            uuid = self._report._impl.uuid  # viser's wire id of the hidden input
+            client.gui._websock_interface.queue_message(  # how viser itself sends plotly.js
+                viser_messages.RunJavascriptMessage(source=source.replace(_UUID_SLOT, uuid))
+            )
+
+    @property
+    def shows_drawing(self) -> bool:
+        return self.mode == VIEW_DRAWING
+
+    def _on_choice(self, event: viser.GuiEvent[Any]) -> None:
+        if event.client is not None:
+            self.chosen_by_user = True
+        self._show(str(event.target.value))
+
+    def _on_report(self, event: viser.GuiEvent[Any]) -> None:
+        if event.client is None:
+            return
+        renderer = str(event.target.value)[:200]
+        self.renderer = renderer
+        software = is_software_renderer(renderer)
+        kind = "software, no GPU" if software else "GPU"
+        shown = renderer if len(renderer) <= 60 else renderer[:57] + "…"
+        self.note.content = f"WebGL renderer: `{shown or 'none'}` ({kind})"
+        if not self.chosen_by_user and not software:
+            self.choice.value = VIEW_3D  # type: ignore[misc]  # viser: asymmetric property; fires _on_choice
+
+    def _show(self, mode: str) -> None:
+        if mode == self.mode:
+            return
+        self.mode = mode
+        self.scene.set_visible(mode == VIEW_3D)
+        self._elsewhere.visible = mode == VIEW_DRAWING
+        self.drawing.visible = mode == VIEW_DRAWING
+        self._set.forget()  # shown again: send the drawing afresh
+
+    def update(self, frame: Frame, drawing: str | None) -> None:
+        """At the view's cadence: the scene if shown, else the drawing if given."""
+        if self.mode == VIEW_3D:
+            self.scene.update(frame)
+        elif self.mode == VIEW_DRAWING and drawing is not None:
+            self._set(self.drawing, "content", drawing)
