@@ -134,38 +134,41 @@ def main() -> None:
             os.sched_setaffinity(0, set(cpus[:-1]))
         bounds: list[tuple[int, float, float]] = []
         latencies: list[list[float]] = []  # per phase
-        with sync_playwright() as p:
-            from browser_support import launch_chromium
+        try:  # a failed phase must not leave the daemon (and its FIFO loop) running
+            with sync_playwright() as p:
+                from browser_support import launch_chromium
 
-            browser = launch_chromium(p)
-            pages = []
-            for n in phases:
-                while len(pages) > n:
-                    pages.pop().close()
-                while len(pages) < n:
-                    page = browser.new_page(viewport={"width": 1400, "height": 1000})
-                    page.goto(dash)
-                    page.wait_for_selector("[data-stagectl=sample]", timeout=30_000)
-                    if args.view != "auto":
-                        choose_view(page, args.view)
-                    page.evaluate(PROBE_JS)
-                    pages.append(page)
-                caught_up_s = [_catch_up(page) for page in pages]
-                if caught_up_s:
-                    print(f"  {n} page(s) caught up with the stream after {max(caught_up_s):.1f} s")
+                browser = launch_chromium(p)
+                pages = []
+                for n in phases:
+                    while len(pages) > n:
+                        pages.pop().close()
+                    while len(pages) < n:
+                        page = browser.new_page(viewport={"width": 1400, "height": 1000})
+                        page.goto(dash)
+                        page.wait_for_selector("[data-stagectl=sample]", timeout=30_000)
+                        if args.view != "auto":
+                            choose_view(page, args.view)
+                        page.evaluate(PROBE_JS)
+                        pages.append(page)
+                    caught_up_s = [_catch_up(page) for page in pages]
+                    if caught_up_s:
+                        late_s = max(caught_up_s)
+                        print(f"  {n} page(s) caught up with the stream after {late_s:.1f} s")
+                    for page in pages:
+                        page.evaluate("window.__stagectlLatency.length = 0")
+                    t0 = _run_time(api)
+                    time.sleep(args.phase_s)
+                    t1 = _run_time(api)
+                    bounds.append((n, t0, t1))
+                    lat = [v for page in pages for v in page.evaluate("window.__stagectlLatency")]
+                    latencies.append(lat)
                 for page in pages:
-                    page.evaluate("window.__stagectlLatency.length = 0")
-                t0 = _run_time(api)
-                time.sleep(args.phase_s)
-                t1 = _run_time(api)
-                bounds.append((n, t0, t1))
-                lat = [v for page in pages for v in page.evaluate("window.__stagectlLatency")]
-                latencies.append(lat)
-            for page in pages:
-                page.close()
-            browser.close()
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(30)
+                    page.close()
+                browser.close()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(30)
         files = sorted(runs.glob("*.mcap"))
         from stagectl.recording.reader import read_run
 
