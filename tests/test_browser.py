@@ -128,6 +128,9 @@ def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, serve
         timeout=15_000
     )
     expect(field(page, "stage view")).to_have_value("drawing")
+    # and its WebGL canvas at half resolution, in viser's own setting
+    dpr = "window.__viserTestpoints.devSettings.get().fixedDpr"
+    page.wait_for_function(f"{dpr} === 0.5", timeout=10_000)
     drawing = page.locator("[data-stagectl=drawing]")
     expect(drawing).to_be_visible()
     expect(drawing.locator("[data-stagectl=contact]")).to_have_count(1)  # in contact
@@ -167,6 +170,8 @@ def test_a_browser_with_a_gpu_is_given_the_webgl_view_and_keeps_its_users_choice
         )
         expect(field(page, "stage view")).to_have_value("3D (WebGL)")
         expect(page.locator("[data-stagectl=drawing]")).to_be_hidden()
+        # a GPU keeps viser's adaptive resolution
+        assert page.evaluate("window.__viserTestpoints.devSettings.get().fixedDpr") is None
         choose_view(page, "drawing")  # the user's choice stands
         expect(page.locator("[data-stagectl=drawing]")).to_be_visible()
         time.sleep(1.0)

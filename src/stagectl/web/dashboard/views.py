@@ -43,6 +43,16 @@ ORDER_VIEW = ORDER_CHARTS - 0.5  # the drawing sits above the charts
 _SOFTWARE = re.compile(r"swiftshader|llvmpipe|softpipe|software|basic render|^none$|^$", re.I)
 PROBE_PATH = Path(__file__).resolve().parents[4] / "web" / "renderer-probe.js"
 _UUID_SLOT = "__STAGECTL_REPORT_UUID__"
+#: A software renderer draws the WebGL canvas at half resolution: a quarter of
+#: the pixels, about a third of the CPU when its user chooses the 3D view, and
+#: less for the idle canvas viser redraws every second behind the drawing.
+#: This is viser's own "Device Pixel Ratio" setting (its settings menu shows and
+#: changes it), reached through the store viser's client exposes for its tests.
+SOFTWARE_DPR = 0.5
+_SET_DPR_JS = (
+    "const t = window.__viserTestpoints;"
+    " if (t && t.devSettings && t.devSettings.set) t.devSettings.set({fixedDpr: %s});"
+)
 
 
 def is_software_renderer(renderer: str) -> bool:
@@ -68,6 +78,7 @@ class ClientView:
     """The stage view of one browser, and the choice of which one it shows."""
 
     def __init__(self, client: viser.ClientHandle, geometry: StageGeometry) -> None:
+        self._client = client
         gui = client.gui
         self.scene = StageScene(client.scene, geometry)
         self._elsewhere = client.scene.add_label(
@@ -96,9 +107,13 @@ class ClientView:
         source = _probe_source()
         if source is not None:
             uuid = self._report._impl.uuid  # viser's wire id of the hidden input
-            client.gui._websock_interface.queue_message(  # how viser itself sends plotly.js
-                viser_messages.RunJavascriptMessage(source=source.replace(_UUID_SLOT, uuid))
-            )
+            self._run_js(source.replace(_UUID_SLOT, uuid))
+
+    def _run_js(self, source: str) -> None:
+        """Run a script in this browser, the way viser itself sends plotly.js."""
+        self._client.gui._websock_interface.queue_message(
+            viser_messages.RunJavascriptMessage(source=source)
+        )
 
     @property
     def shows_drawing(self) -> bool:
@@ -118,6 +133,8 @@ class ClientView:
         kind = "software, no GPU" if software else "GPU"
         shown = renderer if len(renderer) <= 60 else renderer[:57] + "…"
         self.note.content = f"WebGL renderer: `{shown or 'none'}` ({kind})"
+        if software:
+            self._run_js(_SET_DPR_JS % SOFTWARE_DPR)
         if not self.chosen_by_user and not software:
             self.choice.value = VIEW_3D  # type: ignore[misc]  # viser: asymmetric property; fires _on_choice
 
