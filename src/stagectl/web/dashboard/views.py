@@ -59,6 +59,9 @@ def is_software_renderer(renderer: str) -> bool:
     return bool(_SOFTWARE.search(renderer.strip()))
 
 
+_PROBE: str | None = None
+
+
 def _probe_source() -> str | None:
     """The probe script, read once; None (and one log line) where it is missing."""
     global _PROBE  # noqa: PLW0603  # read once per process, on the first browser
@@ -69,9 +72,6 @@ def _probe_source() -> str | None:
             log.warning("%s is missing: every browser starts on the drawing", PROBE_PATH)
             _PROBE = ""
     return _PROBE or None
-
-
-_PROBE: str | None = None
 
 
 class ClientView:
