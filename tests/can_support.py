@@ -36,6 +36,9 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
     can["sensor"]["dbc"] = str(DRIVERS / "sensors" / "ati-canoem.dbc")
     can["emulator"]["faults"] = copy.deepcopy(faults or [])
     data["safety"]["overrun_streak_max"] = 1000  # these tests are about the bus, not stalls
+    # An SDO answer normally takes a millisecond; this VM has stalled a test's process
+    # past the 0.3 s default once under a loaded CI run (bring-up: "No SDO response").
+    can["sdo_timeout_s"] = 2.0
     data["daemon"]["autostart"] = False
     return data
 
