@@ -80,18 +80,18 @@ def test_the_contact_point_shows_only_in_contact() -> None:
 
 def test_the_plate_moves_under_the_tool_with_the_feed() -> None:
     def plate_left_edge(feed_mm: float) -> float:
-        svg = stage_drawing(frame(feed_position_mm=feed_mm), G)
-        first = parse(svg).find(f"{SVG}polygon")
-        assert first is not None
-        return min(float(p.split(",")[0]) for p in first.get("points", "").split())
+        plate = part(parse(stage_drawing(frame(feed_position_mm=feed_mm), G)), "plate")
+        assert plate is not None
+        top = plate.find(f"{SVG}polygon")
+        assert top is not None
+        return min(float(p.split(",")[0]) for p in top.get("points", "").split())
 
     # at feed 0 the plate's left end (−50 mm) is in view; 30 mm of feed moves it left 48 px
     assert plate_left_edge(0.0) - plate_left_edge(30.0) == pytest.approx(48.0, abs=0.5)
-    # off the end of the plate: nothing of it is drawn, and the drawing still parses
+    # off the end of the plate: nothing of it is drawn, and the rest still is
     gone = parse(stage_drawing(frame(feed_position_mm=2000.0), G))
-    assert gone.find(f"{SVG}polygon") is None or all(
-        "fill:#ffc800" in (e.get("style") or "") for e in gone.iter(f"{SVG}polygon")
-    )
+    assert part(gone, "plate") is None
+    assert part(gone, "tool") is not None
 
 
 def test_sub_pixel_motion_gives_the_same_text_and_nothing_is_resent() -> None:

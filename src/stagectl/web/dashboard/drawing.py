@@ -38,6 +38,7 @@ TOOL_TRAVEL_PX = 95.0  # further from the surface, the tool is drawn here
 ARROW_FULL_PX = 55.0  # arrow length at f = f_d
 ARROW_OFFSET_PX = 18.0  # beside the tool, so the tool does not hide it
 SURFACE_POINTS_DRAWN = 160
+COLOUR_STEPS = 10  # the arrow's colour in steps of 2 % of f_d: noise does not recolour it
 
 
 def _px(value: float) -> str:
@@ -75,7 +76,7 @@ class _Projection:
 
     def y(self, x_mm: np.ndarray | float, depth: float = 0.5) -> np.ndarray:
         """A Z position (x along the press direction), at ``depth``."""
-        z_units = -(np.asarray(x_mm) - self.g.surface_mm) * self.g.z_units_per_mm
+        z_units = self.g.z(np.asarray(x_mm, dtype=float))
         return np.asarray(SURFACE_Y_PX + DEPTH_PX[1] * depth - z_units * PX_PER_UNIT_Z)
 
 
@@ -91,7 +92,7 @@ def stage_drawing(frame: Frame, g: StageGeometry) -> str:
     parts = [
         f'<svg data-stagectl="drawing" viewBox="0 0 {WIDTH_PX} {HEIGHT_PX}" width="100%"'
         ' style="background:#f8f9fa;border-radius:4px" xmlns="http://www.w3.org/2000/svg">',
-        *_plate(p),
+        _plate(p),
         _surface_trace(frame.surface, p),
     ]
     # the tool, its tip at x (drawn at the top of its travel while far away)
@@ -121,7 +122,7 @@ def stage_drawing(frame: Frame, g: StageGeometry) -> str:
     return "".join(parts)
 
 
-def _plate(p: _Projection) -> list[str]:
+def _plate(p: _Projection) -> str:
     """The slab's front face and top, and its end where that is in view."""
     g = p.g
     y0 = SURFACE_Y_PX
@@ -130,7 +131,7 @@ def _plate(p: _Projection) -> list[str]:
     end = float(p.x(g.plate_max_mm))
     right = min(end, float(WIDTH_PX))
     if right <= left:
-        return []  # the plate has left the drawing
+        return ""  # the plate has left the drawing
     style = "stroke:#8a8f98;stroke-width:0.8;fill:"
     out = [
         _polygon(
@@ -154,7 +155,7 @@ def _plate(p: _Projection) -> list[str]:
                 style + "#8f949e",
             )
         )
-    return out
+    return '<g data-stagectl="plate">' + "".join(out) + "</g>"
 
 
 def _surface_trace(surface: np.ndarray, p: _Projection) -> str:
@@ -172,19 +173,11 @@ def _surface_trace(surface: np.ndarray, p: _Projection) -> str:
     return f'<polyline points="{text}" style="fill:none;stroke:#1464c8;stroke-width:1.5"/>'
 
 
-def _stepped(force_n: float, desired_n: float) -> float:
-    """The force in steps of 2 % of f_d, for the colour: noise does not recolour it."""
-    if not (math.isfinite(force_n) and math.isfinite(desired_n)) or desired_n <= 0:
-        return force_n
-    step = 0.02 * desired_n
-    return desired_n + round((force_n - desired_n) / step) * step
-
-
 def _force_arrow(force_n: float, desired_n: float, ref_n: float, x: float, tip: float) -> str:
     """Down onto the plate beside the tool, scaled to f / f_d, coloured by the error."""
     ref = desired_n if math.isfinite(desired_n) and desired_n > 0 else ref_n
     length = ARROW_FULL_PX * min(2.0, max(0.0, force_n / ref)) if math.isfinite(force_n) else 0.0
-    colour = _rgb(error_colour(_stepped(force_n, desired_n), desired_n))
+    colour = _rgb(error_colour(force_n, desired_n, steps=COLOUR_STEPS))
     out = f'<g data-stagectl="force" data-length-px="{_px(length)}" data-colour="{colour}">'
     if length > 1.0:
         head = min(8.0, length / 2)

@@ -8,7 +8,12 @@ of the tool (the scale is printed in the view). X is in 1 unit per 100 mm.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
+
+import numpy as np
+
+#: A position, or an array of them (the drawing projects whole surface traces).
+Mm = TypeVar("Mm", float, np.ndarray)
 
 X_UNITS_PER_MM = 0.01  # 100 mm of plate = 1 unit
 #: The penetration at the largest f_d, in view units (a quarter of a unit).
@@ -46,7 +51,8 @@ class StageGeometry(NamedTuple):
             force_ref,
         )
 
-    def z(self, x_mm: float) -> float:
+    def z(self, x_mm: Mm) -> Mm:
+        """View height of a Z position: up is away from the plate, 0 at nominal x_e."""
         return -(x_mm - self.surface_mm) * self.z_units_per_mm
 
 
@@ -55,9 +61,14 @@ def _section(cfg: dict[str, object], name: str) -> dict[str, object]:
     return value if isinstance(value, dict) else {}
 
 
-def error_colour(force_n: float, desired_n: float) -> tuple[int, int, int]:
-    """Green at zero error, red at 20 % of f_d or more."""
+def error_colour(
+    force_n: float, desired_n: float, steps: int | None = None
+) -> tuple[int, int, int]:
+    """Green at zero error, red at 20 % of f_d or more; in ``steps`` levels if given
+    (so that sensor noise does not recolour a view that is sent only on change)."""
     if not (math.isfinite(force_n) and math.isfinite(desired_n)) or desired_n <= 0:
         return (128, 128, 128)
     r = min(1.0, abs(force_n - desired_n) / (0.2 * desired_n))
+    if steps is not None:
+        r = round(r * steps) / steps
     return (int(40 + 200 * r), int(180 - 140 * r), 60)

@@ -17,6 +17,7 @@ cheap view is the safe default, the rich one an upgrade.
 
 from __future__ import annotations
 
+import functools
 import logging
 import re
 from pathlib import Path
@@ -59,19 +60,14 @@ def is_software_renderer(renderer: str) -> bool:
     return bool(_SOFTWARE.search(renderer.strip()))
 
 
-_PROBE: str | None = None
-
-
+@functools.cache
 def _probe_source() -> str | None:
     """The probe script, read once; None (and one log line) where it is missing."""
-    global _PROBE  # noqa: PLW0603  # read once per process, on the first browser
-    if _PROBE is None:
-        try:
-            _PROBE = PROBE_PATH.read_text()
-        except OSError:
-            log.warning("%s is missing: every browser starts on the drawing", PROBE_PATH)
-            _PROBE = ""
-    return _PROBE or None
+    try:
+        return PROBE_PATH.read_text()
+    except OSError:
+        log.warning("%s is missing: every browser starts on the drawing", PROBE_PATH)
+        return None
 
 
 class ClientView:
@@ -97,7 +93,6 @@ class ClientView:
         self.note = gui.add_markdown("WebGL renderer: not reported yet", order=ORDER_VIEW + 0.02)
         # The probe writes the renderer's name here; it is never shown.
         self._report = gui.add_text("webgl renderer", "", visible=False)
-        self.renderer: str | None = None
         self.chosen_by_user = False
         self._set = ChangedOnly()
         self.mode = ""
@@ -128,7 +123,6 @@ class ClientView:
         if event.client is None:
             return
         renderer = str(event.target.value)[:200]
-        self.renderer = renderer
         software = is_software_renderer(renderer)
         kind = "software, no GPU" if software else "GPU"
         shown = renderer if len(renderer) <= 60 else renderer[:57] + "…"
