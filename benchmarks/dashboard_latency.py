@@ -75,13 +75,6 @@ def _start(
     raise SystemExit(f"serve did not start:\n{log.read_text()}")
 
 
-def choose_view(page: Any, view: str) -> None:
-    """Pick a stage view in the page's own dropdown, as a user would."""
-    row = page.locator("div.mantine-Flex-root", has=page.locator("label:text-is('stage view')"))
-    row.locator("input").first.click()
-    page.get_by_role("option", name=view, exact=True).click()
-
-
 def _run_time(api: str) -> float:
     import httpx
 
@@ -136,7 +129,7 @@ def main() -> None:
         latencies: list[list[float]] = []  # per phase
         try:  # a failed phase must not leave the daemon (and its FIFO loop) running
             with sync_playwright() as p:
-                from browser_support import launch_chromium
+                from browser_support import choose_view, launch_chromium
 
                 browser = launch_chromium(p)
                 pages = []

@@ -19,7 +19,7 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, BrowserContext, Page, expect, sync_playwright
 
-from browser_support import launch_chromium
+from browser_support import choose_view, field, launch_chromium
 from conftest import run_cli, write_toml
 from daemon_process import Daemon
 from stage_support import live_demo
@@ -102,12 +102,6 @@ def sample_t(page: Page) -> float:
     return float(probe.get_attribute("data-t-s") or "nan")
 
 
-def field(page: Page, label: str) -> Any:
-    """A viser input by its label (viser's <label for> does not point at the input)."""
-    row = page.locator("div.mantine-Flex-root", has=page.locator(f"label:text-is('{label}')"))
-    return row.locator("input").first
-
-
 def unlock(page: Page, token: str = TOKEN) -> None:
     field(page, "token").fill(token)
     page.get_by_role("button", name="Unlock controls").click()
@@ -138,12 +132,6 @@ def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, serve
     expect(force).to_have_text(re.compile(r"f = 1\d\.\d N|f = 2\d\.\d N"))
     shot(page, "live")
     page.close()
-
-
-def choose_view(page: Page, view: str) -> None:
-    field(page, "stage view").click()
-    page.get_by_role("option", name=view, exact=True).click()
-    expect(field(page, "stage view")).to_have_value(view)
 
 
 #: What a browser with a GPU answers for WEBGL_debug_renderer_info's renderer.
