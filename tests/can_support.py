@@ -16,9 +16,10 @@ import numpy as np
 
 from conftest import ROOT, config_dict, short
 from stagectl.config import parse_config
+from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
 from stagectl.daemon.loop import Shutdown, run_loop
-from stagectl.daemon.supervisor import Command, Supervisor
+from stagectl.daemon.supervisor import Supervisor
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 from stagectl.hardware.interface import Driver
 from stagectl.hardware.registry import create_driver

@@ -69,11 +69,11 @@ CASES = [
         "positive definite",
     ),
     ("ILC fails eq 16", "ilc.gain_k0_mm_per_n", 0.01, "ilc.gain_k0_mm_per_n", "does not converge"),
-    ("zero duration", "stages.1.duration_s", 0, "stages[1].duration_s", "greater than 0"),
+    ("zero duration", "stages.1.duration_s", 0, "stages[#2].duration_s", "greater than 0"),
     ("servo rate not a multiple", "servo.rate_hz", 1500.0, "servo.rate_hz", "multiple"),
     ("servo unstable at its rate", "servo.kp_n_per_mm", 1e7, "servo.rate_hz", "unstable"),
     ("control faster than servo", "run.rate_hz", 16000.0, "servo.rate_hz", "multiple"),
-    ("bad generator", "stages.0.generator", "magic", "stages[0].generator", "fixed"),
+    ("bad generator", "stages.0.generator", "magic", "stages[#1].generator", "fixed"),
     ("bool as number", "run.rate_hz", True, "run.rate_hz", "number"),
 ]
 

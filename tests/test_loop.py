@@ -10,9 +10,10 @@ import pytest
 from stage_support import demo
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
+from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
 from stagectl.daemon.loop import Shutdown, run_loop
-from stagectl.daemon.supervisor import Command, Supervisor
+from stagectl.daemon.supervisor import Supervisor
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime
 from stagectl.hardware.sim import SimDriver

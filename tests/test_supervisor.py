@@ -11,8 +11,8 @@ import pytest
 
 from stage_support import demo, drive
 from stagectl.core.run_state import RunState
+from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
-from stagectl.daemon.supervisor import Command
 
 F_MAX = 100.0
 
@@ -104,8 +104,9 @@ def test_four_fold_stiffness_step_is_absorbed() -> None:
 
 
 def test_real_force_above_the_limit_retracts_before_overshooting() -> None:
-    """The surface rises 0.5 mm per mm of feed: the force climbs until f_max trips."""
-    env = {"surface_profile_mm": {"x_mm": [0.0, 10.0], "value": [0.0, -5.0]}}
+    """The surface rises 0.45 mm per mm of feed (staying below the safe height): the force
+    climbs until f_max trips."""
+    env = {"surface_profile_mm": {"x_mm": [0.0, 0.2], "value": [0.0, -0.09]}}
     trace, _ = _fault_run(8000, environment=env, safety={"force_max_n": 40.0})
     _assert_safe(trace, Fault.FORCE_LIMIT)
 
@@ -118,7 +119,7 @@ def test_soft_position_limit() -> None:
 
 def test_commanded_velocity_limit() -> None:
     limits = {"velocity_max_mm_per_s": 0.05, "retract_velocity_mm_per_s": 0.05}
-    trace, _ = _fault_run(7000, safety=limits)
+    trace, _ = _fault_run(7000, safety=limits, motion={"probe_velocity_mm_per_s": 0.05})
     _assert_safe(trace, Fault.VELOCITY_LIMIT)
 
 

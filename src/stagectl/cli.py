@@ -129,7 +129,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from stagectl.daemon.serve import main as serve_main
     from stagectl.web.server import attach_web
 
-    return serve_main(args.config, attach=attach_web)
+    return serve_main(args.config, attach=attach_web, ports=(args.port, args.api_port))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -200,6 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     srv = sub.add_parser("serve", help="run the daemon: the stage in real time, recorded")
     srv.add_argument("--config", help="config (TOML); default: the embedded simulator demo")
+    srv.add_argument("--port", type=int, help="dashboard port, instead of web.port (0: any free)")
+    srv.add_argument(
+        "--api-port", type=int, help="HTTP API port, instead of web.api_port (0: any free)"
+    )
     srv.set_defaults(func=cmd_serve)
 
     rpl = sub.add_parser("replay", help="open the dashboard over a recorded run")

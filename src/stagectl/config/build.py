@@ -167,7 +167,11 @@ def stiffness_range(cfg: RunConfig) -> tuple[float, float]:
     if cfg.ilc.stiffness_range_n_per_mm is not None:
         lo, hi = cfg.ilc.stiffness_range_n_per_mm
         return float(lo), float(hi)
-    env = cfg.environment
+    return plate_stiffness_n_per_mm(cfg.environment)
+
+
+def plate_stiffness_n_per_mm(env: EnvironmentSection) -> tuple[float, float]:
+    """The plate's stiffness range over its steps in time and its map along X."""
     values = [env.stiffness_n_per_mm] + [
         s.stiffness_n_per_mm for s in env.steps if s.stiffness_n_per_mm is not None
     ]
@@ -268,16 +272,24 @@ def stage_params(cfg: RunConfig) -> StageParams:
     )
 
 
-def sensor_noise(cfg: RunConfig) -> np.ndarray:
-    """The sensor's noise stream: `stagectl sim`'s seeded draws, at least 2^20 of them.
+#: The noise stream is indexed by sample number and wraps: 2^23 draws (64 MiB) last
+#: 2.3 h at 1 kHz, and a day-long run allocates no more than an hour-long one.
+NOISE_SAMPLES_MAX = 1 << 23
 
-    A real-time backend indexes it by sample number and wraps for long runs;
-    the first draws are the headless run's, so an undisturbed run matches it.
+
+def noise_samples(cfg: RunConfig) -> int:
+    """How many draws the sensor's noise stream holds (a run's samples, within bounds)."""
+    samples = cfg.duration_s * cfg.sensor.rate_hz + 2
+    return int(min(max(samples, 1 << 20), NOISE_SAMPLES_MAX))
+
+
+def sensor_noise(cfg: RunConfig) -> np.ndarray:
+    """The sensor's noise stream: seeded draws, the same for `stagectl sim` and the daemon.
+
+    Both index it by sample number and wrap for long runs; the draws are the
+    same for both, so an undisturbed daemon run matches the headless one.
     """
-    per_tick = cfg.servo.rate_hz / cfg.sensor.rate_hz
-    ticks = cfg.duration_s * cfg.run.rate_hz
-    samples = max(int(ticks * cfg.servo.rate_hz / cfg.run.rate_hz / per_tick) + 2, 1 << 20)
-    return np.random.default_rng(cfg.run.seed).standard_normal(samples)
+    return np.random.default_rng(cfg.run.seed).standard_normal(noise_samples(cfg))
 
 
 def convergence(cfg: RunConfig) -> ConvergenceReport:

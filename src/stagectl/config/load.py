@@ -16,6 +16,7 @@ from stagectl.config.build import (
     controller_params,
     stage_params,
 )
+from stagectl.config.rules import check_rules
 from stagectl.config.schema import RunConfig
 
 
@@ -24,10 +25,12 @@ class ConfigError(ValueError):
 
 
 def _dotted(loc: tuple[int | str, ...]) -> str:
+    """``stages[#2].duration_s``: list entries are counted from 1, as a person counts
+    the ``[[stages]]`` tables of a file (the ``#`` says so)."""
     out = ""
     for part in loc:
         if isinstance(part, int):
-            out += f"[{part}]"
+            out += f"[#{part + 1}]"
         else:
             out += f".{part}" if out else str(part)
     return out or "(top level)"
@@ -44,7 +47,7 @@ def _describe(err: dict[str, Any]) -> str:
 
 
 #: A whole-config rule names its field at the start of its message ("daemon.autostart: …").
-_NAMED = re.compile(r"^([a-z_]+(?:\.[a-z_0-9]+)*): (.+)$", re.DOTALL)
+_NAMED = re.compile(r"^([a-z_]+(?:\.[a-z_0-9]+|\[#\d+\])*): (.+)$", re.DOTALL)
 
 
 def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
@@ -60,6 +63,7 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
             field, problem = named.groups()
         raise ConfigError(f"{source}: {field}: {problem}") from None
     try:
+        check_rules(cfg)
         controller_params(cfg)
         stage_params(cfg)
         check_servo_rate(cfg)

@@ -8,7 +8,14 @@ from typing import Annotated, Literal, get_args
 from pydantic import Field, model_validator
 
 from stagectl.config.can_schema import CAN_INJECTION_KINDS, CanSection
-from stagectl.config.strict import NonNegative, Positive, Strict
+from stagectl.config.strict import (
+    NonNegative,
+    NonNegativeSeconds,
+    Position,
+    Positive,
+    Seconds,
+    Strict,
+)
 from stagectl.core.generators import GeneratorName
 
 
@@ -17,9 +24,10 @@ class RunSection(Strict):
     rate_hz: Annotated[float, Field(ge=10, le=20000)] = 1000.0
     seed: Annotated[int, Field(ge=0)] = 0
     force_ramp_n_per_s: Positive = 200.0
-    blend_time_s: Positive = 0.2
+    blend_time_s: Seconds = 0.2
     contact_threshold_n: Positive = 1.0
-    start_position_mm: float = 0.09
+    start_position_mm: Position = 0.09  # Z where the run begins (+Z presses into the plate)
+    start_feed_position_mm: Position = 0.0  # X where the run begins
 
 
 class ImpedanceSection(Strict):
@@ -29,7 +37,7 @@ class ImpedanceSection(Strict):
 
 
 class FixedGeneratorSection(Strict):
-    reference_mm: float
+    reference_mm: Position
 
 
 class AdaptiveGeneratorSection(Strict):
@@ -39,8 +47,8 @@ class AdaptiveGeneratorSection(Strict):
     stiffness_initial_n_per_mm: Positive = 1000.0
     stiffness_min_n_per_mm: Positive = 10.0
     stiffness_max_n_per_mm: Positive = 1.0e6
-    location_min_mm: float = -100.0
-    location_max_mm: float = 100.0
+    location_min_mm: Position = -100.0
+    location_max_mm: Position = 100.0
 
     @model_validator(mode="after")
     def _bounds(self) -> AdaptiveGeneratorSection:
@@ -104,17 +112,18 @@ class ContactSection(Strict):
     strategy: Literal["paper", "gated", "approach"] = "gated"
     approach_velocity_mm_per_s: Positive = 0.02
     # the first ramp after contact runs at (the recipe's largest f_d) / force_ramp_s
-    force_ramp_s: Positive = 1.0
+    force_ramp_s: Seconds = 1.0
 
 
 class IlcSection(Strict):
     gain_k0_mm_per_n: Positive
-    cycle_period_s: Positive = 0.001
-    lead_s: NonNegative = 0.001
+    # the ILC's memory holds one cycle: at most 10 s (200 000 samples at 20 kHz)
+    cycle_period_s: Annotated[float, Field(gt=0, le=10)] = 0.001
+    lead_s: Annotated[float, Field(ge=0, le=10)] = 0.001
     q_cutoff_hz: NonNegative = 0.0
-    saturation_mm: Positive = 0.1
-    settle_s: NonNegative = 0.5
-    fade_s: NonNegative = 0.5
+    saturation_mm: Annotated[float, Field(gt=0, le=100)] = 0.1
+    settle_s: NonNegativeSeconds = 0.5
+    fade_s: NonNegativeSeconds = 0.5
     stiffness_range_n_per_mm: (
         Annotated[list[Positive], Field(min_length=2, max_length=2)] | None
     ) = None
@@ -143,8 +152,8 @@ class ServoSection(Strict):
     lead_mm_per_rev: Positive = 10.0
     friction_n_s_per_mm: NonNegative = 0.5
     velocity_limit_mm_per_s: Positive = 50.0
-    travel_min_mm: float = -5.0
-    travel_max_mm: float = 50.0
+    travel_min_mm: Position = -5.0
+    travel_max_mm: Position = 50.0
 
     @model_validator(mode="after")
     def _travel(self) -> ServoSection:
@@ -158,16 +167,16 @@ class FeedSection(Strict):
 
 
 class StiffnessStep(Strict):
-    t_s: Positive
+    t_s: Annotated[float, Field(gt=0, le=1.0e7)]
     stiffness_n_per_mm: Positive | None = None
-    location_mm: float | None = None
+    location_mm: Position | None = None
 
 
 class ProfileSection(Strict):
     """Piecewise-linear table along X; outside the table the end values hold."""
 
-    x_mm: list[float] = Field(min_length=1)
-    value: list[float] = Field(min_length=1)
+    x_mm: list[Position] = Field(min_length=1, max_length=100_000)
+    value: list[Position] = Field(min_length=1, max_length=100_000)
 
     @model_validator(mode="after")
     def _table(self) -> ProfileSection:
@@ -180,14 +189,14 @@ class ProfileSection(Strict):
 
 class EnvironmentSection(Strict):
     stiffness_n_per_mm: Positive
-    location_mm: float
-    steps: list[StiffnessStep] = []
+    location_mm: Position
+    steps: list[StiffnessStep] = Field(default=[], max_length=10_000)
     surface_profile_mm: ProfileSection | None = None
     stiffness_factor: ProfileSection | None = None
-    waviness_amplitude_mm: NonNegative = 0.0
-    waviness_wavelength_mm: Positive = 10.0
-    plate_x_min_mm: float | None = None  # the plate's edges; off the plate: no contact
-    plate_x_max_mm: float | None = None
+    waviness_amplitude_mm: Annotated[float, Field(ge=0, le=100)] = 0.0
+    waviness_wavelength_mm: Annotated[float, Field(gt=1e-3, le=1e6)] = 10.0
+    plate_x_min_mm: Position | None = None  # the plate's edges; off the plate: no contact
+    plate_x_max_mm: Position | None = None
 
     @model_validator(mode="after")
     def _steps(self) -> EnvironmentSection:
@@ -200,8 +209,9 @@ class EnvironmentSection(Strict):
 
 
 class SensorSection(Strict):
-    rate_hz: Annotated[float, Field(gt=0, le=200000)] = 1000.0
-    latency_s: NonNegative = 0.0
+    # below 1 Hz a sample period would outlast any watchdog; the ring holds latency + 1 sample
+    rate_hz: Annotated[float, Field(ge=1, le=200000)] = 1000.0
+    latency_s: Annotated[float, Field(ge=0, le=1)] = 0.0
     noise_std_n: NonNegative = 0.0
     bias_n: float = 0.0
     resolution_n: NonNegative = 0.0
@@ -209,11 +219,11 @@ class SensorSection(Strict):
 
 class StageSection(Strict):
     name: str = Field(min_length=1, max_length=80)
-    duration_s: Positive
+    duration_s: Seconds  # nothing is allocated per tick, so a day is only a bound on typos
     force_desired_n: Positive
     generator: GeneratorName
     ilc: bool = False
-    feed_velocity_mm_per_s: float = 0.0
+    feed_velocity_mm_per_s: Annotated[float, Field(ge=-1000, le=1000)] = 0.0
 
 
 class DriverSection(Strict):
@@ -221,29 +231,58 @@ class DriverSection(Strict):
 
 
 class SafetySection(Strict):
-    """Limits the supervisor enforces every tick; any breach stops or retracts the stage."""
+    """Limits the supervisor enforces every tick; any breach stops or retracts the stage.
+
+    +Z moves the tool into the plate. ``retract_position_mm`` is the safe height:
+    every fault retracts there, every run ends there, and the tool travels in X
+    only at or above it.
+    """
 
     force_max_n: Positive = 100.0
-    position_min_mm: float = -5.0
-    position_max_mm: float = 50.0
+    position_min_mm: Position = -5.0
+    position_max_mm: Position = 50.0
+    feed_position_min_mm: Position = -1000.0  # X soft limits
+    feed_position_max_mm: Position = 1000.0
     velocity_max_mm_per_s: Positive = 5.0
+    feed_velocity_max_mm_per_s: Positive = 50.0
     acceleration_max_mm_per_s2: Positive = 5000.0
     tracking_error_max_mm: Positive = 0.05
     sensor_timeout_ticks: Annotated[int, Field(ge=1, le=10000)] = 10
     overrun_streak_max: Annotated[int, Field(ge=1, le=100000)] = 20
-    contact_lost_s: Positive = 0.05
-    retract_position_mm: float = 0.0
+    contact_lost_s: Annotated[float, Field(gt=0, le=60)] = 0.05
+    retract_position_mm: Position = 0.0
     retract_velocity_mm_per_s: Positive = 2.0
+    # What E-stop does after stopping the feed: "lift" the tool to the safe height
+    # (removes the pressing force), or "hold" it where it is (no Z motion at all).
+    estop: Literal["lift", "hold"] = "lift"
 
     @model_validator(mode="after")
     def _limits(self) -> SafetySection:
         if self.position_min_mm >= self.position_max_mm:
             raise ValueError("position_min_mm must be below position_max_mm")
+        if self.feed_position_min_mm >= self.feed_position_max_mm:
+            raise ValueError("feed_position_min_mm must be below feed_position_max_mm")
         if not self.position_min_mm <= self.retract_position_mm <= self.position_max_mm:
             raise ValueError("retract_position_mm must lie within the soft position limits")
         if self.retract_velocity_mm_per_s > self.velocity_max_mm_per_s:
             raise ValueError("retract_velocity_mm_per_s must not exceed velocity_max_mm_per_s")
         return self
+
+
+class MotionSection(Strict):
+    """Positioning moves outside force control: to the start, after a reset, jogs.
+
+    Each goes Z up to the safe height, then X, then Z down; every move towards
+    the plate is guarded (it stops when the force passes run.contact_threshold_n),
+    rapid at safety.retract_velocity_mm_per_s until ``approach_clearance_mm``
+    above its target, then at ``probe_velocity_mm_per_s``.
+    """
+
+    probe_velocity_mm_per_s: Positive = 0.1
+    approach_clearance_mm: Annotated[float, Field(ge=0, le=1.0e4)] = 0.05
+    feed_velocity_mm_per_s: Positive = 10.0  # X positioning speed
+    # A move that has not arrived after 1.5 × its planned time plus this is a fault.
+    timeout_margin_s: Annotated[float, Field(gt=0, le=600)] = 2.0
 
 
 class DaemonSection(Strict):
@@ -252,22 +291,41 @@ class DaemonSection(Strict):
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 50  # SCHED_FIFO; 0 = do not ask
     cpu: int | None = -1  # pin the control process: a core index, -1 = the last, None = no
     flush_interval_s: Annotated[float, Field(gt=0, le=0.25)] = 0.1
+    # SIGINT/SIGTERM: the retract gets this long, then the stage stops where it is
+    stop_timeout_s: Annotated[float, Field(ge=1, le=30)] = 6.0
     record_lateness: bool = False  # every tick's lateness in /loop/stats (for benchmarks)
 
 
 class FaultInjection(Strict):
     """A fault the simulated stage injects at ``at_s`` of run time (for tests and demos)."""
 
-    at_s: NonNegative
+    at_s: Annotated[float, Field(ge=0, le=1.0e7)]
     kind: Literal[
-        "sensor_dropout", "drive_fault", "force_spike", "sensor_nan", "stiffness_step", "loop_stall"
+        "sensor_dropout",
+        "drive_fault",
+        "force_spike",
+        "sensor_nan",
+        "stiffness_step",
+        "loop_stall",
+        "axis_stall",  # the Z drive stops following its target (a jammed axis)
     ]
-    duration_s: NonNegative = 0.0
-    value: float = 0.0  # spike force in N, stiffness factor
+    duration_s: NonNegativeSeconds = 0.0
+    value: Annotated[float, Field(ge=-1.0e6, le=1.0e6)] = 0.0  # spike force in N, stiffness factor
+
+    @model_validator(mode="after")
+    def _stall(self) -> FaultInjection:
+        # a stall blocks the control loop itself: longer than 10 s is a hang, not a test
+        if self.kind == "loop_stall" and self.duration_s > 10.0:
+            raise ValueError("duration_s: a loop_stall lasts at most 10 s")
+        if self.kind == "stiffness_step" and self.value <= 0.0:
+            raise ValueError("value: a stiffness_step's factor must be > 0")
+        return self
 
 
 #: Fault injections the simulator knows, in the order the dashboard lists them.
 INJECTION_KINDS: tuple[str, ...] = get_args(FaultInjection.model_fields["kind"].annotation)
+#: What an injection from the dashboard uses where a kind needs a value.
+INJECTION_VALUES = {"force_spike": 150.0, "stiffness_step": 2.0}
 
 
 class WebSection(Strict):
@@ -307,6 +365,7 @@ class RunConfig(Strict):
     stages: list[StageSection] = Field(min_length=1, max_length=100)
     driver: DriverSection = DriverSection()
     safety: SafetySection = SafetySection()
+    motion: MotionSection = MotionSection()
     daemon: DaemonSection = DaemonSection()
     sim: SimSection = SimSection()
     web: WebSection = WebSection()

@@ -109,23 +109,44 @@ class ControllerState(NamedTuple):
     command_mm: float  # x_c
 
 
-def initial_controller(params: ControllerParams, settings: StageSettings) -> ControllerState:
+def initial_controller(
+    params: ControllerParams, settings: StageSettings, start_mm: float | None = None
+) -> ControllerState:
+    """The controller before its first tick, with the tool at ``start_mm``.
+
+    By default the tool is at the fixed reference (the run's start position).
+    Where a guarded approach stopped short of it, on contact, the controller
+    starts where the tool is: the approach moves in from there, and otherwise
+    the difference to the fixed reference is the blend offset, which decays
+    with the blend time, so x_c begins exactly at the tool.
+    """
     x_r = params.fixed_reference_mm
+    here = x_r if start_mm is None else float(start_mm)
     approach = params.contact_strategy == CONTACT_APPROACH
+    raw = here if approach else x_r
+    # Where x_r comes from before the first tick: the adaptive generator has nothing
+    # estimated yet, so the fixed reference; its first estimate is then a switch,
+    # blended, even when the tool is already in contact at the first tick.
+    if approach:
+        source = SOURCE_APPROACH
+    elif settings.generator == GENERATOR_ADAPTIVE:
+        source = GENERATOR_FIXED
+    else:
+        source = int(settings.generator)
     return ControllerState(
         0.0 if approach else float(settings.force_desired_n),
         False,
         0,
         initial_estimator(params.adaptive),
-        SOURCE_APPROACH if approach else int(settings.generator),
+        source,
         False,
-        initial_baseline(x_r),
-        x_r,
-        0.0,
-        x_r,
+        initial_baseline(raw),
+        raw,
+        here - raw,
+        here,
         ImpedanceState(0.0, 0.0),
         initial_ilc(),
-        x_r,
+        here,
     )
 
 

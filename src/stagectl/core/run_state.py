@@ -1,7 +1,8 @@
 """Run states of the supervisor's state machine, shared by every layer that logs them.
 
 IDLE → ARMED → APPROACH → IN_CONTACT (stage k) → RETRACT → DONE, with FAULT and
-ESTOP reachable from every state. The numbers are recorded in the MCAP state
+ESTOP reachable from every state. ARMED is the move to the start point; MOVING
+is an operator's move between runs. The numbers are recorded in the MCAP state
 topic: never renumber, only append.
 """
 
@@ -20,6 +21,7 @@ class RunState(IntEnum):
     FAULT = 6
     ESTOP = 7
     PAUSED = 8
+    MOVING = 9  # a positioning move outside a run: a jog, a lift, the lift after a reset
 
 
 #: States in which the controller commands the axis.

@@ -19,10 +19,10 @@ import numpy as np
 from stagectl.config.schema import RunConfig, injection_kinds
 from stagectl.core.generators import GENERATOR_NAMES, GeneratorName
 from stagectl.core.run_state import RunState
+from stagectl.daemon.commands import Command, Situation, reject_reason
 from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
-from stagectl.daemon.supervisor import Command, reject_reason
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
 
 #: What an operator may select per stage; the web layer takes it from here.
@@ -57,11 +57,22 @@ class StageBridge:
         self.shutting_down = False
 
     # -- commands ------------------------------------------------------------
-    def _send(self, cmd: Command) -> None:
+    def situation(self) -> Situation:
+        """The state and the axes as the latest tick left them (what commands are judged on)."""
         state = RunState(int(self.status_block.field("run_state")))
-        reason = reject_reason(
-            cmd, state, len(self.cfg.stages), self.cfg.safety.force_max_n, self.shutting_down
+        row = self.ring.latest()
+        if row is None:
+            return Situation(state, self.shutting_down, math.nan, math.nan, math.nan)
+        return Situation(
+            state,
+            self.shutting_down,
+            float(row[ROW["position_command_mm"]]),
+            float(row[ROW["feed_position_mm"]]),
+            float(row[ROW["force_n"]]),
         )
+
+    def _send(self, cmd: Command) -> None:
+        reason = reject_reason(cmd, self.cfg, self.situation())
         if reason is not None:
             raise CommandRejected(reason)
         with self._lock:
@@ -103,6 +114,18 @@ class StageBridge:
         if not math.isfinite(force_desired_n):
             raise CommandRejected("f_d must be a finite number")
         self._send(Command(Op.SET_FORCE, source, stage, float(force_desired_n)))
+
+    def lift(self, source: Source = Source.API) -> None:
+        """The tool up to the safe height (between runs)."""
+        self._send(Command(Op.LIFT, source))
+
+    def jog(self, axis: str, step_mm: float, source: Source = Source.API) -> None:
+        """Move ``axis`` ("z" or "x") by ``step_mm``; +Z is towards the plate (guarded)."""
+        self._send(Command(_axis_op(axis, relative=True), source, -1, _finite(step_mm)))
+
+    def move_to(self, axis: str, position_mm: float, source: Source = Source.API) -> None:
+        """Move ``axis`` to ``position_mm`` (X at the safe height; Z down guarded)."""
+        self._send(Command(_axis_op(axis, relative=False), source, -1, _finite(position_mm)))
 
     def inject(self, kind: str, source: Source = Source.API, **params: float) -> None:
         kinds = injection_kinds(self.cfg)
@@ -202,6 +225,19 @@ class StageBridge:
                 "lost_rows": self.recorder.lost_rows,
             }
         return out
+
+
+def _axis_op(axis: str, relative: bool) -> Op:
+    ops = {"z": (Op.JOG_Z, Op.MOVE_Z), "x": (Op.JOG_X, Op.MOVE_X)}
+    if axis not in ops:
+        raise CommandRejected(f"axis must be 'z' or 'x', not {axis!r}")
+    return ops[axis][0 if relative else 1]
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise CommandRejected("the distance must be a finite number")
+    return float(value)
 
 
 def _plain(value: float) -> float | None:

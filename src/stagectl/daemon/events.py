@@ -34,6 +34,10 @@ class Fault(_Labelled):
     HEARTBEAT_LOST = 15  # a drive's heartbeat stopped (CAN)
     BUS_ERROR = 16  # the bus went error-passive or bus-off (CAN)
     DRIVE_SILENT = 17  # no process data from a drive for several ticks (CAN)
+    MOVE_TIMEOUT = 18  # a positioning move did not arrive in time
+    UNEXPECTED_CONTACT = 19  # force where no contact may be: while X travels
+    STOP_TIMEOUT = 20  # a shutdown's retract did not finish in time: stopped in place
+    CONTROL_LOST = 21  # the control process ended without ending the run (main process)
 
 
 #: Faults after which the axis cannot be trusted to move: stop where it is. Every
@@ -77,6 +81,26 @@ class Op(_Labelled):
     SET_FORCE = 8
     INJECT = 9
     SHUTDOWN = 10
+    LIFT = 11  # the tool up to the safe height
+    JOG_Z = 12  # value: a step in mm (+ towards the plate)
+    JOG_X = 13
+    MOVE_Z = 14  # value: a position in mm
+    MOVE_X = 15
+
+
+class Axis(_Labelled):
+    Z = 0
+    X = 1
+
+
+#: Operator moves outside a run, and the axis each one moves.
+MOVE_OPS = {
+    Op.LIFT: Axis.Z,
+    Op.JOG_Z: Axis.Z,
+    Op.MOVE_Z: Axis.Z,
+    Op.JOG_X: Axis.X,
+    Op.MOVE_X: Axis.X,
+}
 
 
 class Source(_Labelled):

@@ -25,8 +25,9 @@ from typing import Any
 
 from stagectl.config import parse_config
 from stagectl.config.schema import RunConfig
+from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Fault, Op, Source
-from stagectl.daemon.supervisor import Command, Supervisor, TickOutput
+from stagectl.daemon.supervisor import Supervisor, TickOutput
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime, realtime_helpers, wait_until
 from stagectl.hardware.interface import Driver, StageReading
@@ -117,6 +118,12 @@ def _note(notes: Connection | None, time_ns: int, step: str, exc: Exception) -> 
     # if the parent is gone, the fault itself is still in the events
     with contextlib.suppress(OSError, ValueError):
         notes.send((time_ns, f"driver {step}: {type(exc).__name__}: {exc}"))
+
+
+def _reply(replies: Connection, message: dict[str, Any]) -> None:
+    """Tell the parent; if it is gone (killed), there is no one to tell: carry on down."""
+    with contextlib.suppress(OSError, ValueError):
+        replies.send(message)
 
 
 def run_loop(
@@ -248,9 +255,10 @@ def control_main(
         # Threads that deliver the backend's frames share the GIL with the loop; the
         # default 5 ms switch interval would let one of them hold the loop that long.
         # Shorter (0.2 ms) made the GIL change hands so often at 1 kHz over CAN that
-        # the receive threads fell behind (benchmarks/can_path.py, issue #5 note).
+        # the receive threads fell behind (benchmarks/can_path.py).
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        replies.send(
+        _reply(
+            replies,
             {
                 "ok": True,
                 "warnings": rt.warnings,
@@ -258,13 +266,14 @@ def control_main(
                 "cpu": rt.cpu,
                 "health_fields": list(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS]),
                 "notes": driver.startup_report(),
-            }
+            },
         )
         run_loop(cfg, driver, sup, ring, events, status, commands, parent, notes=notes)
-        replies.send({"ok": True, "faults": [f.label for f in sup.faults_seen]})
+        _reply(replies, {"ok": True, "faults": [f.label for f in sup.faults_seen]})
     except Exception as exc:  # noqa: BLE001 - report, then the shutdown path
-        replies.send(
-            {"ok": False, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()}
+        _reply(
+            replies,
+            {"ok": False, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()},
         )
     finally:
         if shutdown is not None:

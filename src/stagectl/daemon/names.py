@@ -7,7 +7,10 @@ from typing import Any
 from stagectl.config.schema import RunConfig
 from stagectl.core.generators import GENERATOR_NAMES
 from stagectl.core.run_state import RunState
-from stagectl.daemon.events import EventKind, Fault, Op, RunEvent, Source
+from stagectl.daemon.events import MOVE_OPS, Axis, EventKind, Fault, Op, RunEvent, Source
+
+#: Faults of a positioning move: their event value is the axis (1 + Axis), not a code.
+_MOVE_FAULTS = frozenset({Fault.MOVE_TIMEOUT, Fault.UNEXPECTED_CONTACT})
 
 
 def describe_event(row: tuple[float, ...], cfg: RunConfig) -> tuple[str, str, str, dict[str, Any]]:
@@ -34,9 +37,12 @@ def describe_event(row: tuple[float, ...], cfg: RunConfig) -> tuple[str, str, st
     if kind is EventKind.CONTACT:
         return "contact", "contact" if code else "lift-off", source, {"force_n": value, **detail}
     if kind is EventKind.FAULT:
-        if int(value):
+        fault = Fault(code)
+        if fault in _MOVE_FAULTS:
+            detail["axis"] = Axis(int(value) - 1).label if int(value) in (1, 2) else None
+        elif int(value):
             detail["backend_code"] = f"0x{int(value):04X}"  # e.g. the drive's EMCY code
-        return "fault", Fault(code).label, source, detail
+        return "fault", fault.label, source, detail
     if kind is EventKind.STATE:
         return "state", RunState(code).name, source, detail
     op = Op(code)
@@ -55,4 +61,8 @@ def _operator_detail(op: Op, stage: int, value: float) -> dict[str, Any]:
         return {"force_desired_n": value}
     if op is Op.INJECT:
         return {"accepted": stage != -2}
+    if op in (Op.JOG_Z, Op.JOG_X):
+        return {"axis": MOVE_OPS[op].label, "step_mm": value}
+    if op in (Op.MOVE_Z, Op.MOVE_X):
+        return {"axis": MOVE_OPS[op].label, "position_mm": value}
     return {}

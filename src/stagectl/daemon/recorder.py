@@ -6,6 +6,15 @@ numeric events into named ones, computes loop statistics at 10 Hz from the
 rows' lateness column, and flushes at least every ``flush_interval_s`` of wall
 time so that a kill -9 loses no more than that (plus one poll).
 
+Beside the runs, every event of the daemon's life (operator actions between
+runs, faults, a Reset after the last run) goes into one JSON Lines journal,
+``<UTC>-<recipe>.events.jsonl``, as it happens: an action after the last run
+is in no run's file, and must still be in a record.
+
+If the control process ends while a run is open (it was killed, or it
+crashed), that run's file gets a ``control_lost`` fault and an ``end`` event
+saying so: the recording never passes for a run that simply was that short.
+
 Any OSError while writing (disk full, folder gone, file too large) is a
 recording fault: the callback tells the control process, which retracts, and
 the error is kept for the status and the exit message.
@@ -14,18 +23,20 @@ the error is kept for the status and the exit message.
 from __future__ import annotations
 
 import contextlib
+import json
 import threading
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
 from stagectl import __version__
 from stagectl.config.schema import RunConfig
+from stagectl.daemon.events import Fault
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
 from stagectl.recording.schema import HEALTH_TOPIC, STATE_NAMES, STATS_TOPIC
@@ -34,6 +45,11 @@ from stagectl.recording.writer import RunWriter
 STATS_PERIOD_NS = 100_000_000  # 10 Hz
 HEALTH_EVERY = 5  # backend health with every 5th statistics message: 2 Hz
 LATENESS_BINS_US = (10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
+
+
+def _stamp() -> str:
+    """UTC to the millisecond, as file names carry it: 20261215T150102.123Z."""
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z"
 
 
 def lateness_stats(lateness_ns: np.ndarray) -> dict[str, Any]:
@@ -78,6 +94,7 @@ class Recorder(threading.Thread):
         self.notes_in = notes  # (time_ns, text) from the control process: why a driver failed
         self.notes: list[str] = []
         self._pending_notes: list[tuple[int, str]] = []
+        self._new_notes: list[tuple[int, str]] = []  # for the journal
         self.flush_s = cfg.daemon.flush_interval_s
         self._config = cfg.model_dump(mode="json")
         self._stop_event = threading.Event()
@@ -92,6 +109,9 @@ class Recorder(threading.Thread):
         self.paths: list[Path] = []
         self.error: str | None = None
         self.lost_rows = 0
+        self.journal_path = runs_dir / f"{_stamp()}-{cfg.run.name}.events.jsonl"
+        self._journal: IO[str] | None = None
+        self._started_ns = time.monotonic_ns()
 
     @property
     def current(self) -> Path | None:
@@ -105,9 +125,31 @@ class Recorder(threading.Thread):
             stopping = self._stop_event.is_set()
             self.poll()
             if stopping:
+                self._control_lost()
                 self._close()
+                if self._journal is not None:
+                    with contextlib.suppress(OSError):
+                        self._journal.close()
                 return
             self._stop_event.wait(self.poll_s)
+
+    def _control_lost(self) -> None:
+        """The recorder stops with a run still open: its control process ended mid-run."""
+        if self._writer is None or self.error is not None:
+            return
+        fault = Fault.CONTROL_LOST.label
+        why = "the control process ended without ending the run (killed or crashed)"
+        t_ns = time.monotonic_ns()
+        t_s = (t_ns - self._run_start_ns) / 1e9
+        try:
+            for kind, name, detail in (
+                ("fault", fault, {"message": why}),
+                ("run", "end", {"fault": fault, "reason": why}),
+            ):
+                self._writer.write_event(t_ns, kind, name, source="daemon", detail=detail, t_s=t_s)
+                self._journal_line(t_ns, kind, name, "daemon", detail)
+        except OSError as exc:
+            self._fail(exc)
 
     # -- one poll ------------------------------------------------------------
     def poll(self) -> None:
@@ -122,6 +164,10 @@ class Recorder(threading.Thread):
         self._pending_events.extend(tuple(r) for r in ev.rows)
         if self.error is None:
             try:
+                self._journal_events(ev.rows)
+                for time_ns, text in self._new_notes:
+                    self._journal_line(time_ns, "note", "driver_error", "daemon", {"message": text})
+                self._new_notes = []
                 if self._stop_event.is_set():
                     self._write_events(upto_ns=float("inf"))
                 self._consume(block.rows)
@@ -131,6 +177,29 @@ class Recorder(threading.Thread):
             except OSError as exc:
                 self._fail(exc)
 
+    def _journal_events(self, rows: np.ndarray) -> None:
+        for row in rows:
+            kind, name, source, detail = describe_event(tuple(row), self.cfg)
+            self._journal_line(int(row[0]), kind, name, source, detail)
+        if rows.shape[0] and self._journal is not None:
+            self._journal.flush()
+
+    def _journal_line(
+        self, time_ns: int, kind: str, name: str, source: str, detail: dict[str, Any]
+    ) -> None:
+        if self._journal is None:
+            self.runs_dir.mkdir(parents=True, exist_ok=True)
+            self._journal = open(self.journal_path, "a", encoding="utf-8")  # noqa: SIM115
+        line = {
+            "utc": datetime.now(UTC).isoformat(timespec="milliseconds"),
+            "daemon_t_s": round((time_ns - self._started_ns) / 1e9, 6),
+            "kind": kind,
+            "name": name,
+            "source": source,
+            "detail": detail,
+        }
+        self._journal.write(json.dumps(line, default=str) + "\n")
+
     def _read_notes(self) -> None:
         if self.notes_in is None:
             return
@@ -138,6 +207,7 @@ class Recorder(threading.Thread):
             while self.notes_in.poll(0):
                 time_ns, text = self.notes_in.recv()
                 self._pending_notes.append((int(time_ns), str(text)))
+                self._new_notes.append((int(time_ns), str(text)))
                 if len(self.notes) < 100:
                     self.notes.append(str(text))
 
@@ -170,13 +240,13 @@ class Recorder(threading.Thread):
                 self._close()
 
     def _open(self, run_id: int) -> None:
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z"
-        path = self.runs_dir / f"{stamp}-{self.cfg.run.name}.mcap"
+        path = self.runs_dir / f"{_stamp()}-{self.cfg.run.name}.mcap"
         self._writer = RunWriter(path, self._config, flush_every_s=1e9)
         self._writer.write_metadata("daemon", {"run_id": str(run_id), "version": __version__})
         self._run_id = run_id
         self._run_start_ns = 0.0
         self.paths.append(path)
+        self._journal_line(time.monotonic_ns(), "recording", "open", "daemon", {"file": path.name})
         self._last_flush = time.monotonic()
         self._stats_rows = []
 
@@ -263,5 +333,7 @@ class Recorder(threading.Thread):
             return
         try:
             writer.close()
+            detail = {"file": writer.path.name}
+            self._journal_line(time.monotonic_ns(), "recording", "close", "daemon", detail)
         except OSError as exc:
             self._fail(exc)

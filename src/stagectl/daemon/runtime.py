@@ -1,8 +1,8 @@
 """The daemon's parts in its main process: shared memory, the control process,
 the recorder thread and the bridge, started and stopped as one.
 
-`stagectl serve` wraps this with signals and messages; the dashboard (issue
-#4) serves HTTP beside it; tests drive it directly.
+`stagectl serve` wraps this with signals and messages; the web layer serves
+HTTP and the dashboard beside it; tests drive it directly.
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBloc
 RING_SECONDS = 10.0
 EVENT_CAPACITY = 4096
 START_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 8.0
+#: After the control process's own stop timeout (daemon.stop_timeout_s, when it stops
+#: the stage where it is), how long it may take to close the driver and exit.
+EXIT_GRACE_S = 2.0
 
 
 class DaemonRuntime:
@@ -72,6 +74,8 @@ class DaemonRuntime:
         )
         self.final: dict[str, Any] = {}
         self._stopped = False
+        #: how long a shutdown may take before the control process is killed
+        self.stop_timeout_s = cfg.daemon.stop_timeout_s + EXIT_GRACE_S
 
     def _health(self) -> dict[str, float]:
         names = self.bridge.health_fields
@@ -116,10 +120,12 @@ class DaemonRuntime:
         self._stopped = True
         if self.process.is_alive():
             self.bridge.shutdown(Source.DAEMON)
-            self.process.join(STOP_TIMEOUT_S)
+            self.process.join(self.stop_timeout_s)
         if self.process.is_alive():
-            self.say("error: the control process did not stop in time; terminating it")
-            self.process.terminate()
+            # It ignores SIGTERM (its shutdown is ours to order), so this is SIGKILL:
+            # the drive's own watchdog, or the simulator's end, is what stops the stage.
+            self.say("error: the control process did not stop in time; killing it")
+            self.process.kill()
             self.process.join(2.0)
         with contextlib.suppress(EOFError, OSError):
             while self._replies.poll(0.2):

@@ -1,39 +1,40 @@
-"""`stagectl serve`: start the control process, record, and stop cleanly.
+"""`stagectl serve`: claim the daemon's resources, start the control process, record,
+and stop within a bounded time.
 
-The main process owns the shared memory, the recorder thread and the bridge
-(and, with issue #4, the web server). The control process owns the driver and
-the clock. SIGINT/SIGTERM ask for a shutdown: the stage retracts, the log is
-finished, and the exit status is 0. If the control process dies, the stage's
-own safe stop (the driver's close in that process, or the drive's watchdog on
-hardware) is what remains; the exit status then says so.
+The main process owns the shared memory, the recorder thread, the bridge and
+the web server. The control process owns the driver and the clock.
+SIGINT/SIGTERM ask for a shutdown: the stage retracts to the safe height, the
+log is finished, and the exit status is 0. If the retract cannot finish within
+``daemon.stop_timeout_s``, the stage stops where it is, the log says so and
+the exit status is 1; a control process that does not exit after that is
+killed. If the control process dies, the stage's own safe stop (the driver's
+close in that process, or the drive's watchdog on hardware) is what remains;
+the recording and the exit status say so.
 """
 
 from __future__ import annotations
 
-import fcntl
-import hashlib
 import os
 import signal
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import Any
+
+from pydantic import ValidationError
 
 from stagectl.config import ConfigError, RunConfig, load_config, parse_config
+from stagectl.config.schema import WebSection
 from stagectl.core.run_state import RunState
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
-from stagectl.daemon.runtime import STOP_TIMEOUT_S, DaemonRuntime
+from stagectl.daemon.resources import ResourceBusy, ResourceError, claim
+from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.hardware.interface import DriverError
 from stagectl.hardware.registry import preflight
-
-
-class AlreadyRunning(Exception):  # noqa: N818
-    pass
 
 
 def embedded_default() -> RunConfig:
@@ -43,24 +44,13 @@ def embedded_default() -> RunConfig:
     return parse_config(tomllib.loads(text), "embedded default (stagectl/defaults/sim.toml)")
 
 
-def _lock(identity: str) -> IO[str]:
-    digest = hashlib.sha256(identity.encode()).hexdigest()[:16]
-    path = Path(tempfile.gettempdir()) / f"stagectl-{digest}.lock"
-    fh = open(path, "a+")  # noqa: SIM115 - held for the daemon's life
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        fh.seek(0)
-        other = fh.read().strip() or "?"
-        fh.close()
-        raise AlreadyRunning(
-            f"another `stagectl serve` (pid {other}) is already running on {identity}"
-        ) from None
-    fh.seek(0)
-    fh.truncate()
-    fh.write(str(os.getpid()))
-    fh.flush()
-    return fh
+def with_ports(cfg: RunConfig, port: int | None, api_port: int | None) -> RunConfig:
+    """The config with the command line's ports (``--port``, ``--api-port``) in ``[web]``."""
+    update = {k: v for k, v in (("port", port), ("api_port", api_port)) if v is not None}
+    if not update:
+        return cfg
+    web = WebSection.model_validate({**cfg.web.model_dump(), **update})
+    return cfg.model_copy(update={"web": web})
 
 
 def _check_runs_dir(folder: Path) -> None:
@@ -83,22 +73,33 @@ Attach = Callable[[DaemonRuntime], Callable[[], None]]
 
 
 def serve(
-    config_path: str | None, say: Callable[[str], None] = _say, attach: Attach | None = None
+    config_path: str | None,
+    say: Callable[[str], None] = _say,
+    attach: Attach | None = None,
+    ports: tuple[int | None, int | None] = (None, None),
 ) -> int:
     """Run the daemon until a signal; ``attach`` adds a front end (the web layer)."""
+    source = "command line" if config_path is None else config_path
     if config_path is None:
         cfg = embedded_default()
-        identity = "the embedded default config"
     else:
         cfg = load_config(config_path)
-        identity = str(Path(config_path).resolve())
         try:
             preflight(cfg)  # device descriptions and bus load: bad input, not a failed start
         except DriverError as exc:
             raise ConfigError(f"{config_path}: {exc}") from None
+    try:
+        cfg = with_ports(cfg, *ports)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise ConfigError(f"{source}: web: {first.get('msg', 'invalid')}") from None
     runs_dir = Path(cfg.daemon.runs_dir)
     _check_runs_dir(runs_dir)
-    lock = _lock(identity)
+    try:
+        # before anything starts: a second daemon must not move the stage or record
+        lock = claim(cfg)
+    except ResourceError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
     # A file-size limit makes writes fail with an OSError instead of killing us.
     if hasattr(signal, "SIGXFSZ"):
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
@@ -129,7 +130,7 @@ def serve(
             detach = attach(runtime)
         if cfg.daemon.autostart:
             say(f"starting recipe {cfg.run.name} (daemon.autostart)")
-        exit_code = _supervise(runtime.process, bridge, say)
+        exit_code = _supervise(runtime.process, bridge, say, runtime.stop_timeout_s)
     except Exception as exc:  # noqa: BLE001 - whatever failed, stop the stage first
         say(f"error: {type(exc).__name__}: {exc}")
         exit_code = 1
@@ -150,12 +151,20 @@ def serve(
         if runtime.final.get("ok") is False:
             say(f"error: control process: {runtime.final.get('error')}")
             exit_code = exit_code or 1
+        if Fault.STOP_TIMEOUT.label in faults:
+            say(
+                f"error: the retract did not finish within daemon.stop_timeout_s ="
+                f" {cfg.daemon.stop_timeout_s:g} s: the stage stopped where it is"
+            )
+            exit_code = exit_code or 1
         say(f"stopped{': faults ' + ', '.join(faults) if faults else ''}")
-        lock.close()
+        lock.release()
     return exit_code
 
 
-def _supervise(proc: Any, bridge: StageBridge, say: Callable[[str], None]) -> int:
+def _supervise(
+    proc: Any, bridge: StageBridge, say: Callable[[str], None], stop_timeout_s: float
+) -> int:
     """Wait for the control process; report faults as they appear."""
     reported: str | None = None
     stop_asked_at: float | None = None
@@ -174,7 +183,7 @@ def _supervise(proc: Any, bridge: StageBridge, say: Callable[[str], None]) -> in
         reported = name
         if bridge.shutting_down:
             stop_asked_at = stop_asked_at or time.monotonic()
-            if time.monotonic() - stop_asked_at > STOP_TIMEOUT_S:
+            if time.monotonic() - stop_asked_at > stop_timeout_s:
                 say("error: the control process did not stop in time")
                 return 1
     if proc.exitcode != 0:
@@ -183,9 +192,13 @@ def _supervise(proc: Any, bridge: StageBridge, say: Callable[[str], None]) -> in
     return 0
 
 
-def main(config_path: str | None, attach: Attach | None = None) -> int:
+def main(
+    config_path: str | None,
+    attach: Attach | None = None,
+    ports: tuple[int | None, int | None] = (None, None),
+) -> int:
     try:
-        return serve(config_path, attach=attach)
-    except AlreadyRunning as exc:
+        return serve(config_path, attach=attach, ports=ports)
+    except ResourceBusy as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

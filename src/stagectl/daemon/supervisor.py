@@ -6,10 +6,12 @@ timed loop owns the driver and the clock; the supervisor never touches either,
 so every state and every fault is testable without processes or hardware.
 
 States (RunState): IDLE → ARMED → APPROACH → IN_CONTACT → RETRACT → DONE;
-PAUSED holds force with the stage clock and the feed stopped; FAULT and ESTOP
-are reachable from every state. A fault latches its name; the stage retracts
-to the configured safe position (or, where the axis cannot be trusted, stops
-where it is) and the run ends.
+PAUSED holds force with the stage clock and the feed stopped; MOVING is an
+operator's move between runs; FAULT and ESTOP are reachable from every state.
+ARMED, RETRACT and MOVING run positioning moves (motion.py): safe height
+first, then X, then a guarded descent, each with a timeout. A fault latches
+its name; the stage retracts to the safe height (or, where the axis cannot be
+trusted, stops where it is) and the run ends.
 """
 
 from __future__ import annotations
@@ -26,9 +28,28 @@ from stagectl.core.controller import (
     initial_controller,
 )
 from stagectl.core.ilc import ilc_memory
-from stagectl.core.run_state import CONTROLLING, STARTABLE, RunState
+from stagectl.core.run_state import CONTROLLING, RunState
 from stagectl.core.schedule import stage_at, stage_settings
-from stagectl.daemon.events import STOP_IN_PLACE, EventKind, Fault, Op, RunEvent, Source
+from stagectl.daemon.commands import Command, Situation, move_target_mm, reject_reason
+from stagectl.daemon.events import (
+    MOVE_OPS,
+    STOP_IN_PLACE,
+    Axis,
+    EventKind,
+    Fault,
+    Op,
+    RunEvent,
+    Source,
+)
+from stagectl.daemon.motion import (
+    ARRIVED_TOLERANCE_MM,
+    FEED_ARRIVED_MM,
+    Leg,
+    MotionLimits,
+    Move,
+    MoveEnd,
+    path,
+)
 from stagectl.hardware.interface import StageCommand, StageReading, fault_class
 
 _BACKEND_FAULTS = {
@@ -39,15 +60,10 @@ _BACKEND_FAULTS = {
 }
 _BACKEND_FAULT_SET = frozenset(_BACKEND_FAULTS.values())
 
-ARRIVED_MM = 1e-4  # positioning moves end within 0.1 µm (the command)
-ARRIVED_TOLERANCE_MM = 5e-3  # and the axis within 5 µm (it may be in contact, under load)
-
-
-class Command(NamedTuple):
-    op: Op
-    source: Source = Source.API
-    stage: int = -1
-    value: float = 0.0  # f_d for SET_FORCE, 0/1 for SET_ILC, generator index, ...
+AT_START_MM = 1e-4  # a run begins where the tool is if its command is this close to the start
+#: After a Reset the drives are enabled again at the end of that tick; a reading up to
+#: this long after may still carry the old fault (it predates the reset, or a stale PDO).
+REENABLE_GRACE_NS = 250_000_000
 
 
 class Event(NamedTuple):
@@ -65,41 +81,6 @@ class TickOutput(NamedTuple):
     reactivate: bool  # reset the driver's fault and enable it again, holding position
 
 
-def reject_reason(
-    cmd: Command, state: RunState, stages: int, force_max_n: float, shutting_down: bool
-) -> str | None:
-    """Why ``cmd`` is invalid in ``state``; None if it is valid.
-
-    The bridge asks this before sending (to answer 409 at once), and the
-    supervisor asks again when the command arrives (the final word).
-    """
-    s = state
-    op = cmd.op
-    if op in (Op.SET_ILC, Op.SET_GENERATOR, Op.SET_FORCE):
-        if not 0 <= cmd.stage < stages:
-            return f"stage {cmd.stage} does not exist (the recipe has {stages})"
-        if s in (RunState.FAULT, RunState.ESTOP, RunState.RETRACT):
-            return f"stage settings cannot change during {s.name}"
-        if op is Op.SET_FORCE and not (0 < cmd.value <= force_max_n):
-            return f"f_d must be in (0, {force_max_n:g}] N (safety.force_max_n)"
-        if op is Op.SET_GENERATOR and int(cmd.value) not in (0, 1):
-            return "generator must be 0 (fixed) or 1 (adaptive)"
-        return None
-    running = s in CONTROLLING or s is RunState.ARMED
-    checks = {
-        Op.START: (s in STARTABLE and not shutting_down, "a run starts only from IDLE or DONE"),
-        Op.PAUSE: (s in (RunState.APPROACH, RunState.IN_CONTACT), "nothing to pause"),
-        Op.RESUME: (s is RunState.PAUSED, "not paused"),
-        Op.STOP: (running, "no run in progress"),
-        Op.RESET: (s in (RunState.FAULT, RunState.ESTOP), "no fault to reset"),
-        Op.ESTOP: (True, ""),
-        Op.SHUTDOWN: (True, ""),
-        Op.INJECT: (True, ""),
-    }
-    ok, why = checks[op]
-    return None if ok else f"{why} (state {s.name})"
-
-
 class Supervisor:
     def __init__(self, cfg: RunConfig) -> None:
         self.cfg = cfg
@@ -109,6 +90,7 @@ class Supervisor:
         sf = cfg.safety
         self.contact_lost_ticks = max(1, round(sf.contact_lost_s * cfg.run.rate_hz))
         self.retract_step_mm = sf.retract_velocity_mm_per_s * self.period_s
+        self.limits = MotionLimits.from_config(cfg)
         self.state = RunState.IDLE
         self.fault = Fault.NONE
         self.faults_seen: list[Fault] = []
@@ -120,7 +102,10 @@ class Supervisor:
         self.run_active = False
         self.run_id = 0
         self.finished = False  # shutdown completed: the loop may exit
+        self.move: Move | None = None  # the positioning move of ARMED, RETRACT or MOVING
         self._shutdown = False
+        self._shutdown_deadline_ns = 0
+        self._stop_in_place = False  # a fault after which the axes must not move, until reset
         self._hold_mm: float | None = None
         self._command_mm = math.nan
         self._velocity = 0.0
@@ -128,16 +113,21 @@ class Supervisor:
         self._stale_ticks = 0
         self._lost_ticks = 0
         self._time_ns = 0
+        self._reading: StageReading | None = None
         self._reactivate = False
+        self._reset_ns: int | None = None  # when the drives were last enabled again
         self.ctrl: ControllerState = initial_controller(self.params, first_settings(cfg))
         self.memory = ilc_memory(self.params.ilc)
 
     # -- commands ----------------------------------------------------------
+    def situation(self) -> Situation:
+        r = self._reading
+        x, f = (math.nan, math.nan) if r is None else (r.feed_position_mm, r.force_n)
+        return Situation(self.state, self._shutdown, self._command_mm, x, f)
+
     def reject_reason(self, cmd: Command) -> str | None:
         """Why ``cmd`` is invalid now, or None if it will be applied at the next tick."""
-        return reject_reason(
-            cmd, self.state, len(self.cfg.stages), self.cfg.safety.force_max_n, self._shutdown
-        )
+        return reject_reason(cmd, self.cfg, self.situation())
 
     def submit(self, cmd: Command) -> None:
         self.pending.append(cmd)
@@ -175,44 +165,97 @@ class Supervisor:
         elif op is Op.RESUME:
             self._set_state(RunState.IN_CONTACT if self.ctrl.in_contact else RunState.APPROACH)
         elif op is Op.STOP:
-            self._set_state(RunState.RETRACT)
+            self._stop()
         elif op is Op.ESTOP:
             self._enter_estop()
         elif op is Op.RESET:
-            self.fault = Fault.NONE
-            self._reactivate = True
-            self._hold_mm = reading.position_mm
-            self._set_state(RunState.IDLE)
+            self._reset(reading)
         elif op is Op.SET_ILC:
             self.table.ilc[cmd.stage] = bool(cmd.value)
         elif op is Op.SET_GENERATOR:
             self.table.generator[cmd.stage] = int(cmd.value)
         elif op is Op.SET_FORCE:
             self.table.force_desired_n[cmd.stage] = float(cmd.value)
+        elif op in MOVE_OPS:
+            self._operator_move(cmd, reading)
         elif op is Op.SHUTDOWN:
             self._shutdown = True
-            if self.state in CONTROLLING or self.state is RunState.ARMED:
-                self._set_state(RunState.RETRACT)
+            self._shutdown_deadline_ns = self._time_ns + round(self.cfg.daemon.stop_timeout_s * 1e9)
+            self._stop()
+
+    def _begin_move(self, legs: list[Leg], reading: StageReading) -> None:
+        self.move = Move(
+            self.limits, legs, self._command_mm, reading.feed_position_mm, self._time_ns
+        )
 
     def _start(self, reading: StageReading) -> None:
         cfg = self.cfg
-        self.ctrl = initial_controller(self.params, first_settings(cfg))
-        self.ctrl = self.ctrl._replace(
-            force_desired_n=float(self.table.force_desired_n[0]),
-            generator=int(self.table.generator[0]),
-        )
+        self._reset_controller()
         self.memory[:, :] = 0.0
         self.stage = 0
         self.stage_tick = 0
         self.tick_time_s = 0.0
         self._lost_ticks = 0
-        self._command_mm = reading.position_mm
         self._velocity = 0.0
         self.run_active = True
         self.run_id += 1
         self._emit(EventKind.RUN, RunEvent.START)
         self._emit(EventKind.STAGE, 0)
         self._set_state(RunState.ARMED)
+        z_goal, x_goal = cfg.run.start_position_mm, cfg.run.start_feed_position_mm
+        at_start = (
+            abs(self._command_mm - z_goal) < AT_START_MM
+            and abs(reading.position_mm - z_goal) < ARRIVED_TOLERANCE_MM
+            and abs(reading.feed_position_mm - x_goal) < FEED_ARRIVED_MM
+        )
+        in_contact = reading.force_n > cfg.run.contact_threshold_n
+        here_mm, x_mm = self._command_mm, reading.feed_position_mm
+        near = z_goal - self.limits.clearance_mm  # the recipe's start is near the plate
+        legs = (
+            [] if at_start else path(self.limits, here_mm, x_mm, z_goal, x_goal, in_contact, near)
+        )
+        self._begin_move(legs, reading)
+
+    def _reset_controller(self, start_mm: float | None = None) -> None:
+        """A fresh controller for stage 1 as the operator has it now, the tool at ``start_mm``."""
+        settings = stage_settings(self.table, 0)
+        self.ctrl = initial_controller(self.params, settings, start_mm)
+
+    def _stop(self) -> None:
+        """STOP (and a shutdown): a run retracts; an operator's move halts where it is."""
+        if self.state in CONTROLLING or self.state is RunState.ARMED:
+            self._set_state(RunState.RETRACT)
+            legs = path(self.limits, self._command_mm, math.nan, self.limits.safe_z_mm, None)
+            assert self._reading is not None
+            self._begin_move(legs, self._reading)
+        elif self.state is RunState.MOVING:
+            self.move = None
+            self._set_state(RunState.IDLE)
+
+    def _reset(self, reading: StageReading) -> None:
+        """Clear the fault, enable the drives again, and lift the tool clear if it is below."""
+        self.fault = Fault.NONE
+        self._stop_in_place = False
+        self._reactivate = True
+        self._reset_ns = self._time_ns
+        self._hold_mm = self._command_mm = reading.position_mm  # the drives hold where they are
+        if reading.position_mm > self.limits.safe_z_mm + ARRIVED_TOLERANCE_MM:
+            self._set_state(RunState.MOVING)
+            self._begin_move([Leg(Axis.Z, self.limits.safe_z_mm, False)], reading)
+        else:
+            self._set_state(RunState.IDLE)
+
+    def _operator_move(self, cmd: Command, reading: StageReading) -> None:
+        lim = self.limits
+        target = move_target_mm(cmd, self.situation())
+        if cmd.op is Op.LIFT:
+            legs = path(lim, self._command_mm, reading.feed_position_mm, lim.safe_z_mm, None)
+        elif MOVE_OPS[cmd.op] is Axis.Z:
+            legs = path(lim, self._command_mm, reading.feed_position_mm, target, None)
+        else:
+            legs = path(lim, self._command_mm, reading.feed_position_mm, None, target)
+        self._set_state(RunState.MOVING)
+        self._begin_move(legs, reading)
 
     def _end_run(self) -> None:
         if self.run_active:
@@ -220,6 +263,7 @@ class Supervisor:
             self._emit(EventKind.RUN, RunEvent.END, float(self.fault))
 
     def _enter_estop(self) -> None:
+        self.move = None
         self._set_state(RunState.ESTOP)
         self._end_run()
 
@@ -227,12 +271,16 @@ class Supervisor:
         """Latch a fault (from a check here, or from the loop: overrun, recording, driver).
 
         ``code`` is the backend's own fault code (a CiA 301 EMCY code on CAN), kept
-        in the event so the log says what the drive said, not only our name for it.
+        in the event so the log says what the drive said, not only our name for it;
+        for a move's faults it is the axis (1 + Axis).
         """
+        if fault in STOP_IN_PLACE or fault is Fault.STOP_TIMEOUT:
+            self._stop_in_place = True
         if fault in self.faults_seen and self.state in (RunState.FAULT, RunState.ESTOP):
             return
         self.faults_seen.append(fault)
         self._emit(EventKind.FAULT, fault, code)
+        self.move = None
         if self.state is RunState.ESTOP:
             return
         if self.fault is Fault.NONE:
@@ -251,13 +299,20 @@ class Supervisor:
             self._last_sample = r.force_sample
         if self._stale_ticks >= sf.sensor_timeout_ticks:
             return Fault.SENSOR_TIMEOUT
-        if not math.isfinite(r.force_n) or not math.isfinite(r.position_mm):
+        finite = math.isfinite(r.force_n) and math.isfinite(r.position_mm)
+        if not finite or not math.isfinite(r.feed_position_mm):
             return Fault.SENSOR_INVALID
         if r.force_n > sf.force_max_n:
             return Fault.FORCE_LIMIT
         if not sf.position_min_mm <= r.position_mm <= sf.position_max_mm:
             return Fault.POSITION_LIMIT
-        moving = self.state in CONTROLLING or self.state in (RunState.ARMED, RunState.RETRACT)
+        if not sf.feed_position_min_mm <= r.feed_position_mm <= sf.feed_position_max_mm:
+            return Fault.POSITION_LIMIT
+        moving = self.state in CONTROLLING or self.state in (
+            RunState.ARMED,
+            RunState.RETRACT,
+            RunState.MOVING,
+        )
         if moving and abs(self._command_mm - r.position_mm) > sf.tracking_error_max_mm:
             return Fault.TRACKING_ERROR
         if overrun_streak > sf.overrun_streak_max:
@@ -280,32 +335,44 @@ class Supervisor:
     # -- the tick ----------------------------------------------------------
     def step(self, r: StageReading, overrun_streak: int = 0) -> TickOutput:
         self._time_ns = r.time_ns
+        self._reading = r
         if self._hold_mm is None:
             self._hold_mm = r.position_mm
             self._command_mm = r.position_mm
         for cmd in self.pending:
             self._apply(cmd, r)
         self.pending.clear()
+        waking = self._reset_ns is not None and r.time_ns - self._reset_ns < REENABLE_GRACE_NS
         if self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
             found = self._check(r, overrun_streak)
+            if found in _BACKEND_FAULT_SET and waking:
+                return self._hold(r, reactivate=self._take_reactivate())  # the drives wake up
             if found is not Fault.NONE:
                 self.raise_fault(found, r.drive_fault if found in _BACKEND_FAULT_SET else 0)
         else:
-            self._check(r, 0)  # keep the sensor watchdog's bookkeeping current
-        reactivate, self._reactivate = self._reactivate, False
+            found = self._check(r, 0)  # keep the sensor watchdog's bookkeeping current
+            if self.state is RunState.ESTOP and found in STOP_IN_PLACE:
+                self.raise_fault(found, r.drive_fault)  # a lifting E-stop must not go on
+        if self._shutdown and not self.finished and self._time_ns > self._shutdown_deadline_ns:
+            self.raise_fault(Fault.STOP_TIMEOUT)  # the retract did not finish: stop in place
+        reactivate = self._take_reactivate()
         feed = 0.0
         target = self._hold_mm
+        if self.state is RunState.ARMED:
+            target, feed = self._arm(r)
         s = self.state
-        if s is RunState.ARMED:
-            target = self._approach_start(r)
-            s = self.state
         if s in CONTROLLING:
             target, feed = self._control(r)
-        elif s in (RunState.RETRACT, RunState.FAULT):
+        elif s is RunState.RETRACT:
+            target = self._retract_run(r)
+        elif s is RunState.MOVING:
+            target, feed = self._moving(r)
+        elif s is RunState.FAULT or (s is RunState.ESTOP and self.cfg.safety.estop == "lift"):
             target = self._retract()
-        if s is RunState.ESTOP or (s is RunState.FAULT and self.fault in STOP_IN_PLACE):
+        if self._stop_in_place or (s is RunState.ESTOP and self.cfg.safety.estop == "hold"):
             self._end_run()
             self._finish_if_shutting_down()
+            self._hold_mm = self._command_mm = r.position_mm
             return TickOutput(StageCommand(r.position_mm, 0.0), True, reactivate)
         v = (target - self._command_mm) / self.period_s
         self._velocity, self._command_mm = v, target
@@ -313,26 +380,63 @@ class Supervisor:
         self._finish_if_shutting_down()
         return TickOutput(StageCommand(target, feed), False, reactivate)
 
+    def _take_reactivate(self) -> bool:
+        reactivate, self._reactivate = self._reactivate, False
+        return reactivate
+
+    def _hold(self, r: StageReading, reactivate: bool) -> TickOutput:
+        """Hold the command where it is this tick (nothing moves, nothing is judged)."""
+        self._velocity = 0.0
+        return TickOutput(StageCommand(self._command_mm, 0.0), False, reactivate)
+
     def _finish_if_shutting_down(self) -> None:
-        if self._shutdown and not self.run_active:
+        if self._shutdown and not self.run_active and self.state is not RunState.MOVING:
             self.finished = True
 
-    def _approach_start(self, r: StageReading) -> float:
-        """ARMED: position to the recipe's start point, then begin the first stage."""
-        goal = self.cfg.run.start_position_mm
-        here = self._command_mm
-        if abs(here - goal) < ARRIVED_MM and abs(r.position_mm - goal) < ARRIVED_TOLERANCE_MM:
+    def _move_step(self, r: StageReading) -> tuple[float, float, MoveEnd]:
+        assert self.move is not None
+        move = self.move
+        z, feed = move.step(r.time_ns, r.force_n, r.position_mm, r.feed_position_mm)
+        if move.ended is MoveEnd.TIMEOUT:
+            self.raise_fault(Fault.MOVE_TIMEOUT, 1 + move.axis)
+        elif move.ended is MoveEnd.COLLISION:
+            self.raise_fault(Fault.UNEXPECTED_CONTACT, 1 + move.axis)
+        return z, feed, move.ended
+
+    def _arm(self, r: StageReading) -> tuple[float, float]:
+        """ARMED: the move to the start point; where it ends, the first stage begins."""
+        z, feed, ended = self._move_step(r)
+        if ended in (MoveEnd.ARRIVED, MoveEnd.CONTACT):
+            self.move = None
+            self._reset_controller(z)  # the controller takes over where the tool is
             self._set_state(RunState.APPROACH)
-            return here
-        step = self.retract_step_mm
-        return here + min(max(goal - here, -step), step)
+        return z, feed
+
+    def _moving(self, r: StageReading) -> tuple[float, float]:
+        """MOVING: an operator's move; at its end the stage is IDLE."""
+        z, feed, ended = self._move_step(r)
+        if ended is MoveEnd.CONTACT:
+            self._emit(EventKind.CONTACT, 1, r.force_n)
+        if ended in (MoveEnd.ARRIVED, MoveEnd.CONTACT):
+            self.move = None
+            self._set_state(RunState.IDLE)
+        return z, feed
+
+    def _retract_run(self, r: StageReading) -> float:
+        """RETRACT: the run's end, a stop or a shutdown: up to the safe height, then DONE."""
+        z, _, ended = self._move_step(r)
+        if ended is MoveEnd.ARRIVED:
+            self.move = None
+            self._set_state(RunState.DONE)
+            self._end_run()
+        return z
 
     def _control(self, r: StageReading) -> tuple[float, float]:
         sched = self.table
         paused = self.state is RunState.PAUSED
         if self.stage_tick >= int(sched.end_tick[-1]):
-            self._set_state(RunState.RETRACT)
-            return self._retract(), 0.0
+            self._stop()
+            return self._command_mm, 0.0
         stage = stage_at(sched, self.stage, self.stage_tick)
         if stage != self.stage:
             self.stage = stage
@@ -371,13 +475,11 @@ class Supervisor:
         return x_c, 0.0 if paused else float(sched.feed_velocity_mm_per_s[stage])
 
     def _retract(self) -> float:
-        goal = self.cfg.safety.retract_position_mm
+        """FAULT, and a lifting E-stop: the command ramps to the safe height; the run ends there."""
+        goal = self.limits.safe_z_mm
         here = self._command_mm
         step = self.retract_step_mm
-        nxt = here + min(max(goal - here, -step), step)
-        if abs(goal - nxt) < ARRIVED_MM:
-            nxt = goal
-            if self.state is RunState.RETRACT:
-                self._set_state(RunState.DONE)
+        nxt = goal if abs(goal - here) <= step else here + math.copysign(step, goal - here)
+        if nxt == goal:
             self._end_run()
         return nxt

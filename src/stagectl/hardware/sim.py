@@ -1,4 +1,4 @@
-"""The simulated backend: issue #2's stage physics, advanced in real time.
+"""The simulated backend: the stage physics, advanced in real time.
 
 ``read(t)`` first advances the physics to time t with the last target held
 (one control period per elapsed tick, so a stalled loop finds the stage has
@@ -8,7 +8,8 @@ a run without disturbances gives the same numbers as ``stagectl sim``.
 
 Fault injection (config ``[[sim.faults]]`` or :meth:`inject`): sensor
 dropout (the sample number stops advancing), sensor NaN, a force spike, a
-latched drive fault, a stiffness step, and a loop stall (read blocks).
+latched drive fault, a stiffness step, a loop stall (read blocks), and an
+axis stall (the Z drive stops following its target).
 Contact loss comes from the environment's plate edges.
 """
 
@@ -74,6 +75,7 @@ class SimDriver(Driver):
         self._drive_fault = 0
         self._last_force = 0.0
         self._last_sample = -1
+        self._z_stalled = False
 
     # -- lifecycle -------------------------------------------------------
     def _configure(self) -> None:
@@ -126,6 +128,10 @@ class SimDriver(Driver):
         if self._active("drive_fault", now_s) is not None:
             self._drive_fault = DRIVE_FAULT_INJECTED  # latched, as drives do
             self.safe_stop()
+        stalled = self._active("axis_stall", now_s) is not None
+        if stalled:
+            self._target_mm = float(self._rig.state.z.position_mm)  # it holds where it is
+        self._z_stalled = stalled
         self._advance_to(time_ns)
         st = self._rig.state
         force, sample = self._rig.sense()
@@ -152,7 +158,8 @@ class SimDriver(Driver):
     def _write(self, time_ns: int, command: StageCommand) -> None:
         if self._drive_fault:
             return
-        self._target_mm = float(command.z_target_mm)
+        if not self._z_stalled:
+            self._target_mm = float(command.z_target_mm)
         self._feed_mm_per_s = float(command.feed_velocity_mm_per_s)
 
     # -- status and injection ---------------------------------------------

@@ -22,6 +22,7 @@ from stagectl.config.build import (
     controller_params,
     first_settings,
     schedule,
+    sensor_noise,
     stage_params,
 )
 from stagectl.core.controller import initial_controller
@@ -81,8 +82,7 @@ def simulate(
     ss = stage_at_rest(sp, cfg.run.start_position_mm)
     ring = force_ring(sp.sensor)
     memory = ilc_memory(cp.ilc)
-    samples = total * sp.servo.substeps // sp.sensor.period_substeps + 2
-    noise = np.random.default_rng(cfg.run.seed).standard_normal(samples)
+    noise = sensor_noise(cfg)
     loop = run_ticks if compiled else run_ticks_interpreted
     block = max(1, round(block_s * cfg.run.rate_hz))
     buffer = np.empty((block, len(SIGNALS)))

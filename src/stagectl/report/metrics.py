@@ -1,6 +1,6 @@
 """Per-stage force-tracking metrics of a recorded run.
 
-The JSON keys produced here are a public interface (issue #2): keep them
+The JSON keys produced here are a public interface: keep them
 stable, add new ones rather than renaming.
 
 Definitions, per stage, with f the measured force and f_d the stage's target:

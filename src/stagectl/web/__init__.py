@@ -1,4 +1,4 @@
-"""The web layer: HTTP API (and, with issue #4, the viser dashboard).
+"""The web layer: the HTTP API and the viser dashboard, over the bridge only.
 
 It reaches control only through :class:`stagectl.daemon.bridge.StageBridge`.
 """

@@ -54,6 +54,19 @@ class ForceBody(_Body):
     force_desired_n: Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class JogBody(_Body):
+    axis: Literal["z", "x"]
+    step_mm: Finite  # +Z is towards the plate (guarded)
+
+
+class MoveBody(_Body):
+    axis: Literal["z", "x"]
+    position_mm: Finite
+
+
 class Ok(BaseModel):
     ok: bool = True
     state: str
@@ -151,6 +164,21 @@ def create_app(bridge: StageBridge, runs_dir: Path, token: str) -> FastAPI:
     @app.post("/api/reset", dependencies=write)
     def reset(caller: Caller) -> Ok:
         return run(bridge.reset_fault, source=caller)
+
+    @app.post("/api/lift", dependencies=write)
+    def lift(caller: Caller) -> Ok:
+        """The tool up to the safe height (safety.retract_position_mm); between runs only."""
+        return run(bridge.lift, source=caller)
+
+    @app.post("/api/jog", dependencies=write)
+    def jog(body: JogBody, caller: Caller) -> Ok:
+        """Move one axis by a step; X travels at the safe height, Z down is guarded."""
+        return run(bridge.jog, body.axis, body.step_mm, source=caller)
+
+    @app.post("/api/move", dependencies=write)
+    def move(body: MoveBody, caller: Caller) -> Ok:
+        """Move one axis to a position, within the soft limits; between runs only."""
+        return run(bridge.move_to, body.axis, body.position_mm, source=caller)
 
     @app.post("/api/stages/{index}/ilc", dependencies=write)
     def set_ilc(index: int, body: IlcBody, caller: Caller) -> Ok:

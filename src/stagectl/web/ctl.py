@@ -17,7 +17,7 @@ from typing import Any
 from stagectl.daemon.bridge import GENERATOR_CHOICES
 
 DEFAULT_URL = "http://127.0.0.1:8081"
-SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset")
+SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset", "lift")
 
 
 class CtlError(Exception):
@@ -42,9 +42,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "resume": "resume a paused run",
         "stop": "stop the run: retract",
         "estop": "emergency stop",
-        "reset": "reset a latched fault or e-stop",
+        "reset": "reset a latched fault or e-stop (the tool lifts clear)",
     }
-    for name in SIMPLE:
+    for name in SIMPLE[:-1]:
         actions.add_parser(name, help=helps[name])
     ilc = actions.add_parser("ilc", help="switch ILC of a stage")
     ilc.add_argument("stage", type=int, help="stage number, from 1")
@@ -55,6 +55,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     force = actions.add_parser("force", help="set a stage's desired force f_d in N")
     force.add_argument("stage", type=int)
     force.add_argument("value", type=float)
+    actions.add_parser("lift", help="lift the tool to the safe height (between runs)")
+    jog = actions.add_parser(
+        "jog", help="move an axis by a step in mm (+z is towards the plate, guarded)"
+    )
+    jog.add_argument("axis", choices=("z", "x"))
+    jog.add_argument("value", type=float, help="step in mm")
+    move = actions.add_parser("move", help="move an axis to a position in mm (between runs)")
+    move.add_argument("axis", choices=("z", "x"))
+    move.add_argument("value", type=float, help="position in mm")
     return ctl
 
 
@@ -67,12 +76,19 @@ def request(args: argparse.Namespace) -> dict[str, Any]:
         method, path, body = "GET", "/api/status", None
     elif args.action in SIMPLE:
         method, path, body = "POST", f"/api/{args.action}", None
+    elif args.action in ("jog", "move"):
+        distance = "step_mm" if args.action == "jog" else "position_mm"
+        method, path = "POST", f"/api/{args.action}"
+        body = {"axis": args.axis, distance: args.value}
     else:
         path = f"/api/stages/{args.stage - 1}/{args.action}"
         key = {"ilc": "enabled", "generator": "generator", "force": "force_desired_n"}
         value = args.value == "on" if args.action == "ilc" else args.value
         method, body = "POST", {key[args.action]: value}
-    data = None if body is None else json.dumps(body).encode()
+    try:
+        data = None if body is None else json.dumps(body, allow_nan=False).encode()
+    except ValueError:
+        raise CtlError("the value must be a finite number") from None
     if data is not None:
         headers["Content-Type"] = "application/json"
     req = urllib.request.Request(args.url + path, data=data, headers=headers, method=method)

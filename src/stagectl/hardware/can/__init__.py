@@ -1,4 +1,4 @@
-"""The CAN backend: CiA 301/402 servo drives and a CAN force sensor (issue #5).
+"""The CAN backend: CiA 301/402 servo drives and a CAN force sensor.
 
 - :mod:`.eds` reads a drive's EDS/DCF and says whether it holds what the backend needs;
 - :mod:`.busload` computes the bus load of one control cycle, worst-case stuffing included;

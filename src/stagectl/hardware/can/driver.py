@@ -186,7 +186,7 @@ class CanDriver(Driver):
         self._sensor: ForceSensor = make_sensor(network, c.sensor, sensor_od(self._cfg))
         sf = self._cfg.safety
         self._z.configure((sf.position_min_mm, sf.position_max_mm))
-        self._x.configure((-1e4, 1e4))  # the feed's travel is the plate's; the drive knows it
+        self._x.configure((sf.feed_position_min_mm, sf.feed_position_max_mm))
         self._sensor.configure()
 
     def _activate(self) -> None:

@@ -1,4 +1,4 @@
-"""Does a servo drive's EDS/DCF hold what the CiA 402 CAN backend needs? (issue #4)
+"""Does a servo drive's EDS/DCF hold what the CiA 402 CAN backend needs?
 
 The backend runs the drive in CSP: controlword and target position in RPDO1, statusword and
 position actual in TPDO1 on every SYNC, the cycle through 0x60C2 and/or 0x1006, heartbeat,

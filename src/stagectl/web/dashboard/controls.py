@@ -17,6 +17,7 @@ from typing import Any, Protocol
 
 import viser
 
+from stagectl.config.schema import INJECTION_VALUES
 from stagectl.daemon.bridge import GENERATOR_CHOICES, CommandRejected
 from stagectl.daemon.events import Source
 from stagectl.web.dashboard.displays import (
@@ -43,6 +44,8 @@ class Actions(Protocol):
     def set_generator(self, stage: int, generator: str, source: Source = ...) -> None: ...
     def set_force(self, stage: int, force_desired_n: float, source: Source = ...) -> None: ...
     def inject(self, kind: str, source: Source = ..., **params: float) -> None: ...
+    def lift(self, source: Source = ...) -> None: ...
+    def jog(self, axis: str, step_mm: float, source: Source = ...) -> None: ...
 
 
 RUN_OPS: dict[str, Callable[[Actions], None]] = {
@@ -109,6 +112,25 @@ class ClientControls:
                     button.on_click(self._guarded(self._run_cb(label)))
                     self.buttons.append(button)
                 self.message = gui.add_markdown("")
+            with gui.add_folder("Jog (between runs)", order=3.5, expand_by_default=False):
+                self.z_step = gui.add_number("Z step mm", 0.01, min=0.0001, step=0.001)
+                z_up = gui.add_button("Z up (away)", disabled=True)
+                z_down = gui.add_button("Z down (guarded)", disabled=True)
+                self.x_step = gui.add_number("X step mm", 1.0, min=0.001, step=0.1)
+                x_minus = gui.add_button("X -", disabled=True)
+                x_plus = gui.add_button("X +", disabled=True)
+                lift = gui.add_button("Lift to safe height", disabled=True)
+            jogs = (
+                (z_up, "z", -1.0),
+                (z_down, "z", 1.0),
+                (x_minus, "x", -1.0),
+                (x_plus, "x", 1.0),
+            )
+            for button, axis, sign in jogs:
+                button.on_click(self._guarded(self._jog_cb(axis, sign)))
+                self.buttons.append(button)
+            lift.on_click(self._guarded(lambda _e: self._act(self._lift)))
+            self.buttons.append(lift)
             self.estop.on_click(self._guarded(lambda _e: self._act(self._estop)))
             self.reset.on_click(self._guarded(lambda _e: self._act(self._reset)))
         self.stages = [StageControls(gui, s.index, s.name) for s in frame.stages]
@@ -185,9 +207,22 @@ class ClientControls:
     def _reset(a: Actions) -> None:
         a.reset_fault(source=Source.DASHBOARD)
 
+    @staticmethod
+    def _lift(a: Actions) -> None:
+        a.lift(source=Source.DASHBOARD)
+
+    def _jog_cb(self, axis: str, sign: float) -> Callable[[Any], None]:
+        def cb(_event: viser.GuiEvent[Any]) -> None:
+            step = float((self.z_step if axis == "z" else self.x_step).value)
+            self._act(lambda a: a.jog(axis, sign * step, source=Source.DASHBOARD))
+
+        return cb
+
     def _inject(self, a: Actions) -> None:
         assert self.inject_kind is not None
-        a.inject(self.inject_kind.value, source=Source.DASHBOARD, duration_s=1.0)
+        kind = self.inject_kind.value
+        value = {"value": INJECTION_VALUES[kind]} if kind in INJECTION_VALUES else {}
+        a.inject(kind, source=Source.DASHBOARD, duration_s=1.0, **value)
 
     def _run_cb(self, label: str) -> Callable[[Any], None]:
         op = RUN_OPS[label]

@@ -2,7 +2,7 @@
 
 A browser without a GPU draws viser's WebGL scene in software, which costs it
 about half a CPU-second for every change (viser's client redraws for 250 ms
-after each one; measured in issue #4). An SVG the size of a panel costs it
+after each one; measured). An SVG the size of a panel costs it
 almost nothing to lay out, so such browsers are shown this instead.
 
 The drawing is a cabinet projection with a fixed camera: the plate as a slab

@@ -4,7 +4,7 @@ viser's client redraws its WebGL scene for 250 ms after every change. With a
 GPU that is nothing; without one (a VM, a lab PC without drivers, this CI
 machine) Chromium draws it in software, about half a CPU-second per change,
 and three such browsers starve each other and the daemon's web server
-(issue #4's benchmark). So each browser is asked which WebGL renderer it has
+(benchmarks/dashboard_latency.py). So each browser is asked which WebGL renderer it has
 (web/renderer-probe.js) and starts in the view it can afford: the WebGL scene
 on a GPU, the SVG drawing (drawing.py) in software. Its user may choose either,
 or neither, at any time; viewers too, since a view changes nothing on the

@@ -1,0 +1,136 @@
+"""What a daemon owns, claimed before anything starts: its TCP ports and its CAN channel.
+
+Two daemons must never share a port (the second one's commands would reach
+the first one's stage) or a CAN channel (two masters on one bus). So each
+resource is locked (an flock'd file named after it, in the lock folder) and
+each port is checked free by binding it, before the control process starts,
+before any motion and before any recording. A second daemon is refused with
+one line naming the resource; a daemon that owns nothing (a simulator
+without a web server, or on ports the kernel picks) runs beside any other.
+
+The lock folder is ``$STAGECTL_LOCK_DIR``, else the system's temporary folder;
+tests set their own, so they run beside a user's daemon.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import os
+import socket
+import tempfile
+from pathlib import Path
+from typing import IO, NamedTuple
+
+from stagectl.config.schema import RunConfig
+
+
+class ResourceBusy(Exception):  # noqa: N818 - reads better at the call site
+    """Another daemon (or program) holds one of this daemon's resources."""
+
+
+class ResourceError(ValueError):
+    """A resource cannot exist as configured (``str(err)`` names the field)."""
+
+
+class Resource(NamedTuple):
+    key: str  # the lock file's name
+    what: str  # for messages
+    field: str  # the config field that asks for it
+    host: str | None = None  # a TCP port to check by binding
+    port: int = 0
+
+
+def lock_dir() -> Path:
+    return Path(os.environ.get("STAGECTL_LOCK_DIR") or tempfile.gettempdir())
+
+
+def owned(cfg: RunConfig) -> list[Resource]:
+    out: list[Resource] = []
+    web = cfg.web
+    if web.enabled:
+        for field, port in (("web.port", web.port), ("web.api_port", web.api_port)):
+            if port:  # 0: the kernel picks a free one, nothing to share
+                what = f"port {port} ({field})"
+                out.append(Resource(f"tcp-{port}", what, field, web.host, port))
+    c = cfg.can
+    # python-can's virtual bus lives inside one process: two daemons cannot meet on it
+    if cfg.driver.backend == "can" and c is not None and c.interface != "virtual":
+        what = f"CAN channel {c.channel} on {c.interface} (can.channel)"
+        out.append(
+            Resource(f"can-{c.interface}-{c.channel}".replace("/", "_"), what, "can.channel")
+        )
+    return out
+
+
+class Claim:
+    """The locks a running daemon holds; released by :meth:`release` (or at exit)."""
+
+    def __init__(self, files: list[IO[str]]) -> None:
+        self._files = files
+
+    def release(self) -> None:
+        for fh in self._files:
+            with contextlib.suppress(OSError):
+                fh.close()
+        self._files = []
+
+
+def claim(cfg: RunConfig) -> Claim:
+    """Lock every resource ``cfg`` owns and check each port free; raise ResourceBusy."""
+    files: list[IO[str]] = []
+    try:
+        for res in owned(cfg):
+            files.append(_lock(res))
+            if res.host is not None:
+                _check_port(res)
+    except BaseException:
+        Claim(files).release()
+        raise
+    return Claim(files)
+
+
+def _lock(res: Resource) -> IO[str]:
+    folder = lock_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fh = open(folder / f"stagectl-{res.key}.lock", "a+")  # noqa: SIM115 - held for life
+    except OSError as exc:
+        raise ResourceError(f"cannot use the lock folder {folder}: {exc.strerror or exc}") from None
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        other = fh.read().strip() or "?"
+        fh.close()
+        raise ResourceBusy(
+            f"another `stagectl serve` (pid {other}) is already running on {res.what}"
+        ) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(str(os.getpid()))
+    fh.flush()
+    return fh
+
+
+def _check_port(res: Resource) -> None:
+    assert res.host is not None
+    try:
+        infos = socket.getaddrinfo(res.host, res.port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ResourceError(f"web.host: cannot resolve {res.host!r}: {exc}") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        # as the servers will: a port in TIME_WAIT from a daemon that just stopped is free
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise ResourceBusy(
+                    f"{res.what} on {res.host} is in use by another program"
+                ) from None
+            raise ResourceError(
+                f"web.host: cannot listen on {res.host}:{res.port}: {exc.strerror or exc}"
+            ) from None
