@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import copy
+import os
+import socket
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable
@@ -12,6 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from stagectl.config import RunConfig, parse_config
+
+# The tests' daemons lock their ports in a folder of their own, so they run beside a
+# user's daemon (and a user's daemon never blocks them); subprocesses inherit it.
+os.environ["STAGECTL_LOCK_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-locks-")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -51,6 +58,18 @@ def until(check: Callable[[], object], timeout: float = 10.0, what: str = "condi
             return
         time.sleep(0.01)
     raise AssertionError(f"{what} not reached within {timeout:g} s")
+
+
+def free_ports(n: int) -> list[int]:
+    """Ports nothing listens on now (the kernel's pick), for a daemon with fixed ports."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for sock in socks:
+            sock.bind(("127.0.0.1", 0))
+        return [sock.getsockname()[1] for sock in socks]
+    finally:
+        for sock in socks:
+            sock.close()
 
 
 def run_cli(

@@ -114,3 +114,51 @@ def test_websocket_streams_live_telemetry(api) -> None:  # type: ignore[no-untyp
     assert "force_n" in first["fields"] and first["rows"]
     i = first["fields"].index("time_ns")
     assert second["rows"][0][i] > first["rows"][-1][i]  # newer rows, none repeated
+
+
+def test_jog_and_lift_between_runs_from_the_api_and_the_shell(api) -> None:  # type: ignore[no-untyped-def]
+    client, rt, base = api
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    assert client.post("/api/lift").status_code == 401  # a move is a write
+    for body in ({"axis": "y", "step_mm": 1}, {"axis": "z"}, {"axis": "z", "step_mm": "far"}):
+        assert client.post("/api/jog", headers=auth, json=body).status_code == 422
+    r = client.post("/api/jog", headers=auth, content=b'{"axis": "z", "step_mm": NaN}')
+    assert r.status_code == 422
+    r = client.post("/api/jog", headers=auth, json={"axis": "z", "step_mm": 0.01})
+    assert r.status_code == 409 and "lift first" in r.json()["detail"]  # it presses at power-on
+    assert client.post("/api/lift", headers=auth).status_code == 200
+    st = _until(client, "IDLE")
+    deadline = time.monotonic() + 5
+    while st["telemetry"]["position_mm"] > 0.005 and time.monotonic() < deadline:
+        st = client.get("/api/status").json()
+    assert st["telemetry"]["position_mm"] <= 0.005  # at the safe height
+    r = client.post("/api/move", headers=auth, json={"axis": "x", "position_mm": 5000})
+    assert r.status_code == 409 and "soft limits" in r.json()["detail"]
+    ctl = ("ctl", "--url", base, "--token", TOKEN)
+    r = run_cli(*ctl, "jog", "x", "2.5")
+    assert r.returncode == 0, r.stderr
+    _until(client, "MOVING", timeout=5)
+    _until(client, "IDLE", timeout=10)
+    assert abs(client.get("/api/status").json()["telemetry"]["feed_position_mm"] - 2.5) < 2e-3
+    r = run_cli(*ctl, "move", "z", "nan")
+    assert r.returncode == 1 and "finite" in r.stderr
+    assert client.post("/api/start", headers=auth).status_code == 200
+    _until(client, "IN_CONTACT", timeout=15)
+    r = client.post("/api/jog", headers=auth, json={"axis": "z", "step_mm": -0.01})
+    assert r.status_code == 409 and "between runs" in r.json()["detail"]
+    client.post("/api/stop", headers=auth)
+    _until(client, "DONE", timeout=15)
+    deadline = time.monotonic() + 5
+    while rt.recorder.current is not None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    rt.stop()
+    journal = [json.loads(line) for line in rt.recorder.journal_path.read_text().splitlines()]
+    ops = [
+        (e["name"], e["source"], e["detail"].get("axis"))
+        for e in journal
+        if e["kind"] == "operator"
+    ]
+    assert ("lift", "api", None) in ops and ("jog_x", "cli", "x") in ops
+    log = read_run(rt.recorder.paths[0])
+    moves = [e for e in log.events if e["kind"] == "operator" and e["name"] == "jog_x"]
+    assert moves and moves[0]["detail"]["step_mm"] == 2.5  # and in the next run's file

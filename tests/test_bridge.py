@@ -89,3 +89,68 @@ def test_the_runtime_gives_the_cpu_back_when_it_stops(tmp_path: Path) -> None:
         during = os.sched_getaffinity(0)
     assert during < before or len(before) == 1  # this machine pins the loop (2 cores)
     assert os.sched_getaffinity(0) == before
+
+
+@pytest.mark.parametrize("method", ["seraji", "jung", "integral"])
+def test_each_baseline_is_selectable_mid_run_through_the_bridge(
+    tmp_path: Path, method: str
+) -> None:
+    """The baselines the dashboard and `stagectl ctl` offer are taken, bumplessly."""
+    import numpy as np
+
+    from stagectl.daemon.telemetry import ROW
+
+    data = live_demo(tmp_path / "runs", 6.0, autostart=False)
+    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+        b = rt.bridge
+        until(lambda: b.status()["ticks"] > 10)
+        b.start()
+        until(lambda: b.status()["state"] == "IN_CONTACT", timeout=15)
+        until(lambda: b.status()["telemetry"]["t_s"] > 2.0, timeout=15)
+        seen = b.ring.written
+        b.set_generator(0, method, Source.CLI)  # stage 1, which runs now
+        until(lambda: b.status()["stages"][0]["generator"] == method)
+        until(lambda: b.status()["telemetry"]["t_s"] > 5.5, timeout=15)
+        rows = b.telemetry(seen).rows
+        st = b.status()
+    assert st["state"] == "IN_CONTACT" and st["fault"] is None
+    command = rows[:, ROW["position_command_mm"]]
+    assert np.max(np.abs(np.diff(command))) < 5e-4  # no step in x_c at the switch
+    force = rows[-1000:, ROW["force_n"]]
+    # Jung's method rings on this plate at its default σ (README); none may run away
+    assert abs(np.mean(force) - 20.0) < 2.0 and np.max(rows[:, ROW["force_n"]]) < 35.0
+    log = read_run(rt.recorder.paths[0])
+    switch = [e for e in log.events if e["name"] == "set_generator"]
+    assert switch and switch[0]["detail"]["generator"] == method and switch[0]["source"] == "cli"
+
+
+def test_actions_after_the_last_run_are_in_the_journal(tmp_path: Path) -> None:
+    import json
+
+    data = live_demo(tmp_path / "runs", 0.5, autostart=True)
+    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+        b = rt.bridge
+        until(lambda: b.status()["state"] == "DONE", timeout=30)
+        b.set_force(1, 22.0, Source.API)
+        b.set_ilc(0, True, Source.DASHBOARD)
+        with pytest.raises(CommandRejected, match="contact_threshold_n"):
+            b.set_force(1, 0.5)  # at or below the contact threshold: refused like the config
+        with pytest.raises(CommandRejected, match="force_max_n"):
+            b.set_force(1, 150.0)
+        b.estop(Source.CLI)
+        until(lambda: b.status()["state"] == "ESTOP")
+        b.reset_fault(Source.DASHBOARD)
+        until(lambda: b.status()["state"] == "IDLE")
+    journal = [json.loads(line) for line in rt.recorder.journal_path.read_text().splitlines()]
+    ops = [(e["name"], e["source"]) for e in journal if e["kind"] == "operator"]
+    assert ops[-5:] == [
+        ("set_force", "api"),
+        ("set_ilc", "dashboard"),
+        ("estop", "cli"),
+        ("reset", "dashboard"),
+        ("shutdown", "daemon"),
+    ]
+    assert next(e["detail"]["file"] for e in journal if e["kind"] == "recording").endswith(".mcap")
+    assert all(e["utc"].startswith("20") for e in journal)
+    [run] = rt.recorder.paths
+    assert "estop" not in [e["name"] for e in read_run(run).events]  # it came after the run

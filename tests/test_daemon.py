@@ -6,6 +6,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -14,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from conftest import run_cli, write_toml
+from conftest import free_ports, run_cli, write_toml
 from daemon_process import Daemon
 from stage_support import demo, live_demo
 from stagectl.recording.reader import read_run
@@ -59,7 +60,7 @@ def test_serve_runs_the_recipe_in_real_time_and_matches_the_headless_run(tmp_pat
 
 
 def test_embedded_default_from_any_folder_and_sigint(tmp_path: Path) -> None:
-    d = Daemon(tmp_path)
+    d = Daemon(tmp_path, "--port", "0", "--api-port", "0")  # beside a user's demo on 8080
     d.wait_for("run started")
     time.sleep(1.5)
     assert d.stop(signal.SIGINT) == 0
@@ -69,24 +70,86 @@ def test_embedded_default_from_any_folder_and_sigint(tmp_path: Path) -> None:
     assert len(files) == 1 and read_run(files[0]).complete
 
 
-def test_a_second_instance_on_the_same_config_refuses(tmp_path: Path) -> None:
-    cfg = _config(tmp_path, 30.0)
+def test_a_second_daemon_on_the_same_ports_refuses_and_records_nothing(tmp_path: Path) -> None:
+    web_port, api_port = free_ports(2)
+    cfg = _config(tmp_path, 30.0, web={"port": web_port, "api_port": api_port})
     first = Daemon(tmp_path, "--config", str(cfg))
     first.wait_for("run started")
     other = tmp_path / "other"
     other.mkdir()
-    second = subprocess.run(
-        [sys.executable, "-m", "stagectl", "serve", "--config", str(cfg)],
-        cwd=other,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
-    assert second.returncode == 1
-    assert "already running" in second.stderr and "Traceback" not in second.stderr
+    # the same content under another path (the lock is the ports', not the file's)
+    copy = other / "copy.toml"
+    copy.write_text(cfg.read_text().replace(str(tmp_path / "runs"), str(other / "runs")))
+
+    def second(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "stagectl", "serve", "--config", str(copy), *args],
+            cwd=other,
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+
+    refused = second()
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr + refused.stdout
+    [line] = refused.stderr.strip().splitlines()
+    assert f"port {web_port} (web.port)" in line and "already running" in line
+    assert not (other / "runs").exists() or not list((other / "runs").glob("*.mcap"))
     assert first.proc.poll() is None  # the first one is untouched
+    # its own ports: it runs beside the first
+    beside = Daemon(other, "--config", str(copy), "--port", "0", "--api-port", "0")
+    beside.wait_for("run started")
+    assert beside.stop() == 0
     assert first.stop() == 0
+    # a port held by a program that is not stagectl: refused too, naming it
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", api_port))
+        squatter.listen()
+        taken = second()
+    assert taken.returncode == 1 and f"port {api_port} (web.api_port)" in taken.stderr
+    assert "in use by another program" in taken.stderr
+
+
+def test_sigint_is_bounded_when_the_retract_cannot_finish(tmp_path: Path) -> None:
+    """A retract of 20 s against a 1 s stop timeout: stop in place, say so, exit 1."""
+    cfg = _config(
+        tmp_path, 30.0, safety={"retract_velocity_mm_per_s": 0.005}, daemon={"stop_timeout_s": 1.0}
+    )
+    d = Daemon(tmp_path, "--config", str(cfg))
+    d.wait_for("run started")
+    time.sleep(1.0)
+    asked = time.monotonic()
+    rc = d.stop(signal.SIGINT, timeout=15.0)
+    took_s = time.monotonic() - asked
+    out = d.output()
+    assert rc == 1 and took_s < 6.0, (took_s, out)
+    assert "the stage stopped where it is" in out and "Traceback" not in out
+    [run] = (tmp_path / "runs").glob("*.mcap")
+    log = read_run(run)
+    assert log.complete
+    assert "stop_timeout" in [e["name"] for e in log.events if e["kind"] == "fault"]
+    end = [e for e in log.events if e["kind"] == "run" and e["name"] == "end"]
+    assert end and end[-1]["detail"]["fault"] == "stop_timeout"
+
+
+def test_a_killed_control_process_leaves_a_recording_that_says_so(tmp_path: Path) -> None:
+    cfg = _config(tmp_path, 30.0)
+    d = Daemon(tmp_path, "--config", str(cfg))
+    control_pid = int(d.wait_for(r"control pid (\d+)").group(1))
+    d.wait_for("run started")
+    time.sleep(2.0)
+    os.kill(control_pid, signal.SIGKILL)
+    rc = d.proc.wait(20)
+    d.fh.close()
+    out = d.output()
+    assert rc == 1 and "the control process exited with status -9" in out, out
+    [run] = (tmp_path / "runs").glob("*.mcap")
+    log = read_run(run)
+    faults = [e for e in log.events if e["kind"] == "fault"]
+    assert [f["name"] for f in faults] == ["control_lost"]
+    end = [e for e in log.events if e["kind"] == "run" and e["name"] == "end"]
+    assert end and end[-1]["detail"]["fault"] == "control_lost" and end[-1]["source"] == "daemon"
 
 
 def test_kill_9_loses_at_most_250_ms_and_recover_repairs_the_file(tmp_path: Path) -> None:
@@ -109,6 +172,8 @@ def test_kill_9_loses_at_most_250_ms_and_recover_repairs_the_file(tmp_path: Path
         time.sleep(0.05)
     else:
         pytest.fail("the control process outlived its parent")
+    orphan_said = d.log.read_text()  # the orphan inherited the log: it said nothing broken
+    assert "Traceback" not in orphan_said and "BrokenPipeError" not in orphan_said
     cut = next((tmp_path / "runs").glob("*.mcap"))
     assert not read_run(cut).complete
     fixed = tmp_path / "fixed.mcap"

@@ -30,10 +30,21 @@ def sloped_feed(**safety: Any) -> dict[str, Any]:
     data = demo(2.0)
     data["environment"]["surface_profile_mm"] = {"x_mm": [0.0, 200.0], "value": [0.0, -0.2]}
     data["stages"] = [
-        {"name": "still", "duration_s": 6, "force_desired_n": 20, "generator": "adaptive",
-         "ilc": True},
-        {"name": "feed", "duration_s": 8, "force_desired_n": 20, "generator": "adaptive",
-         "ilc": True, "feed_velocity_mm_per_s": 10},
+        {
+            "name": "still",
+            "duration_s": 6,
+            "force_desired_n": 20,
+            "generator": "adaptive",
+            "ilc": True,
+        },
+        {
+            "name": "feed",
+            "duration_s": 8,
+            "force_desired_n": 20,
+            "generator": "adaptive",
+            "ilc": True,
+            "feed_velocity_mm_per_s": 10,
+        },
     ]
     data["safety"].update(safety)
     return data
@@ -62,8 +73,16 @@ class Rig:
             apply_output(self.driver, out, self.t)
             s = self.sup
             self.rows.append(
-                (self.t / 1e9, r.force_true_n, r.position_mm, r.feed_position_mm,
-                 float(s.state), float(s.run_id), float(s.ctrl.in_contact), float(s.run_active))
+                (
+                    self.t / 1e9,
+                    r.force_true_n,
+                    r.position_mm,
+                    r.feed_position_mm,
+                    float(s.state),
+                    float(s.run_id),
+                    float(s.ctrl.in_contact),
+                    float(s.run_active),
+                )
             )
             self.events.extend(s.events)
             s.events.clear()

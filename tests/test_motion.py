@@ -6,6 +6,7 @@ is the planner and the executor, not a servo.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -54,7 +55,7 @@ def test_a_start_far_in_x_lifts_first_then_feeds_then_descends() -> None:
     assert legs[2].rapid_to_mm == 0.053
     rows = _run(Move(LIM, legs, 0.08, 120.0, 0), surface_mm=0.1, x0=120.0)
     # X moves only while the tool is at the safe height
-    moving_x = [r for prev, r in zip(rows, rows[1:], strict=False) if abs(r[2] - prev[2]) > 1e-9]
+    moving_x = [r for prev, r in itertools.pairwise(rows) if abs(r[2] - prev[2]) > 1e-9]
     assert moving_x and max(r[1] for r in moving_x) <= LIM.safe_z_mm + 1e-12
 
 
@@ -73,7 +74,7 @@ def test_the_guarded_descent_is_rapid_then_probes_and_stops_at_contact() -> None
     rows = _run(move, surface_mm=0.1)
     assert move.ended is MoveEnd.CONTACT
     z = [r[1] for r in rows]
-    steps = [b - a for a, b in zip(z, z[1:], strict=False)]
+    steps = [b - a for a, b in itertools.pairwise(z)]
     assert max(steps) == pytest.approx(LIM.rapid_mm_per_s * LIM.period_s)
     slow = [s for s, r in zip(steps, rows[1:], strict=False) if r[1] > 0.103 - 0.05 + 1e-9]
     assert slow and max(slow) <= LIM.probe_mm_per_s * LIM.period_s + 1e-12

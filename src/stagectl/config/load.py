@@ -63,10 +63,10 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
             field, problem = named.groups()
         raise ConfigError(f"{source}: {field}: {problem}") from None
     try:
-        check_rules(cfg)
         controller_params(cfg)
         stage_params(cfg)
         check_servo_rate(cfg)
+        check_rules(cfg)
         check_convergence(cfg)
     except FieldError as exc:
         raise ConfigError(f"{source}: {exc}") from None
