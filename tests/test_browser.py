@@ -7,6 +7,7 @@ did. Screenshots go to test-artifacts/browser/.
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -200,6 +201,37 @@ def test_an_operator_toggles_ilc_on_stage_2_and_the_mcap_records_it(
     assert found, "no set_ilc event in the recording"
     assert found[-1]["source"] == "dashboard"
     assert found[-1]["detail"] == {"stage": 1, "ilc": False}
+
+
+def test_an_operator_picks_a_baseline_then_jogs_between_runs(
+    browser: BrowserContext, served: Served
+) -> None:
+    page = open_page(browser, served.dashboard)
+    unlock(page)
+    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
+    served.until(lambda st: st["state"] == "IN_CONTACT")
+    field(page, "generator (stage 1)").click()
+    page.get_by_role("option", name="seraji", exact=True).click()
+    st = served.until(lambda st: st["stages"][0]["generator"] == "seraji")
+    assert st["state"] == "IN_CONTACT" and st["fault"] is None
+    time.sleep(1.0)
+    assert served.status()["fault"] is None  # the switch was bumpless: no limit tripped
+    page.get_by_role("button", name="Stop", exact=True).click()
+    served.until(lambda st: st["state"] == "DONE", timeout=20)
+    page.get_by_text("Jog (between runs)").click()  # the folder opens
+    x_plus = page.get_by_role("button", name="X +", exact=True)
+    expect(x_plus).to_be_enabled(timeout=10_000)
+    x_plus.click()
+    served.until(lambda st: st["state"] == "IDLE" and st["telemetry"]["feed_position_mm"] > 0.99)
+    page.get_by_role("button", name="Z down (guarded)", exact=True).click()
+    served.until(lambda st: st["state"] == "IDLE" and st["telemetry"]["position_mm"] > 0.005)
+    shot(page, "operator-jog")
+    page.close()
+    [journal] = served.runs.glob("*.events.jsonl")
+    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    ops = [(e["name"], e["source"]) for e in lines if e["kind"] == "operator"]
+    assert ("set_generator", "dashboard") in ops and ("jog_x", "dashboard") in ops
+    assert ("jog_z", "dashboard") in ops
 
 
 def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: Served) -> None:

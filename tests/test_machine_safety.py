@@ -310,3 +310,18 @@ def test_every_method_can_be_chosen_during_a_run_bumplessly(generator: str) -> N
     assert rig.sup.state is RunState.IN_CONTACT, rig.faults()
     assert np.max(np.abs(np.diff(a[:, 2]))) < 5e-4  # no step in Z at the switch
     assert np.max(a[:, 1]) < 30.0
+
+
+def test_a_shutdown_asked_every_tick_still_stops_in_place_in_bounded_time() -> None:
+    """An orphaned control process asks for the shutdown again and again: same deadline."""
+    data = sloped_feed(retract_velocity_mm_per_s=0.005)  # a 20 s retract
+    data["daemon"]["stop_timeout_s"] = 1.0
+    rig = Rig(data)
+    rig.send(Op.START)
+    rig.until(RunState.IN_CONTACT)
+    asked = len(rig.rows)
+    while not rig.sup.finished and len(rig.rows) - asked < 3000:
+        rig.send(Op.SHUTDOWN)
+        rig.tick()
+    assert rig.sup.finished and 1000 <= len(rig.rows) - asked <= 1010
+    assert Fault.STOP_TIMEOUT in rig.faults() and rig.driver.stopped and not rig.sup.run_active

@@ -179,8 +179,10 @@ class Supervisor:
         elif op in MOVE_OPS:
             self._operator_move(cmd, reading)
         elif op is Op.SHUTDOWN:
-            self._shutdown = True
-            self._shutdown_deadline_ns = self._time_ns + round(self.cfg.daemon.stop_timeout_s * 1e9)
+            if not self._shutdown:  # asked again (an orphan asks every check): same deadline
+                self._shutdown = True
+                timeout_ns = round(self.cfg.daemon.stop_timeout_s * 1e9)
+                self._shutdown_deadline_ns = self._time_ns + timeout_ns
             self._stop()
 
     def _begin_move(self, legs: list[Leg], reading: StageReading) -> None:
