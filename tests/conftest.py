@@ -42,6 +42,27 @@ def config(name: str, **sections: dict[str, Any]) -> RunConfig:
     return parse_config(edited(name, **sections), name)
 
 
+#: with_value's value that deletes the key instead
+DELETE = object()
+
+
+def with_value(data: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
+    """A copy of a config dict with one value set: ``stages.0.duration_s`` (lists by index)."""
+    out = copy.deepcopy(data)
+    node: Any = out
+    parts = path.split(".")
+    for p in parts[:-1]:
+        node = node[int(p)] if p.isdigit() else node.setdefault(p, {})
+    last = parts[-1]
+    if value is DELETE:
+        del node[last]
+    elif last.isdigit():
+        node[int(last)] = value
+    else:
+        node[last] = value
+    return out
+
+
 def short(data: dict[str, Any], seconds: float) -> dict[str, Any]:
     """Cut a config's stages to ``seconds`` each (keeps every stage)."""
     out = copy.deepcopy(data)

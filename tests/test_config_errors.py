@@ -2,40 +2,20 @@
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from conftest import config_dict, run_cli, write_toml
+from conftest import DELETE, config_dict, run_cli, with_value, write_toml
 from stagectl.config import ConfigError, parse_config
-
-
-def _set(data: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
-    out = copy.deepcopy(data)
-    node: Any = out
-    parts = path.split(".")
-    for p in parts[:-1]:
-        node = node[int(p)] if p.isdigit() else node.setdefault(p, {})
-    last = parts[-1]
-    if value is _DELETE:
-        del node[last]
-    elif last.isdigit():
-        node[int(last)] = value
-    else:
-        node[last] = value
-    return out
-
-
-_DELETE = object()
 
 CASES = [
     ("unknown key", "run.bogus", 1, "run.bogus", "unknown key"),
     (
         "missing field",
         "impedance.mass_n_s2_per_mm",
-        _DELETE,
+        DELETE,
         "impedance.mass_n_s2_per_mm",
         "missing",
     ),
@@ -84,7 +64,7 @@ CASES = [
 def test_config_error_names_the_field(
     what: str, path: str, value: Any, field: str, phrase: str
 ) -> None:
-    data = _set(config_dict("paper-fig6"), path, value)
+    data = with_value(config_dict("paper-fig6"), path, value)
     with pytest.raises(ConfigError) as info:
         parse_config(data, "cfg.toml")
     msg = str(info.value)
@@ -94,7 +74,7 @@ def test_config_error_names_the_field(
 
 
 def test_override_lets_a_nonconvergent_ilc_run() -> None:
-    data = _set(config_dict("paper-fig6"), "ilc.gain_k0_mm_per_n", 0.01)
+    data = with_value(config_dict("paper-fig6"), "ilc.gain_k0_mm_per_n", 0.01)
     data["ilc"]["allow_nonconvergent"] = True
     assert parse_config(data).ilc.gain_k0_mm_per_n == 0.01
 
@@ -105,7 +85,7 @@ def test_override_lets_a_nonconvergent_ilc_run() -> None:
 def test_cli_exits_2_with_one_line(
     tmp_path: Path, what: str, path: str, value: Any, field: str, phrase: str
 ) -> None:
-    cfg = write_toml(tmp_path / "bad.toml", _set(config_dict("paper-fig6"), path, value))
+    cfg = write_toml(tmp_path / "bad.toml", with_value(config_dict("paper-fig6"), path, value))
     out = tmp_path / "never.mcap"
     proc = run_cli("sim", str(cfg), "--out", str(out), "--quiet")
     assert proc.returncode == 2

@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from conftest import config_dict, run_cli, write_toml
+from conftest import config_dict, run_cli, with_value, write_toml
 from stagectl.config import ConfigError, parse_config
 
 
@@ -44,20 +44,6 @@ def _error_name(path: str) -> str:
         else:
             parts.append(part)
     return ".".join(parts)
-
-
-def _set(data: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
-    out = copy.deepcopy(data)
-    node: Any = out
-    parts = path.split(".")
-    for p in parts[:-1]:
-        node = node[int(p)] if p.isdigit() else node.setdefault(p, {})
-    last = parts[-1]
-    if last.isdigit():
-        node[int(last)] = value
-    else:
-        node[last] = value
-    return out
 
 
 DEMO = config_dict("sim")
@@ -93,7 +79,7 @@ def test_the_demo_has_the_numbers_this_file_fuzzes() -> None:
 @pytest.mark.parametrize("path", FLOATS)
 def test_no_number_may_be_nan_or_infinite(path: str, value: float) -> None:
     with pytest.raises(ConfigError) as info:
-        parse_config(_set(DEMO, path, value), "cfg.toml")
+        parse_config(with_value(DEMO, path, value), "cfg.toml")
     msg = str(info.value)
     assert "\n" not in msg and msg.startswith(f"cfg.toml: {_error_name(path)}: "), msg
 
@@ -325,7 +311,7 @@ CAN = [
 def _apply(changes: dict[str, Any], base: dict[str, Any] | None = None) -> dict[str, Any]:
     data = copy.deepcopy(DEMO if base is None else base)
     for path, value in changes.items():
-        data = _set(data, path, value)
+        data = with_value(data, path, value)
     return data
 
 
