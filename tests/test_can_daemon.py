@@ -34,6 +34,12 @@ def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_p
         b.reset_fault(Source.API)  # fault reset edge on the drive, then enable again
         _until(lambda: b.status()["state"] == "IDLE")
         _until(lambda: int(b.status()["backend_health"]["z_statusword"]) & 0x6F == 0x27)
+        telemetry = b.status()["telemetry"]
+        assert telemetry["force_n"] < 1.0  # the reset lifted the tool clear of the plate
+        b.jog("x", 1.5, Source.API)  # X over the bus, at the safe height
+        _until(lambda: b.status()["state"] == "MOVING")
+        _until(lambda: b.status()["state"] == "IDLE")
+        assert abs(b.status()["telemetry"]["feed_position_mm"] - 1.5) < 2e-3
         [path] = rt.recorder.paths
     log = read_run(path)
     [fault] = [e for e in log.events if e["kind"] == "fault"]

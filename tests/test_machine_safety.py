@@ -325,3 +325,32 @@ def test_a_shutdown_asked_every_tick_still_stops_in_place_in_bounded_time() -> N
         rig.tick()
     assert rig.sup.finished and 1000 <= len(rig.rows) - asked <= 1010
     assert Fault.STOP_TIMEOUT in rig.faults() and rig.driver.stopped and not rig.sup.run_active
+
+
+def test_a_lift_a_stop_or_a_fault_never_moves_the_tool_down() -> None:
+    rig = Rig(sloped_feed())
+    rig.tick(5)
+    rig.send(Op.LIFT)
+    rig.until(RunState.IDLE, limit_s=5)
+    rig.send(Op.JOG_Z, -0.5)  # above the safe height
+    rig.until(RunState.IDLE, limit_s=5)
+    above = rig.rows[-1][2]
+    assert above == pytest.approx(-0.5, abs=5e-3)
+    rig.send(Op.LIFT)
+    rig.tick(100)
+    assert rig.sup.state is RunState.IDLE and max(r[2] for r in rig.rows[-100:]) <= above + 1e-6
+    rig.send(Op.START)
+    rig.tick(50)  # ARMED: on its way down to the start
+    assert rig.sup.state is RunState.ARMED and rig.rows[-1][2] > above
+    rig.send(Op.STOP)
+    rig.tick()
+    z = rig.rows[-1][2]
+    rig.tick(200)
+    # no further descent: the axis only catches up its servo lag (7 µm at 2 mm/s)
+    assert rig.sup.state is RunState.DONE and max(r[2] for r in rig.rows[-200:]) <= z + 0.01
+    rig.send(Op.START)
+    rig.tick(50)
+    rig.driver.inject("sensor_nan", duration_s=0.01)  # a fault while still above the safe height
+    rig.tick(100)
+    assert rig.sup.state is RunState.FAULT
+    assert max(r[2] for r in rig.rows[-90:]) <= rig.rows[-100][2] + 0.01

@@ -227,9 +227,8 @@ class Supervisor:
         """STOP (and a shutdown): a run retracts; an operator's move halts where it is."""
         if self.state in CONTROLLING or self.state is RunState.ARMED:
             self._set_state(RunState.RETRACT)
-            legs = path(self.limits, self._command_mm, math.nan, self.limits.safe_z_mm, None)
             assert self._reading is not None
-            self._begin_move(legs, self._reading)
+            self._begin_move(self._lift_legs(), self._reading)
         elif self.state is RunState.MOVING:
             self.move = None
             self._set_state(RunState.IDLE)
@@ -243,15 +242,20 @@ class Supervisor:
         self._hold_mm = self._command_mm = reading.position_mm  # the drives hold where they are
         if reading.position_mm > self.limits.safe_z_mm + ARRIVED_TOLERANCE_MM:
             self._set_state(RunState.MOVING)
-            self._begin_move([Leg(Axis.Z, self.limits.safe_z_mm, False)], reading)
+            self._begin_move(self._lift_legs(), reading)
         else:
             self._set_state(RunState.IDLE)
+
+    def _lift_legs(self) -> list[Leg]:
+        """Up to the safe height, if the tool is below it; a lift never moves down."""
+        safe = self.limits.safe_z_mm
+        return [Leg(Axis.Z, safe, False)] if self._command_mm > safe else []
 
     def _operator_move(self, cmd: Command, reading: StageReading) -> None:
         lim = self.limits
         target = move_target_mm(cmd, self.situation())
         if cmd.op is Op.LIFT:
-            legs = path(lim, self._command_mm, reading.feed_position_mm, lim.safe_z_mm, None)
+            legs = self._lift_legs()
         elif MOVE_OPS[cmd.op] is Axis.Z:
             legs = path(lim, self._command_mm, reading.feed_position_mm, target, None)
         else:
@@ -348,7 +352,7 @@ class Supervisor:
         if self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
             found = self._check(r, overrun_streak)
             if found in _BACKEND_FAULT_SET and waking:
-                return self._hold(r, reactivate=self._take_reactivate())  # the drives wake up
+                return self._hold(self._take_reactivate())  # the drives wake up
             if found is not Fault.NONE:
                 self.raise_fault(found, r.drive_fault if found in _BACKEND_FAULT_SET else 0)
         else:
@@ -386,7 +390,7 @@ class Supervisor:
         reactivate, self._reactivate = self._reactivate, False
         return reactivate
 
-    def _hold(self, r: StageReading, reactivate: bool) -> TickOutput:
+    def _hold(self, reactivate: bool) -> TickOutput:
         """Hold the command where it is this tick (nothing moves, nothing is judged)."""
         self._velocity = 0.0
         return TickOutput(StageCommand(self._command_mm, 0.0), False, reactivate)
@@ -478,8 +482,8 @@ class Supervisor:
 
     def _retract(self) -> float:
         """FAULT, and a lifting E-stop: the command ramps to the safe height; the run ends there."""
-        goal = self.limits.safe_z_mm
         here = self._command_mm
+        goal = min(here, self.limits.safe_z_mm)  # above the safe height already: stay
         step = self.retract_step_mm
         nxt = goal if abs(goal - here) <= step else here + math.copysign(step, goal - here)
         if nxt == goal:

@@ -1,0 +1,45 @@
+"""What a daemon owns, claimed before it starts: ports and a real CAN channel."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+
+from can_support import can_demo
+from conftest import config_dict, free_ports
+from stagectl.config import parse_config
+from stagectl.daemon.resources import ResourceBusy, ResourceError, claim, owned
+
+
+def test_a_real_can_channel_is_owned_and_a_second_claim_is_refused() -> None:
+    data = can_demo(1.0, [])
+    data["can"].update(interface="socketcan", channel="can7")
+    data["can"]["emulator"] = {"enabled": False}
+    data["daemon"]["autostart"] = False
+    data["web"] = {"enabled": False}
+    cfg = parse_config(data)
+    assert [r.what for r in owned(cfg)] == ["CAN channel can7 on socketcan (can.channel)"]
+    first = claim(cfg)  # no bus is opened: the lock is a file
+    try:
+        with pytest.raises(ResourceBusy, match=r"already running on CAN channel can7"):
+            claim(cfg)
+    finally:
+        first.release()
+    claim(cfg).release()  # released: free again
+
+
+def test_the_virtual_bus_and_kernel_picked_ports_are_owned_by_no_one() -> None:
+    data = can_demo(1.0, [])
+    data["web"] = {"port": 0, "api_port": 0}
+    assert owned(parse_config(data)) == []  # python-can's virtual bus is per process
+
+
+def test_fixed_ports_are_owned_and_a_bad_host_is_a_config_error() -> None:
+    web, api = free_ports(2)
+    data = copy.deepcopy(config_dict("sim"))
+    data["web"] = {"port": web, "api_port": api, "host": "no-such-host.invalid"}
+    cfg = parse_config(data)
+    assert [r.field for r in owned(cfg)] == ["web.port", "web.api_port"]
+    with pytest.raises(ResourceError, match=r"web.host: cannot resolve"):
+        claim(cfg)
