@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import copy
+import os
+from pathlib import Path
 
 import pytest
 
 from can_support import can_demo
 from conftest import config_dict, free_ports
 from stagectl.config import parse_config
-from stagectl.daemon.resources import ResourceBusy, ResourceError, claim, owned
+from stagectl.daemon.resources import ResourceBusy, ResourceError, claim, lock_dir, owned
 
 
 def test_a_real_can_channel_is_owned_and_a_second_claim_is_refused() -> None:
@@ -20,7 +22,11 @@ def test_a_real_can_channel_is_owned_and_a_second_claim_is_refused() -> None:
     data["web"] = {"enabled": False}
     cfg = parse_config(data)
     assert [r.what for r in owned(cfg)] == ["CAN channel can7 on socketcan (can.channel)"]
-    first = claim(cfg)  # no bus is opened: the lock is a file
+    first = claim(cfg)  # no bus is opened: the lock is a file, in $STAGECTL_LOCK_DIR
+    lock = lock_dir() / "stagectl-can-socketcan-can7.lock"
+    assert lock.parent == Path(os.environ["STAGECTL_LOCK_DIR"]) and lock.read_text() == str(
+        os.getpid()
+    )
     try:
         with pytest.raises(ResourceBusy, match=r"already running on CAN channel can7"):
             claim(cfg)
