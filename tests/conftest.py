@@ -19,6 +19,8 @@ from stagectl.config import RunConfig, parse_config
 # The tests' daemons lock their ports in a folder of their own, so they run beside a
 # user's daemon (and a user's daemon never blocks them); subprocesses inherit it.
 os.environ["STAGECTL_LOCK_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-locks-")
+# ... and their CLI credentials in a private folder of their own (cli_credential.py).
+os.environ["STAGECTL_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-run-")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -76,11 +76,12 @@ def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: i
     assert client.get("/api/status").json()["stages"][1]["ilc"] is False
     health = client.get("/api/status").json()["backend_health"]
     assert health["drive_fault_code"] == 0 and "active_sensor_dropout" in health
-    # the shell client: stage numbers from 1, recorded as source "cli"
-    ctl = ("ctl", "--url", base, "--token", TOKEN)
-    r = run_cli(*ctl, "force", "3", "18.5")
+    # the shell client on this machine, as the daemon's user: no token needed, its
+    # own credential, recorded as "cli"; stage numbers from 1
+    r = run_cli("ctl", "--url", base, "force", "3", "18.5")
     assert r.returncode == 0, r.stderr
     assert client.get("/api/status").json()["stages"][2]["force_desired_n"] == 18.5
+    ctl = ("ctl", "--url", base, "--token", TOKEN)  # with the operator's token: "api"
     r = run_cli("ctl", "--url", base, "--token", "wrong-token", "estop")
     assert r.returncode == 1 and "refused the token" in r.stderr
     r = run_cli(*ctl, "force", "3", "-1")
@@ -134,7 +135,7 @@ def test_jog_and_lift_between_runs_from_the_api_and_the_shell(api) -> None:  # t
     assert st["telemetry"]["position_mm"] <= 0.005  # at the safe height
     r = client.post("/api/move", headers=auth, json={"axis": "x", "position_mm": 5000})
     assert r.status_code == 409 and "soft limits" in r.json()["detail"]
-    ctl = ("ctl", "--url", base, "--token", TOKEN)
+    ctl = ("ctl", "--url", base)  # the local CLI's own credential
     r = run_cli(*ctl, "jog", "x", "2.5")
     assert r.returncode == 0, r.stderr
     _until(client, "MOVING", timeout=5)

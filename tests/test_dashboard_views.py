@@ -12,10 +12,11 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from stagectl.web.dashboard.client_js import WEB
 from stagectl.web.dashboard.drawing import ARROW_FULL_PX, stage_drawing
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
-from stagectl.web.dashboard.views import PROBE_PATH, is_software_renderer
+from stagectl.web.dashboard.views import PROBE, is_software_renderer
 
 # a 300 mm plate at x_e = 0.1 mm; 20 N on 1000 N/mm is 0.02 mm, drawn as 20 px
 G = StageGeometry(-50.0, 250.0, 0.1, 0.25 / 0.02, 20.0)
@@ -134,6 +135,6 @@ def test_software_renderers_are_told_from_gpus(renderer: str, software: bool) ->
 
 
 def test_the_renderer_probe_ships_with_its_uuid_slot() -> None:
-    source = PROBE_PATH.read_text()
+    source = (WEB / PROBE).read_text()
     assert "__STAGECTL_REPORT_UUID__" in source
     assert re.search(r"GuiUpdateMessage", source)

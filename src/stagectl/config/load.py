@@ -18,6 +18,7 @@ from stagectl.config.build import (
 )
 from stagectl.config.rules import check_rules
 from stagectl.config.schema import RunConfig
+from stagectl.config.secrets import SecretError, read_token_file
 
 
 class ConfigError(ValueError):
@@ -87,7 +88,23 @@ def load_config(path: str | Path) -> RunConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return resolve_device_files(parse_config(data, str(p)), p.parent, str(p))
+    cfg = resolve_device_files(parse_config(data, str(p)), p.parent, str(p))
+    return resolve_token_file(cfg, p.parent, str(p))
+
+
+def resolve_token_file(cfg: RunConfig, base: Path, source: str) -> RunConfig:
+    """``web.token_file`` made absolute (relative to the config's folder) and checked now."""
+    name = cfg.web.token_file
+    if name is None:
+        return cfg
+    path = Path(name).expanduser()
+    path = (path if path.is_absolute() else base / path).resolve()
+    try:
+        read_token_file(path)
+    except SecretError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    web = cfg.web.model_copy(update={"token_file": str(path)})
+    return cfg.model_copy(update={"web": web})
 
 
 def resolve_device_files(cfg: RunConfig, base: Path, source: str) -> RunConfig:

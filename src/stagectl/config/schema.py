@@ -16,6 +16,7 @@ from stagectl.config.strict import (
     Seconds,
     Strict,
 )
+from stagectl.config.web_schema import WebSection
 from stagectl.core.generators import GeneratorName
 
 
@@ -326,26 +327,6 @@ class FaultInjection(Strict):
 INJECTION_KINDS: tuple[str, ...] = get_args(FaultInjection.model_fields["kind"].annotation)
 #: What an injection from the dashboard uses where a kind needs a value.
 INJECTION_VALUES = {"force_spike": 150.0, "stiffness_step": 2.0}
-
-
-class WebSection(Strict):
-    """The dashboard and the HTTP API, both served by the daemon's main process."""
-
-    enabled: bool = True
-    host: str = "127.0.0.1"  # a stage controller binds loopback unless told otherwise
-    port: Annotated[int, Field(ge=0, le=65535)] = 8080  # the dashboard (viser); 0: any free
-    api_port: Annotated[int, Field(ge=0, le=65535)] = 8081  # the HTTP API and its WebSocket
-    token: str | None = Field(default=None, min_length=16)  # None: a new one each start
-    # How often the stage view (WebGL scene or drawing) follows the stage. Each
-    # change of the WebGL scene makes the browser redraw for 250 ms, which is why
-    # browsers without a GPU are shown the drawing (web/dashboard/views.py).
-    scene_hz: Annotated[float, Field(ge=0.5, le=25)] = 5.0
-
-    @model_validator(mode="after")
-    def _distinct_ports(self) -> WebSection:
-        if self.port and self.port == self.api_port:
-            raise ValueError("port (the dashboard) and api_port must differ")
-        return self
 
 
 class SimSection(Strict):

@@ -144,6 +144,11 @@ class StageBridge:
         with self._lock:
             self._commands.send(Command(Op.SHUTDOWN, source))
 
+    def log(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None:
+        """An event the web layer saw (a refused token, say), into the session's journal."""
+        if self.recorder is not None:
+            self.recorder.journal(kind, name, source, detail)
+
     def report_fault(self, fault: Fault) -> None:
         """A fault found outside the control process (the recorder's)."""
         with self._lock:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +37,7 @@ import numpy as np
 
 from stagectl import __version__
 from stagectl.config.schema import RunConfig
+from stagectl.config.secrets import public_config
 from stagectl.daemon.events import Fault
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
@@ -95,8 +97,11 @@ class Recorder(threading.Thread):
         self.notes: list[str] = []
         self._pending_notes: list[tuple[int, str]] = []
         self._new_notes: list[tuple[int, str]] = []  # for the journal
+        self._outside: queue.SimpleQueue[tuple[int, str, str, str, dict[str, Any]]] = (
+            queue.SimpleQueue()
+        )  # events from outside the control process (the web layer's access log)
         self.flush_s = cfg.daemon.flush_interval_s
-        self._config = cfg.model_dump(mode="json")
+        self._config = public_config(cfg)
         self._stop_event = threading.Event()
         self._row_seen = 0
         self._event_seen = 0
@@ -168,6 +173,10 @@ class Recorder(threading.Thread):
                 for time_ns, text in self._new_notes:
                     self._journal_line(time_ns, "note", "driver_error", "daemon", {"message": text})
                 self._new_notes = []
+                while not self._outside.empty():
+                    self._journal_line(*self._outside.get_nowait())
+                if self._journal is not None:
+                    self._journal.flush()  # as it happens: a kill -9 loses at most a poll
                 if self._stop_event.is_set():
                     self._write_events(upto_ns=float("inf"))
                 self._consume(block.rows)
@@ -177,12 +186,14 @@ class Recorder(threading.Thread):
             except OSError as exc:
                 self._fail(exc)
 
+    def journal(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None:
+        """An event from outside the control process, for the journal (any thread)."""
+        self._outside.put((time.monotonic_ns(), kind, name, source, detail))
+
     def _journal_events(self, rows: np.ndarray) -> None:
         for row in rows:
             kind, name, source, detail = describe_event(tuple(row), self.cfg)
             self._journal_line(int(row[0]), kind, name, source, detail)
-        if rows.shape[0] and self._journal is not None:
-            self._journal.flush()
 
     def _journal_line(
         self, time_ns: int, kind: str, name: str, source: str, detail: dict[str, Any]

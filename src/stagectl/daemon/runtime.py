@@ -17,6 +17,7 @@ from types import TracebackType
 from typing import Any
 
 from stagectl.config.schema import RunConfig
+from stagectl.config.secrets import public_config
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
 from stagectl.daemon.loop import control_main
@@ -49,7 +50,7 @@ class DaemonRuntime:
             target=control_main,
             name="stagectl-control",
             args=(
-                json.dumps(cfg.model_dump(mode="json")),
+                json.dumps(public_config(cfg)),  # the control process needs no secret
                 self.ring.name,
                 self.events.name,
                 self.status.name,

@@ -27,7 +27,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from stagectl.config import ConfigError, RunConfig, load_config, parse_config
-from stagectl.config.schema import WebSection
+from stagectl.config.web_schema import WebSection
 from stagectl.core.run_state import RunState
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source

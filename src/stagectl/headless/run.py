@@ -25,6 +25,7 @@ from stagectl.config.build import (
     sensor_noise,
     stage_params,
 )
+from stagectl.config.secrets import public_config
 from stagectl.core.controller import initial_controller
 from stagectl.core.ilc import ilc_memory
 from stagectl.headless.kernel import COLUMN, SIGNALS, run_ticks, run_ticks_interpreted
@@ -87,7 +88,7 @@ def simulate(
     block = max(1, round(block_s * cfg.run.rate_hz))
     buffer = np.empty((block, len(SIGNALS)))
     kept: list[np.ndarray] = []
-    config: dict[str, Any] = cfg.model_dump(mode="json")
+    config: dict[str, Any] = public_config(cfg)
     writer = RunWriter(out, config) if out is not None else None
     names = [s.name for s in cfg.stages]
     period_ns = 1e9 / cfg.run.rate_hz

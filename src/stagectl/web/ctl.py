@@ -1,8 +1,10 @@
 """`stagectl ctl`: operate a running daemon from a shell, through its HTTP API.
 
-Stages are numbered from 1, as the dashboard shows them. The token comes from
-``--token`` or ``STAGECTL_TOKEN``. Every command is recorded in the run's
-MCAP with source ``cli``.
+Stages are numbered from 1, as the dashboard shows them. On the daemon's own
+machine, run by the daemon's user, it needs no token: it sends the daemon's
+CLI credential (cli_credential.py) and its commands are recorded with source
+``cli``. Elsewhere, or with ``--token``/``STAGECTL_TOKEN``, it sends that
+token and its commands are recorded as ``api``.
 """
 
 from __future__ import annotations
@@ -11,10 +13,12 @@ import argparse
 import json
 import os
 import urllib.error
+import urllib.parse
 import urllib.request
 from typing import Any
 
 from stagectl.daemon.bridge import GENERATOR_CHOICES
+from stagectl.web import cli_credential
 
 DEFAULT_URL = "http://127.0.0.1:8081"
 SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset", "lift")
@@ -69,9 +73,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def request(args: argparse.Namespace) -> dict[str, Any]:
     """Send the command; returns the daemon's answer or raises CtlError with its reason."""
-    headers = {"X-Stagectl-Source": "cli"}
-    if args.token:
-        headers["Authorization"] = f"Bearer {args.token}"
+    headers: dict[str, str] = {}
+    token = args.token or _cli_token(args.url)
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
     if args.action == "status":
         method, path, body = "GET", "/api/status", None
     elif args.action in SIMPLE:
@@ -108,6 +113,17 @@ def request(args: argparse.Namespace) -> dict[str, Any]:
     if status >= 400:
         raise CtlError(f"refused ({status}): {_detail(answer)}")
     return answer
+
+
+def _cli_token(url: str) -> str | None:
+    """With no token given: the daemon's CLI credential, if this user may read it.
+
+    Only for a daemon on this machine; its commands are then recorded as ``cli``.
+    """
+    parts = urllib.parse.urlsplit(url)
+    if parts.hostname not in ("127.0.0.1", "localhost", "::1") or parts.port is None:
+        return None
+    return cli_credential.read(parts.port)
 
 
 def _detail(answer: dict[str, Any]) -> str:

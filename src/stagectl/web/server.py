@@ -12,9 +12,13 @@ from pathlib import Path
 import uvicorn
 
 from stagectl.config.schema import injection_kinds
+from stagectl.config.secrets import configured_token, public_config
+from stagectl.config.web_schema import LOOPBACK_NAMES, WILDCARD_HOSTS, is_loopback
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.index import RunIndex
+from stagectl.web import cli_credential
+from stagectl.web.access import HostPolicy
 from stagectl.web.api import create_app
 from stagectl.web.dashboard.app import Dashboard
 from stagectl.web.dashboard.live import LiveFeed
@@ -23,10 +27,19 @@ from stagectl.web.dashboard.replay import ReplayFeed
 
 class WebServer:
     def __init__(
-        self, bridge: StageBridge, runs_dir: Path, host: str, port: int, token: str | None
+        self,
+        bridge: StageBridge,
+        runs_dir: Path,
+        host: str,
+        port: int,
+        token: str | None,
+        policy: HostPolicy | None = None,
     ) -> None:
         self.token = token or secrets.token_urlsafe(24)
-        app = create_app(bridge, runs_dir, self.token)
+        self.policy = policy if policy is not None else HostPolicy(LOOPBACK_NAMES | {host}, ())
+        self.cli_token = cli_credential.new_token()
+        self.credential: Path | None = None
+        app = create_app(bridge, runs_dir, self.token, self.policy, cli_token=self.cli_token)
         config = uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False)
         self.server = uvicorn.Server(config)
         # run on a thread: uvicorn installs no signal handlers there; the daemon owns them
@@ -39,6 +52,8 @@ class WebServer:
             if not self.thread.is_alive() or time.monotonic() > deadline:
                 raise RuntimeError("the web server did not start (is the port in use?)")
             time.sleep(0.02)
+        self.policy.add_port(self.port)
+        self.credential = cli_credential.publish(self.port, self.cli_token)
 
     @property
     def port(self) -> int:
@@ -48,6 +63,7 @@ class WebServer:
         raise RuntimeError("not listening")
 
     def stop(self) -> None:
+        cli_credential.withdraw(self.credential)
         self.server.should_exit = True
         self.thread.join(5.0)
 
@@ -62,17 +78,31 @@ def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
     web = runtime.cfg.web
     if not web.enabled:
         return lambda: None
-    api = WebServer(runtime.bridge, runtime.runs_dir, web.host, web.api_port, web.token)
+    if not is_loopback(web.host):
+        runtime.say(
+            f"warning: web.host = {web.host}: the dashboard and the API listen beyond this"
+            " machine; anyone who reaches it can watch the stage, and the token is the only"
+            " key to command it. Put a TLS reverse proxy in front and name it in"
+            " web.allowed_hosts (README: Security)"
+        )
+    policy = HostPolicy(web.host_names, (web.port, web.api_port))
+    token = configured_token(runtime.cfg)
+    api = WebServer(runtime.bridge, runtime.runs_dir, web.host, web.api_port, token, policy)
     api.start()
     try:
-        dashboard = live_dashboard(runtime.bridge, web.host, web.port, api.token, web.scene_hz)
+        dashboard = live_dashboard(
+            runtime.bridge, web.host, web.port, api.token, web.scene_hz, policy=policy
+        )
     except Exception:
         api.stop()
         raise
     dashboard.start()
-    runtime.say(f"dashboard: http://{web.host}:{dashboard.port}/")
-    runtime.say(f"http://{web.host}:{api.port}/api/status (OpenAPI schema at /openapi.json)")
-    if web.token is None:
+    shown = "127.0.0.1" if web.host in WILDCARD_HOSTS else web.host
+    runtime.say(f"dashboard: http://{_url_host(shown)}:{dashboard.port}/")
+    runtime.say(
+        f"http://{_url_host(shown)}:{api.port}/api/status (OpenAPI schema at /openapi.json)"
+    )
+    if token is None:
         runtime.say(f"write token (printed once): {api.token}")
 
     def stop() -> None:
@@ -82,21 +112,32 @@ def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
     return stop
 
 
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
 def live_dashboard(
-    bridge: StageBridge, host: str, port: int, token: str, scene_hz: float = 5.0
+    bridge: StageBridge,
+    host: str,
+    port: int,
+    token: str,
+    scene_hz: float = 5.0,
+    *,
+    policy: HostPolicy | None = None,
 ) -> Dashboard:
     cfg = bridge.cfg
     return Dashboard(
         LiveFeed(bridge),
         title=f"stagectl · {cfg.run.name}",
         backend=cfg.driver.backend,
-        config=cfg.model_dump(mode="json"),
+        config=public_config(cfg),
         host=host,
         port=port,
         actions=bridge,
         token=token,
         injections=injection_kinds(cfg),
         scene_hz=scene_hz,
+        policy=policy,
     )
 
 

@@ -17,12 +17,15 @@ from typing import Any, Protocol
 
 import viser
 
-from stagectl.web.dashboard.controls import Actions, ClientControls
+from stagectl.config.web_schema import LOOPBACK_NAMES
+from stagectl.web.access import HostPolicy, Throttle
+from stagectl.web.dashboard.controls import ALL_FREE_FAILURES, Actions, ClientControls
 from stagectl.web.dashboard.displays import Displays
 from stagectl.web.dashboard.drawing import stage_drawing
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
 from stagectl.web.dashboard.views import ClientView
+from stagectl.web.guard import Guard, GuardError
 
 REFRESH_HZ = 20.0
 #: The charts follow every refresh. Text panels re-render as markdown, so they
@@ -58,6 +61,7 @@ class Dashboard:
         token: str | None = None,
         injections: tuple[str, ...] = (),
         scene_hz: float = 5.0,
+        policy: HostPolicy | None = None,
     ) -> None:
         self.feed = feed
         self._scene_every = max(1, round(REFRESH_HZ / scene_hz))
@@ -66,11 +70,15 @@ class Dashboard:
         self.token = token
         self.injections = injections
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner; we print our own
-            self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
-        if port and self.server.get_port() != port:
-            # viser moves to the next free port on its own; a daemon must not
+            # viser listens where only the guard reaches it; the guard checks each
+            # request's Host and Origin (viser has no hook for either) on the real port
+            self.server = viser.ViserServer(host="127.0.0.1", port=0, label=title, verbose=False)
+        self.policy = policy if policy is not None else HostPolicy(LOOPBACK_NAMES | {host}, ())
+        try:
+            self.guard = Guard(host, port, int(self.server.get_port()), self.policy)
+        except GuardError as exc:
             self.server.stop()
-            raise DashboardError(f"the dashboard's port {port} on {host} is in use")
+            raise DashboardError(str(exc)) from None
         gui = self.server.gui
         gui.configure_theme(show_share_button=False, control_width="large")
         gui.main_panel.dock_right()
@@ -82,6 +90,7 @@ class Dashboard:
             build(gui)  # replay's timeline
         # One stage view per browser: each shows what its renderer can afford.
         self.geometry = StageGeometry.from_config(config)
+        self._throttles = (Throttle(), Throttle(ALL_FREE_FAILURES))  # shared by every browser
         self.views: dict[int, ClientView] = {}
         self.clients: dict[int, ClientControls] = {}
         self.server.on_client_connect(self._connect)
@@ -93,14 +102,17 @@ class Dashboard:
 
     @property
     def port(self) -> int:
-        return int(self.server.get_port())
+        """Where browsers connect: the guard's port."""
+        return self.guard.port
 
     def start(self) -> None:
+        self.guard.start()
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(3.0)
+        self.guard.stop()
         self.server.stop()
 
     def _connect(self, client: viser.ClientHandle) -> None:
@@ -109,12 +121,23 @@ class Dashboard:
         view = ClientView(client, self.geometry)
         with self._lock:
             controls = ClientControls(
-                client, self._frame, self.actions, self.token, self.injections
+                client,
+                self._frame,
+                self.actions,
+                self.token,
+                self.injections,
+                throttles=self._throttles,
+                on_refused=self._refused,
             )
             controls.update(self._frame)
             view.update(self._frame, stage_drawing(self._frame, self.geometry))
             self.clients[client.client_id] = controls
             self.views[client.client_id] = view
+
+    def _refused(self, detail: dict[str, Any]) -> None:
+        """A wrong token in a browser: into the journal (where the daemon keeps one)."""
+        if self.actions is not None:
+            self.actions.log("access", "token_refused", "dashboard", detail)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:

@@ -20,6 +20,8 @@ import viser
 from stagectl.config.schema import INJECTION_VALUES
 from stagectl.daemon.bridge import GENERATOR_CHOICES, CommandRejected
 from stagectl.daemon.events import Source
+from stagectl.web.access import Throttle, retry_after_s
+from stagectl.web.dashboard.client_js import run_js, script
 from stagectl.web.dashboard.displays import (
     ORDER_BANNER,
     ORDER_PANELS,
@@ -29,6 +31,10 @@ from stagectl.web.dashboard.displays import (
 from stagectl.web.dashboard.frame import Frame
 
 GENERATORS = GENERATOR_CHOICES
+TOKEN_FIELD_JS = "token-field.js"  # in web/: masks the token as it is typed
+#: Every browser together may give this many wrong tokens before all of them wait.
+ALL_CLIENTS = "dashboard (all clients)"
+ALL_FREE_FAILURES = 10
 
 
 class Actions(Protocol):
@@ -46,6 +52,7 @@ class Actions(Protocol):
     def inject(self, kind: str, source: Source = ..., **params: float) -> None: ...
     def lift(self, source: Source = ...) -> None: ...
     def jog(self, axis: str, step_mm: float, source: Source = ...) -> None: ...
+    def log(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None: ...
 
 
 RUN_OPS: dict[str, Callable[[Actions], None]] = {
@@ -88,10 +95,15 @@ class ClientControls:
         actions: Actions | None,
         token: str | None,
         injections: tuple[str, ...] = (),
+        throttles: tuple[Throttle, Throttle] | None = None,
+        on_refused: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         self.client = client
         self.actions = actions
         self._token = token
+        # per browser, and for all of them together: a new connection is a new client
+        self._each, self._all = throttles or (Throttle(), Throttle(ALL_FREE_FAILURES))
+        self._on_refused = on_refused
         self.authorised = False
         self._shown = ChangedOnly()
         gui = client.gui
@@ -106,6 +118,9 @@ class ClientControls:
                 self.token_input = gui.add_text("token", "", hint="the daemon prints it at start")
                 self.unlock = gui.add_button("Unlock controls")
                 self.unlock.on_click(self._on_unlock)
+            mask = script(TOKEN_FIELD_JS)
+            if mask is not None:
+                run_js(client, mask)  # viser has no password field
             with gui.add_folder("Run", order=3.0):
                 for label in RUN_OPS:
                     button = gui.add_button(label, disabled=True)
@@ -153,11 +168,23 @@ class ClientControls:
         if event.client is None or self._token is None:
             return
         given = self.token_input.value.strip()
+        self.token_input.value = ""  # type: ignore[misc]  # viser: asymmetric property
+        mine = f"dashboard client {self.client.client_id}"
+        wait_s = max(self._each.wait_s(mine), self._all.wait_s(ALL_CLIENTS))
+        if wait_s > 0:
+            self.access.content = (
+                f"**viewer**: too many wrong tokens; try again in {retry_after_s(wait_s)} s"
+            )
+            return
         if not hmac.compare_digest(given.encode(), self._token.encode()):
+            in_a_row = self._each.failed(mine)
+            self._all.failed(ALL_CLIENTS)
+            if self._on_refused is not None:
+                self._on_refused({"client": mine, "in_a_row": in_a_row})
             self.access.content = "**viewer**: wrong token; controls stay disabled"
             return
+        self._each.succeeded(mine)
         self.authorised = True
-        self.token_input.value = ""  # type: ignore[misc]  # viser: asymmetric property
         self.access.content = "**operator**: controls enabled"
         for handle in self._controls():
             handle.disabled = False

@@ -17,21 +17,16 @@ cheap view is the safe default, the rich one an upgrade.
 
 from __future__ import annotations
 
-import functools
-import logging
 import re
-from pathlib import Path
 from typing import Any, Final
 
 import viser
-from viser import _messages as viser_messages
 
+from stagectl.web.dashboard.client_js import run_js, script
 from stagectl.web.dashboard.displays import ORDER_CHARTS, ChangedOnly
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
 from stagectl.web.dashboard.scene import StageScene
-
-log = logging.getLogger("stagectl.dashboard")
 
 VIEW_3D: Final = "3D (WebGL)"
 VIEW_DRAWING: Final = "drawing"
@@ -42,7 +37,7 @@ ORDER_VIEW = ORDER_CHARTS - 0.5  # the drawing sits above the charts
 #: Renderers that mean "no GPU": Chromium's SwiftShader, Mesa's llvmpipe and
 #: softpipe, Windows' Basic Render Driver; and a browser without WebGL at all.
 _SOFTWARE = re.compile(r"swiftshader|llvmpipe|softpipe|software|basic render|^none$|^$", re.I)
-PROBE_PATH = Path(__file__).resolve().parents[4] / "web" / "renderer-probe.js"
+PROBE = "renderer-probe.js"  # in web/; missing, every browser starts on the drawing
 _UUID_SLOT = "__STAGECTL_REPORT_UUID__"
 #: A software renderer draws the WebGL canvas at half resolution: a quarter of
 #: the pixels, about a third of the CPU when its user chooses the 3D view, and
@@ -58,16 +53,6 @@ _SET_DPR_JS = (
 
 def is_software_renderer(renderer: str) -> bool:
     return bool(_SOFTWARE.search(renderer.strip()))
-
-
-@functools.cache
-def _probe_source() -> str | None:
-    """The probe script, read once; None (and one log line) where it is missing."""
-    try:
-        return PROBE_PATH.read_text()
-    except OSError:
-        log.warning("%s is missing: every browser starts on the drawing", PROBE_PATH)
-        return None
 
 
 class ClientView:
@@ -99,16 +84,10 @@ class ClientView:
         self._show(VIEW_DRAWING)
         self.choice.on_update(self._on_choice)
         self._report.on_update(self._on_report)
-        source = _probe_source()
+        source = script(PROBE)
         if source is not None:
             uuid = self._report._impl.uuid  # viser's wire id of the hidden input
-            self._run_js(source.replace(_UUID_SLOT, uuid))
-
-    def _run_js(self, source: str) -> None:
-        """Run a script in this browser, the way viser itself sends plotly.js."""
-        self._client.gui._websock_interface.queue_message(
-            viser_messages.RunJavascriptMessage(source=source)
-        )
+            run_js(client, source.replace(_UUID_SLOT, uuid))
 
     @property
     def shows_drawing(self) -> bool:
@@ -128,7 +107,7 @@ class ClientView:
         shown = renderer if len(renderer) <= 60 else renderer[:57] + "…"
         self.note.content = f"WebGL renderer: `{shown or 'none'}` ({kind})"
         if software:
-            self._run_js(_SET_DPR_JS % SOFTWARE_DPR)
+            run_js(self._client, _SET_DPR_JS % SOFTWARE_DPR)
         if not self.chosen_by_user and not software:
             self.choice.value = VIEW_3D  # type: ignore[misc]  # viser: asymmetric property; fires _on_choice
 
