@@ -2,11 +2,14 @@
 
 The schemathesis CLI generates valid and invalid requests for every operation,
 with the write token, against a running daemon on the simulated stage (a real
-control process and a real uvicorn), and fails on any 5xx.
+control process and a real uvicorn), and fails on any 5xx. Its hooks
+(fuzz_hooks.py) also put NaN, ±Infinity, 1e309, long strings and NUL bytes
+in every body and path.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -52,6 +55,11 @@ def test_no_server_errors_anywhere_in_the_api(tmp_path: Path) -> None:
                 capture_output=True,
                 text=True,
                 cwd=tmp_path,  # schemathesis keeps a cache in its working folder
+                env={
+                    **os.environ,
+                    "SCHEMATHESIS_HOOKS": "fuzz_hooks",
+                    "PYTHONPATH": str(Path(__file__).resolve().parent),
+                },
                 timeout=600,
                 check=False,
             )

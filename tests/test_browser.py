@@ -237,6 +237,7 @@ def test_an_operator_picks_a_baseline_then_jogs_between_runs(
 def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: Served) -> None:
     page = open_page(browser, served.dashboard)
     expect(page.get_by_text("controls are disabled")).to_be_visible()
+    expect(field(page, "token")).to_have_attribute("type", "password")  # not shown as typed
     estop = page.get_by_role("button", name="E-STOP")
     expect(estop).to_be_visible()
     expect(estop).to_be_disabled()

@@ -75,3 +75,43 @@ def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None
                 browser.close()
         finally:
             dash.stop()
+
+
+def test_wrong_tokens_lock_a_browser_out_and_are_journalled(tmp_path: Path) -> None:
+    import json
+
+    cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=False))
+    with DaemonRuntime(cfg, lambda _m: None) as rt:
+        dash = live_dashboard(rt.bridge, "127.0.0.1", 0, TOKEN, scene_hz=1.0)
+        dash.start()
+        try:
+            with sync_playwright() as p:
+                browser = launch_chromium(p)
+                page = browser.new_page()
+                page.goto(f"http://127.0.0.1:{dash.port}/")
+                page.wait_for_selector("text=E-STOP", timeout=60_000)
+                deadline = time.monotonic() + 10
+                while not dash.clients and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                ((client_id, controls),) = dash.clients.items()
+                client = dash.server.get_clients()[client_id]
+                for _ in range(3):
+                    controls.token_input.value = "a-wrong-token-long-enough"
+                    _click(controls.unlock, client)
+                assert "wrong token" in controls.access.content
+                controls.token_input.value = TOKEN  # right, but the browser must wait now
+                _click(controls.unlock, client)
+                assert "too many wrong tokens" in controls.access.content
+                assert not controls.authorised
+                time.sleep(1.2)
+                controls.token_input.value = TOKEN
+                _click(controls.unlock, client)
+                assert controls.authorised
+                browser.close()
+        finally:
+            dash.stop()
+        time.sleep(0.3)
+    lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
+    refused = [e for e in lines if e["name"] == "token_refused"]
+    assert [e["source"] for e in refused] == ["dashboard"] * 3
+    assert refused[-1]["detail"]["in_a_row"] == 3
