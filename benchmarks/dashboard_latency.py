@@ -48,9 +48,9 @@ def _start(
     tmp: Path, minutes: float, scene_hz: float
 ) -> tuple[subprocess.Popen[bytes], str, str, Path]:
     from conftest import write_toml
-    from stage_support import live_demo
+    from stage_support import live_demo, on_the_plate
 
-    data = live_demo(tmp / "runs", 60.0 * minutes, autostart=True)
+    data = on_the_plate(live_demo(tmp / "runs", 60.0 * minutes, autostart=True))
     data["daemon"]["record_lateness"] = True
     data["web"]["token"] = TOKEN
     data["web"]["scene_hz"] = scene_hz

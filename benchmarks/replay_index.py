@@ -76,11 +76,11 @@ def main() -> None:
     args = parser.parse_args()
     sys.path.insert(0, str(ROOT / "tests"))
     from conftest import write_toml
-    from stage_support import demo
+    from stage_support import demo, on_the_plate
 
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        cfg = write_toml(tmp / "long.toml", demo(args.minutes * 60 / 4))
+        cfg = write_toml(tmp / "long.toml", on_the_plate(demo(args.minutes * 60 / 4)))
         run = tmp / "long.mcap"
         subprocess.run(
             [sys.executable, "-m", "stagectl", "sim", str(cfg), "--out", str(run), "--quiet"],

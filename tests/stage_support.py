@@ -52,6 +52,21 @@ def demo(seconds_per_stage: float = 2.0, **sections: dict[str, Any]) -> dict[str
     return data
 
 
+def on_the_plate(data: dict[str, Any], travel_mm: float = 150.0) -> dict[str, Any]:
+    """Slow the demo's feed so a long run stays on its plate (``travel_mm`` of X at most).
+
+    The demo plate's surface rises along X; fed far enough it would reach the
+    safe height, which the config refuses. Long benchmark runs keep their motion.
+    """
+    total = sum(abs(s.get("feed_velocity_mm_per_s", 0.0)) * s["duration_s"] for s in data["stages"])
+    if total > travel_mm:
+        for stage in data["stages"]:
+            stage["feed_velocity_mm_per_s"] = stage.get("feed_velocity_mm_per_s", 0.0) * (
+                travel_mm / total
+            )
+    return data
+
+
 def live_demo(runs_dir: Path, seconds_per_stage: float, autostart: bool) -> dict[str, Any]:
     """The demo for tests of the live daemon (real processes, real clock).
 
@@ -103,4 +118,4 @@ def drive(
     return Trace(sup, driver, a["ft"], a["f"], a["x"], a["xc"], a["s"], a["k"], events)
 
 
-__all__ = ["Trace", "config_dict", "demo", "drive", "live_demo"]
+__all__ = ["Trace", "config_dict", "demo", "drive", "live_demo", "on_the_plate"]

@@ -49,3 +49,10 @@ def test_fixed_ports_are_owned_and_a_bad_host_is_a_config_error() -> None:
     assert [r.field for r in owned(cfg)] == ["web.port", "web.api_port"]
     with pytest.raises(ResourceError, match=r"web.host: cannot resolve"):
         claim(cfg)
+
+
+def test_a_host_this_machine_cannot_listen_on_is_a_config_error_even_on_port_0() -> None:
+    data = copy.deepcopy(config_dict("sim"))
+    data["web"] = {"port": 0, "api_port": 0, "host": "192.0.2.77"}  # TEST-NET: not ours
+    with pytest.raises(ResourceError, match=r"web.host: cannot listen on 192.0.2.77"):
+        claim(parse_config(data))

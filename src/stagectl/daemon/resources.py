@@ -78,8 +78,14 @@ class Claim:
 
 
 def claim(cfg: RunConfig) -> Claim:
-    """Lock every resource ``cfg`` owns and check each port free; raise ResourceBusy."""
+    """Lock every resource ``cfg`` owns and check each port free; raise ResourceBusy.
+
+    ``web.host`` is checked first, whatever the ports: a name that does not resolve
+    or an address this machine does not have is a config error, not a failed start.
+    """
     files: list[IO[str]] = []
+    if cfg.web.enabled:
+        _check_port(Resource("", f"web.host {cfg.web.host}", "web.host", cfg.web.host, 0))
     try:
         for res in owned(cfg):
             files.append(_lock(res))
