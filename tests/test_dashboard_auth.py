@@ -8,7 +8,10 @@ a dashboard over a real daemon, before and after that client enters the token.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -40,76 +43,64 @@ def _state(rt: DaemonRuntime, want: str, timeout_s: float = 10.0) -> str:
     return state
 
 
+@contextlib.contextmanager
+def _one_browser(rt: DaemonRuntime) -> Iterator[tuple[Any, Any]]:
+    """A dashboard over ``rt`` with one real Chromium page: its (controls, client)."""
+    dash = live_dashboard(rt.bridge, "127.0.0.1", 0, TOKEN, scene_hz=1.0)
+    dash.start()
+    try:
+        with sync_playwright() as p:
+            browser = launch_chromium(p)
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{dash.port}/")
+            page.wait_for_selector("text=E-STOP", timeout=60_000)
+            deadline = time.monotonic() + 10
+            while not dash.clients and time.monotonic() < deadline:
+                time.sleep(0.05)
+            ((client_id, controls),) = dash.clients.items()
+            yield controls, dash.server.get_clients()[client_id]
+            browser.close()
+    finally:
+        dash.stop()
+
+
 def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None:
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=True))
-    with DaemonRuntime(cfg, lambda _m: None) as rt:
-        dash = live_dashboard(rt.bridge, "127.0.0.1", 0, TOKEN, scene_hz=1.0)
-        dash.start()
-        try:
-            with sync_playwright() as p:
-                browser = launch_chromium(p)
-                page = browser.new_page()
-                page.goto(f"http://127.0.0.1:{dash.port}/")
-                page.wait_for_selector("text=E-STOP", timeout=60_000)
-                deadline = time.monotonic() + 10
-                while not dash.clients and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                ((client_id, controls),) = dash.clients.items()
-                client = dash.server.get_clients()[client_id]
-                assert _state(rt, "IN_CONTACT") == "IN_CONTACT"
-                _click(controls.estop, client)
-                controls.stages[1].ilc.value = False  # what the client's tick would set
-                _click(controls.stages[1].ilc, client)
-                controls.token_input.value = "wrong-token-but-long-enough"
-                _click(controls.unlock, client)
-                _click(controls.estop, client)
-                assert "not authorised" in controls.message.content
-                time.sleep(0.5)
-                status = rt.bridge.status()
-                assert status["state"] == "IN_CONTACT" and status["stages"][1]["ilc"] is True
-                controls.token_input.value = TOKEN
-                _click(controls.unlock, client)
-                assert controls.authorised and not controls.estop.disabled
-                _click(controls.estop, client)
-                assert _state(rt, "ESTOP") == "ESTOP"
-                browser.close()
-        finally:
-            dash.stop()
+    with DaemonRuntime(cfg, lambda _m: None) as rt, _one_browser(rt) as (controls, client):
+        assert _state(rt, "IN_CONTACT") == "IN_CONTACT"
+        _click(controls.estop, client)
+        controls.stages[1].ilc.value = False  # what the client's tick would set
+        _click(controls.stages[1].ilc, client)
+        controls.token_input.value = "wrong-token-but-long-enough"
+        _click(controls.unlock, client)
+        _click(controls.estop, client)
+        assert "not authorised" in controls.message.content
+        time.sleep(0.5)
+        status = rt.bridge.status()
+        assert status["state"] == "IN_CONTACT" and status["stages"][1]["ilc"] is True
+        controls.token_input.value = TOKEN
+        _click(controls.unlock, client)
+        assert controls.authorised and not controls.estop.disabled
+        _click(controls.estop, client)
+        assert _state(rt, "ESTOP") == "ESTOP"
 
 
 def test_wrong_tokens_lock_a_browser_out_and_are_journalled(tmp_path: Path) -> None:
-    import json
-
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=False))
     with DaemonRuntime(cfg, lambda _m: None) as rt:
-        dash = live_dashboard(rt.bridge, "127.0.0.1", 0, TOKEN, scene_hz=1.0)
-        dash.start()
-        try:
-            with sync_playwright() as p:
-                browser = launch_chromium(p)
-                page = browser.new_page()
-                page.goto(f"http://127.0.0.1:{dash.port}/")
-                page.wait_for_selector("text=E-STOP", timeout=60_000)
-                deadline = time.monotonic() + 10
-                while not dash.clients and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                ((client_id, controls),) = dash.clients.items()
-                client = dash.server.get_clients()[client_id]
-                for _ in range(3):
-                    controls.token_input.value = "a-wrong-token-long-enough"
-                    _click(controls.unlock, client)
-                assert "wrong token" in controls.access.content
-                controls.token_input.value = TOKEN  # right, but the browser must wait now
+        with _one_browser(rt) as (controls, client):
+            for _ in range(3):
+                controls.token_input.value = "a-wrong-token-long-enough"
                 _click(controls.unlock, client)
-                assert "too many wrong tokens" in controls.access.content
-                assert not controls.authorised
-                time.sleep(1.2)
-                controls.token_input.value = TOKEN
-                _click(controls.unlock, client)
-                assert controls.authorised
-                browser.close()
-        finally:
-            dash.stop()
+            assert "wrong token" in controls.access.content
+            controls.token_input.value = TOKEN  # right, but the browser must wait now
+            _click(controls.unlock, client)
+            assert "too many wrong tokens" in controls.access.content
+            assert not controls.authorised
+            time.sleep(1.2)
+            controls.token_input.value = TOKEN
+            _click(controls.unlock, client)
+            assert controls.authorised
         time.sleep(0.3)
     lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
     refused = [e for e in lines if e["name"] == "token_refused"]
