@@ -71,4 +71,5 @@ def test_backend_counters_read_as_an_operator_reads_them() -> None:
     assert health_text("z_statusword", 0x1237) == "0x1237"
     assert health_text("bus_state", 3) == "BUS-OFF"
     assert health_text("bus_load_pct", 41.63) == "41.6 %"
-    assert health_text("error_frames", 2) == "2.00"
+    assert health_text("error_frames", 2) == "2"  # a counter reads as an integer
+    assert health_text("sim_time_s", 2.0) == "2.00"  # a time is not a counter

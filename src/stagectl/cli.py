@@ -84,44 +84,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return EXIT_OK
-    from rich.console import Console
-    from rich.table import Table
+    from stagectl.report.console import print_report
 
-    from stagectl.report.text import fmt
-
-    table = Table(
-        title=f"{report['run']}: contact at {fmt(report['contact_time_s'])} s,"
-        f" peak {fmt(report['contact_peak_n'])} N ({fmt(report['contact_peak_ratio'])}·f_d)"
-    )
-    cols = [
-        ("stage", "name"),
-        ("gen", "generator"),
-        ("ILC", "ilc"),
-        ("t0 s", "t_start_s"),
-        ("t1 s", "t_end_s"),
-        ("mean f N", "mean_force_n"),
-        ("ss err N", "ss_error_n"),
-        ("rms err N", "rms_error_n"),
-        ("max f N", "max_force_n"),
-        ("overshoot %", "overshoot_pct"),
-        ("settle s", "settling_time_s"),
-    ]
-    for title, _ in cols:
-        table.add_column(title, justify="right")
-    for stage in report["stages"]:
-        table.add_row(*(fmt(stage[key]) for _, key in cols))
-    Console(width=max(Console().width, 150)).print(table)
-    conv = report.get("ilc_convergence")
-    if conv:
-        print(
-            f"ILC convergence ({conv['judged_by']}): eq16 margin {fmt(conv['eq16_margin'])}, "
-            f"integral gain margin {fmt(conv['integral_gain_margin'])}, "
-            f"{'converges' if conv['converges'] else 'does NOT converge'}"
-        )
-    if not report["complete"]:
-        print(f"incomplete recording: {report['problem']}")
-    for path in report.get("plots", []):
-        print(f"wrote {path}")
+    print_report(report)
     return EXIT_OK
 
 
@@ -178,8 +143,16 @@ def cmd_eds_check(args: argparse.Namespace) -> int:
     return EXIT_OK if report.ok else EXIT_FAILURE
 
 
+DESCRIPTION = (
+    "stagectl: force-controlled contact work on a simulated or a CAN stage. Run the daemon"
+    " (serve), operate it (ctl), simulate a config (sim), report on and replay recordings"
+    " (report, replay, recover), study methods (compare, tune) and check drive files"
+    " (eds-check)."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stagectl", description=__doc__)
+    parser = argparse.ArgumentParser(prog="stagectl", description=DESCRIPTION)
     parser.add_argument("--version", action="version", version=f"stagectl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -248,6 +221,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (`stagectl report --json | head`): nothing left to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_FAILURE
     except Exception as exc:
         if os.environ.get("STAGECTL_DEBUG"):
             raise

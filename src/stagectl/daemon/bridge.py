@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
 
 from stagectl.config.schema import RunConfig, injection_kinds
+from stagectl.core.fault_help import FAULT_HELP, FaultHelp
 from stagectl.core.generators import GENERATOR_NAMES, GeneratorName
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command, Situation, reject_reason
@@ -28,6 +30,11 @@ from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
 #: What an operator may select per stage; the web layer takes it from here.
 GENERATOR_CHOICES = GENERATOR_NAMES
 GeneratorChoice = GeneratorName
+
+
+def fault_help(name: str | None) -> FaultHelp | None:
+    """What a fault means and what to do, for whatever shows it (the web layer asks here)."""
+    return None if name is None else FAULT_HELP.get(name)
 
 
 class CommandRejected(Exception):  # noqa: N818 - reads better at the call site
@@ -154,6 +161,14 @@ class StageBridge:
         with self._lock:
             self._commands.send(("fault", int(fault)))
 
+    def applied(self, timeout_s: float = 0.5) -> None:
+        """Wait until the control process has run two more ticks: a command sent before
+        is applied by then (at the next tick), so a reply can say the state after it."""
+        start = self.status_block.field("ticks")
+        deadline = time.monotonic() + timeout_s
+        while self.status_block.field("ticks") < start + 2 and time.monotonic() < deadline:
+            time.sleep(0.001)
+
     # -- reads ---------------------------------------------------------------
     def telemetry(self, since: int) -> Block:
         return self.ring.read(since)
@@ -196,6 +211,9 @@ class StageBridge:
             "backend": self.cfg.driver.backend,
             "state": state.name,
             "fault": None if fault is Fault.NONE else fault.label,
+            "fault_help": None
+            if fault is Fault.NONE or fault.label not in FAULT_HELP
+            else FAULT_HELP[fault.label]._asdict(),
             "stage": int(sb.field("stage")),
             "run_active": bool(sb.field("run_active")),
             "ticks": int(sb.field("ticks")),

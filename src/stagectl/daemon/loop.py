@@ -181,7 +181,7 @@ def run_loop(
         c = sup.ctrl
         ring.push(
             (
-                sup.tick_time_s,
+                sup.run_time_s,
                 reading.force_n,
                 c.force_desired_n,
                 reading.position_mm,

@@ -20,7 +20,7 @@ def describe_event(row: tuple[float, ...], cfg: RunConfig) -> tuple[str, str, st
     code = int(code_f)
     stage = int(stage_f)
     source = Source(int(source_f)).label
-    detail: dict[str, Any] = {"stage": stage}
+    detail: dict[str, Any] = {"stage": stage} if stage >= 0 else {}
     if kind is EventKind.RUN:
         name = "start" if code == RunEvent.START else "end"
         if code == RunEvent.END:

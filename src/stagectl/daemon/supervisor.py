@@ -98,7 +98,8 @@ class Supervisor:
         self.pending: list[Command] = []
         self.stage = 0
         self.stage_tick = 0
-        self.tick_time_s = 0.0  # schedule time of the last controlled tick
+        self.run_time_s = 0.0  # since the run's Start, every tick (the recorded t_s)
+        self._run_start_ns = 0
         self.run_active = False
         self.run_id = 0
         self.finished = False  # shutdown completed: the loop may exit
@@ -196,7 +197,7 @@ class Supervisor:
         self.memory[:, :] = 0.0
         self.stage = 0
         self.stage_tick = 0
-        self.tick_time_s = 0.0
+        self._run_start_ns = self._time_ns
         self._lost_ticks = 0
         self._velocity = 0.0
         self.run_active = True
@@ -342,6 +343,12 @@ class Supervisor:
     def step(self, r: StageReading, overrun_streak: int = 0) -> TickOutput:
         self._time_ns = r.time_ns
         self._reading = r
+        out = self._step(r, overrun_streak)
+        # one clock for states and events: the time since Start, ARMED and pauses included
+        self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
+        return out
+
+    def _step(self, r: StageReading, overrun_streak: int) -> TickOutput:
         if self._hold_mm is None:
             self._hold_mm = r.position_mm
             self._command_mm = r.position_mm
@@ -448,7 +455,6 @@ class Supervisor:
             self.stage = stage
             self._emit(EventKind.STAGE, stage)
         settings = stage_settings(sched, stage)
-        self.tick_time_s = self.stage_tick * self.period_s
         touched = self.ctrl.estimator.ready  # it initialises at first contact
         if paused and not touched and self.params.contact_strategy == CONTACT_APPROACH:
             # a paused approach holds where it is; in contact, pause holds the force

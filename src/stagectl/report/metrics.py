@@ -17,7 +17,8 @@ Definitions, per stage, with f the measured force and f_d the stage's target:
 Run-wide: ``contact_peak_n`` is the largest f from first contact to the end
 of the stage it happens in (the free-to-contact transition's peak, before any
 later stage or stiffness step), and ``contact_peak_ratio`` that over the
-stage's f_d.
+stage's f_d. How the run ended (``end_state``, ``fault``, ``events``) is
+report/ending.py's.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 
 from stagectl.core.run_state import CONTROLLING
 from stagectl.recording.reader import RunLog
+from stagectl.report.ending import run_ending
 
 SETTLING_BAND = 0.02
 STEADY_FRACTION = 0.2
@@ -128,6 +130,7 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
         "problem": log.problem,
         "stages": stages,
     }
+    report.update(run_ending(log))
     summary = log.metadata.get("summary", {})
     if "ilc_convergence" in summary:
         import json

@@ -35,13 +35,40 @@ def _stage_lines(ax: Any, report: dict[str, Any], label: bool) -> None:
             )
 
 
+#: How each marked event looks: operators' actions blue, faults red, the E-stop red.
+_EVENT_COLOURS = {"operator": "tab:blue", "rejected": "0.6", "fault": "tab:red", "note": "0.4"}
+
+
+def _event_lines(ax: Any, report: dict[str, Any], label: bool) -> None:
+    """Operator actions, faults and notes, where they happened; labels staggered."""
+    shown = [e for e in report.get("events", []) if e.get("kind") in _EVENT_COLOURS]
+    for i, e in enumerate(shown):
+        t = e.get("t_s")
+        if t is None:
+            continue
+        colour = "tab:red" if e.get("name") == "estop" else _EVENT_COLOURS[str(e["kind"])]
+        ax.axvline(float(t), color=colour, lw=0.9, alpha=0.8)
+        if label:
+            ax.annotate(
+                str(e.get("name")),
+                (float(t), 0.0),
+                xycoords=("data", "axes fraction"),
+                xytext=(3, 4 + 10 * (i % 3)),  # three rows, so neighbours do not collide
+                textcoords="offset points",
+                fontsize=7,
+                color=colour,
+            )
+
+
 def _finish(
     fig: Any, axes: tuple[Any, ...], report: dict[str, Any], title: str, path: Path
 ) -> Path:
-    """Grid, stage boundaries (named on the top axis), title, save, close."""
+    """Grid, stage boundaries (named on the top axis), events (named on the bottom one),
+    title, save, close."""
     for ax in axes:
         ax.grid(True, alpha=0.3)
         _stage_lines(ax, report, label=ax is axes[0])
+        _event_lines(ax, report, label=ax is axes[-1])
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -70,7 +97,9 @@ def write_plots(log: RunLog, report: dict[str, Any], folder: str | Path) -> list
     ax_f.set_ylabel("force / N")
     ax_f.set_xlabel("time / s")
     ax_f.legend(loc="lower right", fontsize=8)
-    title = f"{name}: position tracking (upper) and contact force (lower)"
+    title = (
+        f"{name}: position tracking (upper) and contact force (lower), {report.get('end_state')}"
+    )
     paths.append(_finish(fig, (ax_x, ax_f), report, title, out / f"{name}-tracking.png"))
 
     fig, (ax_k, ax_e) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)

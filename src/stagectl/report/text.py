@@ -1,6 +1,8 @@
-"""How numbers look in the command line's tables (report, compare, tune)."""
+"""How numbers and names look in the command line's tables (report, compare, tune)."""
 
 from __future__ import annotations
+
+from rich.markup import escape
 
 
 def fmt(value: object, digits: int = 4) -> str:
@@ -12,3 +14,10 @@ def fmt(value: object, digits: int = 4) -> str:
     if isinstance(value, list):
         return ", ".join(fmt(v, 3) for v in value) or "-"
     return str(value)
+
+
+def literal(text: object) -> str:
+    """Text from a file, shown as it is: never rich markup, no control characters."""
+    raw = str(text)
+    shown = "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in raw)
+    return escape(shown)

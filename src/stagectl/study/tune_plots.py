@@ -74,7 +74,8 @@ def write_heatmap(
     panels = (
         (
             np.log10(eq16),
-            "log10 eq 16 margin, max|Q(1 − k_e k0 G e^{jωt_f})| (< 0: converges)",
+            "log10 eq 16 margin, max|Q(1 − k_e k0 G e^{jωt_f})|"
+            " (< 0 would converge: for a one-sample cycle it never does; see the right)",
             "RdYlGn_r",
         ),
         (np.log10(np.minimum(gm, 1e6)), "log10 integral-loop gain margin  (> 0 stable)", "RdYlGn"),
@@ -126,9 +127,13 @@ def write_pareto_plot(
     if stable:
         ss = np.array([r["ss_error_n"] for r in stable])
         ov = np.array([r["overshoot_pct"] for r in stable])
-        st = np.array([min(r["settling_s"], 1e3) for r in stable])
-        sc = ax.scatter(ss, ov, c=st, s=12, cmap="plasma", alpha=0.6)
-        fig.colorbar(sc, ax=ax, label="worst settling after the step (s)")
+        st = np.array([r["settling_s"] for r in stable], dtype=float)
+        settled = np.isfinite(st)
+        sc = ax.scatter(ss[settled], ov[settled], c=st[settled], s=12, cmap="plasma", alpha=0.6)
+        if settled.any():
+            fig.colorbar(sc, ax=ax, label="worst settling after the step (s)")
+        if not settled.all():  # their own mark, not a made-up number of seconds on the scale
+            ax.scatter(ss[~settled], ov[~settled], marker="^", s=14, c="0.5", label="never settled")
         ax.scatter(
             [rows[i]["ss_error_n"] for i in pareto],
             [rows[i]["overshoot_pct"] for i in pareto],

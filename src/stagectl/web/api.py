@@ -143,12 +143,16 @@ def create_app(
             action(*args, source=source)
         except CommandRejected as exc:
             raise HTTPException(409, str(exc)) from None
-        return Ok(state=str(bridge.status()["state"]))
+        bridge.applied()
+        return Ok(state=str(bridge.status()["state"]))  # the state after the command
 
     def stage_index(index: int) -> int:
-        if not 0 <= index < len(bridge.cfg.stages):
+        n = len(bridge.cfg.stages)
+        if not 0 <= index < n:
             raise HTTPException(
-                404, f"stage {index} does not exist (the recipe has {len(bridge.cfg.stages)})"
+                404,
+                f"stage {index + 1} does not exist: the recipe has {n}, numbered 1 to {n}"
+                f" (the path's index counts from 0: {index})",
             )
         return index
 

@@ -86,6 +86,8 @@ def request(args: argparse.Namespace) -> dict[str, Any]:
         method, path = "POST", f"/api/{args.action}"
         body = {"axis": args.axis, distance: args.value}
     else:
+        if args.stage < 1:
+            raise CtlError(f"stage {args.stage}: stages are numbered from 1")
         path = f"/api/stages/{args.stage - 1}/{args.action}"
         key = {"ilc": "enabled", "generator": "generator", "force": "force_desired_n"}
         value = args.value == "on" if args.action == "ilc" else args.value
@@ -136,9 +138,11 @@ def _detail(answer: dict[str, Any]) -> str:
 def summary(answer: dict[str, Any]) -> str:
     if "stages" not in answer:
         return json.dumps(answer)
-    keep = ("recipe", "backend", "state", "fault", "stage", "run_active")
+    keep = ("recipe", "backend", "state", "fault", "fault_help", "run_active")
     out = {k: answer.get(k) for k in keep}
+    out["stage"] = int(answer.get("stage", 0)) + 1  # as the dashboard shows it: from 1
     out["stages"] = [
-        {k: s[k] for k in ("name", "force_desired_n", "generator", "ilc")} for s in answer["stages"]
+        {"stage": i, **{k: s[k] for k in ("name", "force_desired_n", "generator", "ilc")}}
+        for i, s in enumerate(answer["stages"], start=1)
     ]
     return json.dumps(out, indent=2)

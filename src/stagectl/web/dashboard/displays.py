@@ -7,6 +7,7 @@ viser sends every assignment to every client.
 
 from __future__ import annotations
 
+import html
 import math
 from typing import Any
 
@@ -14,6 +15,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from stagectl.daemon.bridge import fault_help
 from stagectl.web.dashboard.frame import FORCE_SERIES, POSITION_SERIES, Frame
 
 # Orders: the per-client controls (controls.py) slot in between these.
@@ -168,11 +170,19 @@ def status_line(frame: Frame) -> str:
 
 
 def alarm_text(frame: Frame) -> str | None:
-    """The banner: a latched fault by name, or an e-stop; None when all is well."""
+    """The banner: a latched fault by name, what it means and what to do; or an e-stop;
+    None when all is well (HTML: the explanation on a line of its own)."""
     if frame.fault is not None:
-        return f"FAULT: {frame.fault}"
+        found = fault_help(frame.fault)
+        if found is None:
+            return f"FAULT: {html.escape(frame.fault)}"
+        return (
+            f"FAULT: {html.escape(frame.fault)}<br><span style='font-weight:400'>"
+            f"{html.escape(found.meaning)}<br><b>What to do:</b> {html.escape(found.action)}"
+            "</span>"
+        )
     if frame.state == "ESTOP":
-        return "E-STOP: the stage is stopped"
+        return "E-STOP: the stage is stopped. Reset clears it (the tool lifts clear first)."
     return None
 
 
@@ -244,6 +254,8 @@ def health_text(key: str, value: float | None) -> str:
         return BUS_STATES[int(value)]
     if key.endswith("_pct"):
         return f"{value:.1f} %"
+    if float(value).is_integer() and not key.endswith(("_s", "_ms", "_mm", "_n")):
+        return str(int(value))  # a counter: 0, not 0.00
     return fmt(value, 2)
 
 

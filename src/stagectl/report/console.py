@@ -1,0 +1,98 @@
+"""`stagectl report` on a terminal: how the run ended, its stages, and its events.
+
+Everything that comes from the file (names, notes, details) is printed
+literally: a stage called ``[/oops]`` is that text, not rich markup, and
+control characters are shown escaped, not sent to the terminal.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from stagectl.report.text import fmt, literal
+
+STAGE_COLUMNS = [
+    ("stage", "name"),
+    ("gen", "generator"),
+    ("ILC", "ilc"),
+    ("t0 s", "t_start_s"),
+    ("t1 s", "t_end_s"),
+    ("mean f N", "mean_force_n"),
+    ("ss err N", "ss_error_n"),
+    ("rms err N", "rms_error_n"),
+    ("max f N", "max_force_n"),
+    ("overshoot %", "overshoot_pct"),
+    ("settle s", "settling_time_s"),
+]
+ENDINGS = {
+    "DONE": "the recipe ran to its end",
+    "STOPPED": "stopped early by the operator or a signal",
+    "FAULT": "ended by a fault",
+    "ESTOP": "ended by the E-stop",
+    "CUT": "the file ends before the run did",
+    "UNKNOWN": "the file does not say how the run ended",
+}
+
+
+def print_report(report: dict[str, Any]) -> None:
+    console = Console(width=max(Console().width, 150), highlight=False)
+    ended = str(report.get("end_state", "UNKNOWN"))
+    console.print(f"[bold]{literal(report['run'])}[/]: {ended} ({ENDINGS.get(ended, '')})")
+    if report.get("fault_explained"):
+        console.print(f"  fault {literal(report['fault_explained'])}")
+    if report.get("note"):
+        console.print(f"  {literal(report['note'])}")
+    table = Table(
+        title=f"contact at {fmt(report['contact_time_s'])} s, peak"
+        f" {fmt(report['contact_peak_n'])} N ({fmt(report['contact_peak_ratio'])}·f_d)"
+    )
+    for title, _ in STAGE_COLUMNS:
+        table.add_column(title, justify="right")
+    for number, stage in enumerate(report["stages"], start=1):
+        cells = [literal(fmt(stage[key])) for _, key in STAGE_COLUMNS]
+        cells[0] = f"{number} {cells[0]}"  # people count stages from 1
+        table.add_row(*cells)
+    console.print(table)
+    events = report.get("events", [])
+    if events:
+        listed = Table(title="events")
+        for title in ("t s", "kind", "name", "source", "detail"):
+            listed.add_column(title, justify="right" if title == "t s" else "left")
+        for e in events:
+            detail = _detail_text(e.get("detail") or {})
+            listed.add_row(
+                fmt(e.get("t_s"), 5),
+                literal(e.get("kind")),
+                literal(e.get("name")),
+                literal(e.get("source") or ""),
+                literal(detail),
+            )
+        console.print(listed)
+    conv = report.get("ilc_convergence")
+    if conv:
+        console.print(
+            f"ILC convergence ({literal(conv['judged_by'])}): eq16 margin"
+            f" {fmt(conv['eq16_margin'])}, integral gain margin"
+            f" {fmt(conv['integral_gain_margin'])},"
+            f" {'converges' if conv['converges'] else 'does NOT converge'}"
+        )
+    if not report["complete"]:
+        console.print(f"incomplete recording: {literal(report['problem'])}")
+    for path in report.get("plots", []):
+        console.print(f"wrote {literal(path)}")
+
+
+def _detail_text(detail: dict[str, Any]) -> str:
+    """``stage 2, ilc=false``: the stage as people count it, the rest as recorded."""
+    parts = []
+    for key, value in detail.items():
+        if key == "stage":
+            if isinstance(value, int) and value >= 0:
+                parts.append(f"stage {value + 1}")
+        else:
+            parts.append(f"{key}={json.dumps(value, ensure_ascii=False, default=str)}")
+    return ", ".join(parts)
