@@ -34,6 +34,7 @@ REFRESH_HZ = 20.0
 #: 250 ms (views.py says what that costs without a GPU). At the default 5 Hz
 #: both land on the same refreshes, so the others carry chart data only.
 PANEL_EVERY = 4
+WORK_PANEL_PX = 640
 log = logging.getLogger("stagectl.dashboard")
 
 
@@ -81,10 +82,15 @@ class Dashboard:
             raise DashboardError(str(exc)) from None
         gui = self.server.gui
         gui.configure_theme(show_share_button=False, control_width="large")
-        gui.main_panel.dock_right()
+        gui.main_panel.dock_right()  # controls, the stage view, the details
+        # What an operator watches, on the left, as wide as the charts need: on a
+        # browser without a GPU the canvas between the panels has nothing to show.
+        self.work_panel = gui.add_panel()
+        self.work_panel.dock_left()
+        self.work_panel.set_width(WORK_PANEL_PX)
         self._lock = threading.Lock()
         self._frame = feed.frame()
-        self.displays = Displays(gui, title, feed.live)
+        self.displays = Displays(gui, title, feed.live, work=self.work_panel.add_tab("Run"))
         build = getattr(feed, "build_gui", None)
         if build is not None:
             build(gui)  # replay's timeline

@@ -7,6 +7,7 @@ viser sends every assignment to every client.
 
 from __future__ import annotations
 
+import contextlib
 import html
 import math
 from typing import Any
@@ -21,6 +22,7 @@ from stagectl.web.dashboard.frame import FORCE_SERIES, POSITION_SERIES, Frame
 # Orders: the per-client controls (controls.py) slot in between these.
 ORDER_STATUS = 0.0
 ORDER_BANNER = 1.0
+ORDER_STAGE_TABLE = 5.0  # compact, so it and the force chart both fit a 720 px window
 ORDER_CHARTS = 10.0
 ORDER_STAGES = 20.0
 ORDER_PANELS = 30.0
@@ -79,8 +81,18 @@ class ChangedOnly:
 
 
 class Displays:
-    def __init__(self, gui: viser.GuiApi, title: str, live: bool) -> None:
+    """``work`` (the left panel's tab) holds what an operator watches: the state, the
+    fault banner, the charts and the stage table; the rest goes in the main panel."""
+
+    def __init__(
+        self, gui: viser.GuiApi, title: str, live: bool, work: Any = None
+    ) -> None:
         self._set = ChangedOnly()
+        with work if work is not None else contextlib.nullcontext():
+            self._work(gui, title)
+        self._details(gui, live)
+
+    def _work(self, gui: viser.GuiApi, title: str) -> None:
         self.status = gui.add_markdown(f"**{title}**", order=ORDER_STATUS)
         self.banner = gui.add_html("", order=ORDER_BANNER, visible=False)
         empty = (np.zeros(0),) * 3
@@ -101,7 +113,9 @@ class Displays:
             aspect=2.2,
             order=ORDER_CHARTS + 0.1,
         )
-        self.stages = gui.add_markdown("", order=ORDER_STAGES)
+        self.stages = gui.add_markdown("", order=ORDER_STAGE_TABLE)
+
+    def _details(self, gui: viser.GuiApi, live: bool) -> None:
         with gui.add_folder("Estimator", order=ORDER_PANELS):
             self.estimator = gui.add_markdown("")
         with gui.add_folder("ILC", order=ORDER_PANELS + 0.1):

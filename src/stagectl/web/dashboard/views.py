@@ -38,6 +38,7 @@ ORDER_VIEW = ORDER_CHARTS - 0.5  # the drawing sits above the charts
 #: softpipe, Windows' Basic Render Driver; and a browser without WebGL at all.
 _SOFTWARE = re.compile(r"swiftshader|llvmpipe|softpipe|software|basic render|^none$|^$", re.I)
 PROBE = "renderer-probe.js"  # in web/; missing, every browser starts on the drawing
+SOFTWARE_NOTICE = "software-notice.js"  # closes viser's notice: the page says it itself
 _UUID_SLOT = "__STAGECTL_REPORT_UUID__"
 #: A software renderer draws the WebGL canvas at half resolution: a quarter of
 #: the pixels, about a third of the CPU when its user chooses the 3D view, and
@@ -62,11 +63,6 @@ class ClientView:
         self._client = client
         gui = client.gui
         self.scene = StageScene(client.scene, geometry)
-        self._elsewhere = client.scene.add_label(
-            "/view_note",
-            "this browser shows the stage as a drawing in the panel (choose: stage view)",
-            position=(0.0, 0.0, 0.4),
-        )
         self.drawing = gui.add_html("", order=ORDER_VIEW)
         self.choice = gui.add_dropdown(
             "stage view",
@@ -88,6 +84,9 @@ class ClientView:
         if source is not None:
             uuid = self._report._impl.uuid  # viser's wire id of the hidden input
             run_js(client, source.replace(_UUID_SLOT, uuid))
+        notice = script(SOFTWARE_NOTICE)
+        if notice is not None:
+            run_js(client, notice)
 
     @property
     def shows_drawing(self) -> bool:
@@ -116,7 +115,6 @@ class ClientView:
             return
         self.mode = mode
         self.scene.set_visible(mode == VIEW_3D)
-        self._elsewhere.visible = mode == VIEW_DRAWING
         self.drawing.visible = mode == VIEW_DRAWING
         self._set.forget()  # shown again: send the drawing afresh
 
