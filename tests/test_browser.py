@@ -88,7 +88,7 @@ def open_page(browser: BrowserContext, url: str) -> Page:
     page = browser.new_page()
     page.set_default_timeout(60_000)  # this VM draws WebGL in software: pages are slow
     page.goto(url)
-    page.wait_for_selector("text=E-STOP", timeout=60_000)
+    page.wait_for_selector("[data-stagectl=sample]", state="attached", timeout=60_000)
     return page
 
 

@@ -78,6 +78,24 @@ class StageBridge:
             float(row[ROW["force_n"]]),
         )
 
+    def allowed_by_state(self, state: str) -> frozenset[str]:
+        """The commands valid in ``state`` (by name: start, pause, resume, stop, reset,
+        lift for every move, stage for a stage's settings): what a control shows enabled."""
+        try:
+            now = Situation(RunState[state], self.shutting_down, 0.0, 0.0, 0.0)
+        except KeyError:
+            return frozenset()
+        probes = {
+            "start": Command(Op.START),
+            "pause": Command(Op.PAUSE),
+            "resume": Command(Op.RESUME),
+            "stop": Command(Op.STOP),
+            "reset": Command(Op.RESET),
+            "lift": Command(Op.LIFT),
+            "stage": Command(Op.SET_ILC, stage=0, value=1.0),
+        }
+        return frozenset(k for k, c in probes.items() if reject_reason(c, self.cfg, now) is None)
+
     def _send(self, cmd: Command) -> None:
         reason = reject_reason(cmd, self.cfg, self.situation())
         if reason is not None:

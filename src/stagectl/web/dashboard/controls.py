@@ -53,6 +53,7 @@ class Actions(Protocol):
     def lift(self, source: Source = ...) -> None: ...
     def jog(self, axis: str, step_mm: float, source: Source = ...) -> None: ...
     def log(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None: ...
+    def allowed_by_state(self, state: str) -> frozenset[str]: ...
 
 
 RUN_OPS: dict[str, Callable[[Actions], None]] = {
@@ -81,6 +82,7 @@ class StageControls:
             # A force set-point applies on a click, not per keystroke: typing "25"
             # must not command 2 N on the way.
             self.apply = gui.add_button(f"Apply f_d (stage {index + 1})", disabled=True)
+            self.note = gui.add_markdown("")  # a refusal shows here, by what was refused
 
     @property
     def inputs(self) -> tuple[Any, ...]:
@@ -107,12 +109,18 @@ class ClientControls:
         self.authorised = False
         self._shown = ChangedOnly()
         gui = client.gui
-        self.estop = gui.add_button("E-STOP", color="red", order=ORDER_BANNER + 0.5, disabled=True)
-        self.reset = gui.add_button(
-            "Reset fault", order=ORDER_BANNER + 0.6, disabled=True, visible=False
-        )
-        self.buttons: list[viser.GuiButtonHandle] = [self.estop, self.reset]
-        if actions is not None:
+        self.buttons: list[viser.GuiButtonHandle] = []
+        #: buttons by the command they send, enabled only where the state allows it
+        self.by_command: dict[str, list[viser.GuiButtonHandle]] = {}
+        if actions is not None:  # replay has no stage to command: no E-STOP, no Run folder
+            self.estop = gui.add_button(
+                "E-STOP", color="red", order=ORDER_BANNER + 0.5, disabled=True
+            )
+            self.reset = gui.add_button(
+                "Reset fault", order=ORDER_BANNER + 0.6, disabled=True, visible=False
+            )
+            self.alarm_note = gui.add_markdown("", order=ORDER_BANNER + 0.7)
+            self.buttons += [self.estop, self.reset]
             with gui.add_folder("Operator", order=2.0):
                 self.access = gui.add_markdown("**viewer**: controls are disabled")
                 self.token_input = gui.add_text("token", "", hint="the daemon prints it at start")
@@ -126,6 +134,7 @@ class ClientControls:
                     button = gui.add_button(label, disabled=True)
                     button.on_click(self._guarded(self._run_cb(label)))
                     self.buttons.append(button)
+                    self.by_command[label.lower()] = [button]
                 self.message = gui.add_markdown("")
             with gui.add_folder("Jog (between runs)", order=3.5, expand_by_default=False):
                 self.z_step = gui.add_number("Z step mm", 0.01, min=0.0001, step=0.001)
@@ -135,6 +144,7 @@ class ClientControls:
                 x_minus = gui.add_button("X -", disabled=True)
                 x_plus = gui.add_button("X +", disabled=True)
                 lift = gui.add_button("Lift to safe height", disabled=True)
+                self.jog_note = gui.add_markdown("")
             jogs = (
                 (z_up, "z", -1.0),
                 (z_down, "z", 1.0),
@@ -144,10 +154,12 @@ class ClientControls:
             for button, axis, sign in jogs:
                 button.on_click(self._guarded(self._jog_cb(axis, sign)))
                 self.buttons.append(button)
-            lift.on_click(self._guarded(lambda _e: self._act(self._lift)))
+            lift.on_click(self._guarded(lambda _e: self._act(self._lift, self.jog_note)))
             self.buttons.append(lift)
-            self.estop.on_click(self._guarded(lambda _e: self._act(self._estop)))
-            self.reset.on_click(self._guarded(lambda _e: self._act(self._reset)))
+            self.by_command["lift"] = [button for button, _, _ in jogs] + [lift]
+            self.by_command["reset"] = [self.reset]
+            self.estop.on_click(self._guarded(lambda _e: self._act(self._estop, self.alarm_note)))
+            self.reset.on_click(self._guarded(lambda _e: self._act(self._reset, self.alarm_note)))
         self.stages = [StageControls(gui, s.index, s.name) for s in frame.stages]
         for index, sc in enumerate(self.stages):
             sc.ilc.on_update(self._guarded(self._stage_cb(index, "ilc")))
@@ -212,15 +224,19 @@ class ClientControls:
         return run
 
     # -- actions ---------------------------------------------------------------
-    def _act(self, fn: Callable[[Actions], None]) -> None:
+    def _act(self, fn: Callable[[Actions], None], where: Any = None) -> None:
+        """Send; a refusal is shown ``where`` the control is (the Run folder's note by default)."""
         assert self.actions is not None
+        where = where if where is not None else getattr(self, "message", None)
         try:
             fn(self.actions)
         except CommandRejected as exc:
-            self._say(f"refused: {exc}")
-            self._shown.forget()
+            if where is not None:
+                where.content = f"**refused**: {exc}"
+            self._shown.forget()  # a drop-down or box the user changed goes back to the truth
         else:
-            self._say("")
+            if where is not None:
+                where.content = ""
 
     def _say(self, text: str) -> None:
         if hasattr(self, "message"):
@@ -241,7 +257,7 @@ class ClientControls:
     def _jog_cb(self, axis: str, sign: float) -> Callable[[Any], None]:
         def cb(_event: viser.GuiEvent[Any]) -> None:
             step = float((self.z_step if axis == "z" else self.x_step).value)
-            self._act(lambda a: a.jog(axis, sign * step, source=Source.DASHBOARD))
+            self._act(lambda a: a.jog(axis, sign * step, source=Source.DASHBOARD), self.jog_note)
 
         return cb
 
@@ -261,18 +277,32 @@ class ClientControls:
         def cb(event: viser.GuiEvent[Any]) -> None:
             value = sc.force.value if what == "force" else event.target.value
             if what == "ilc":
-                self._act(lambda a: a.set_ilc(index, bool(value), source=Source.DASHBOARD))
+                self._act(lambda a: a.set_ilc(index, bool(value), source=Source.DASHBOARD), sc.note)
             elif what == "generator":
-                self._act(lambda a: a.set_generator(index, str(value), source=Source.DASHBOARD))
+                self._act(
+                    lambda a: a.set_generator(index, str(value), source=Source.DASHBOARD), sc.note
+                )
             else:
-                self._act(lambda a: a.set_force(index, float(value), source=Source.DASHBOARD))
+                self._act(
+                    lambda a: a.set_force(index, float(value), source=Source.DASHBOARD), sc.note
+                )
 
         return cb
 
     # -- refresh ---------------------------------------------------------------
     def update(self, frame: Frame) -> None:
-        faulted = frame.fault is not None or frame.state == "ESTOP"
-        self._shown(self.reset, "visible", faulted)
+        if self.actions is not None:
+            faulted = frame.fault is not None or frame.state == "ESTOP"
+            self._shown(self.reset, "visible", faulted)
+        if self.authorised and self.actions is not None:
+            # what the state allows, enabled; the rest disabled (the server checks anyway)
+            allowed = self.actions.allowed_by_state(frame.state)
+            for command, buttons in self.by_command.items():
+                for button in buttons:
+                    self._shown(button, "disabled", command not in allowed)
+            for sc in self.stages:
+                for handle in sc.inputs:
+                    self._shown(handle, "disabled", "stage" not in allowed)
         for sc, row in zip(self.stages, frame.stages, strict=False):
             self._shown(sc.ilc, "value", row.ilc)
             self._shown(sc.generator, "value", row.generator)

@@ -47,9 +47,36 @@ def _series(names: tuple[str, ...]) -> tuple[viser.uplot.Series, ...]:
     )
 
 
+#: Faults and E-stops on the force chart: a red point on the force where they happened.
+MARK_SERIES = viser.uplot.Series(
+    label="fault / E-stop",
+    stroke="#c92a2a",
+    width=0,
+    points={"show": True, "size": 12, "fill": "#c92a2a", "space": 0},
+)
+MARKED = frozenset({("fault", None), ("operator", "estop")})
+
+
 def _chart_data(frame: Frame, names: tuple[str, ...]) -> tuple[np.ndarray, ...]:
     t = frame.chart.get("t_s", np.zeros(0))
     return (t, *(frame.chart.get(n, np.full(t.shape, np.nan)) for n in names))
+
+
+def fault_marks(frame: Frame) -> np.ndarray:
+    """The force at each fault or E-stop within the chart's window (NaN elsewhere)."""
+    t = frame.chart.get("t_s", np.zeros(0))
+    force = frame.chart.get("force_n", np.full(t.shape, np.nan))
+    marks = np.full(t.shape, np.nan)
+    if t.size == 0:
+        return marks
+    for e in frame.events:
+        when = e.get("t_s")
+        marked = (e.get("kind"), None) in MARKED or (e.get("kind"), e.get("name")) in MARKED
+        if when is None or not marked or not t[0] <= when <= t[-1] + 0.5:
+            continue
+        i = min(int(np.searchsorted(t, when)), t.size - 1)
+        marks[i] = force[i] if np.isfinite(force[i]) else 0.0
+    return marks
 
 
 def fmt(value: float | None, digits: int = 3, unit: str = "") -> str:
@@ -84,9 +111,7 @@ class Displays:
     """``work`` (the left panel's tab) holds what an operator watches: the state, the
     fault banner, the charts and the stage table; the rest goes in the main panel."""
 
-    def __init__(
-        self, gui: viser.GuiApi, title: str, live: bool, work: Any = None
-    ) -> None:
+    def __init__(self, gui: viser.GuiApi, title: str, live: bool, work: Any = None) -> None:
         self._set = ChangedOnly()
         with work if work is not None else contextlib.nullcontext():
             self._work(gui, title)
@@ -95,11 +120,10 @@ class Displays:
     def _work(self, gui: viser.GuiApi, title: str) -> None:
         self.status = gui.add_markdown(f"**{title}**", order=ORDER_STATUS)
         self.banner = gui.add_html("", order=ORDER_BANNER, visible=False)
-        empty = (np.zeros(0),) * 3
         x_linear = {"x": viser.uplot.Scale(time=False, auto=True)}
         self.force = gui.add_uplot(
-            data=empty,
-            series=_series(FORCE_SERIES),
+            data=(np.zeros(0),) * 4,
+            series=(*_series(FORCE_SERIES), MARK_SERIES),
             title="Force",
             scales=x_linear,
             aspect=2.2,
@@ -150,7 +174,7 @@ class Displays:
         )
         self._set(self.banner, "content", banner)
         self._set(self.banner, "visible", alarm is not None)
-        self.force.data = _chart_data(frame, FORCE_SERIES)
+        self.force.data = (*_chart_data(frame, FORCE_SERIES), fault_marks(frame))
         self.position.data = _chart_data(frame, POSITION_SERIES)
         if not panels:
             return

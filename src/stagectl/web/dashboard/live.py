@@ -42,6 +42,12 @@ class LiveFeed:
         self._tick_times: deque[tuple[float, int]] = deque(maxlen=64)
 
     def _take(self, rows: np.ndarray) -> None:
+        # The charts show runs: once a run ends (done, stopped, a fault, the E-stop) its
+        # last window stays on screen, the seconds before a fault included, until the
+        # next run starts.
+        rows = rows[rows[:, ROW["run_active"]] > 0.5]
+        if rows.shape[0] == 0:
+            return
         t = rows[:, ROW["t_s"]]
         # run time restarts with each run: a chart's x must not go backwards
         back = np.flatnonzero(np.diff(np.concatenate(([self._last_t], t))) < 0)

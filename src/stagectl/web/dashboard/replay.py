@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,29 @@ from stagectl.web.dashboard.frame import (
 SPEEDS = {"0.25×": 0.25, "0.5×": 0.5, "1×": 1.0, "2×": 2.0, "5×": 5.0, "10×": 10.0}
 MAX_MARKS = 40
 _MARKED_KINDS = {"stage": "S", "fault": "F", "operator": "op"}
+#: Marks closer than this share of the timeline are one mark ("S2+3op"), so their
+#: labels never run into each other.
+MARK_GAP_FRACTION = 0.04
+_MARK_ORDER = ("F", "E", "S", "op")
+
+
+def group_marks(marks: list[tuple[float, str]], span_s: float) -> tuple[tuple[float, str], ...]:
+    """Neighbouring marks as one, labelled with what it holds: faults and E-stops first."""
+    gap = max(span_s * MARK_GAP_FRACTION, 1e-9)
+    groups: list[tuple[float, list[str]]] = []
+    for t, label in sorted(marks):
+        if groups and t - groups[-1][0] < gap:
+            groups[-1][1].append(label)
+        else:
+            groups.append((t, [label]))
+    out = []
+    for t, labels in groups:
+        counts = Counter(labels)
+        ordered = sorted(counts, key=lambda lab: (_MARK_ORDER.index(lab.rstrip("0123456789")), lab))
+        out.append(
+            (t, "+".join(lab if counts[lab] == 1 else f"{counts[lab]}{lab}" for lab in ordered))
+        )
+    return tuple(out)
 
 
 class ReplayFeed:
@@ -90,12 +114,13 @@ class ReplayFeed:
             t = e.get("t_s")
             if tag is None or not isinstance(t, int | float):
                 continue
-            label = f"S{int(e.get('detail', {}).get('index', 0)) + 1}" if tag == "S" else tag
-            marks.append((round(float(t), 2), label))
-        if len(marks) > MAX_MARKS:  # keep stage switches and faults, thin the rest
-            keep = [m for m in marks if m[1] != "op"]
-            marks = keep[:MAX_MARKS]
-        return tuple(marks)
+            if tag == "S":
+                tag = f"S{int(e.get('detail', {}).get('index', 0)) + 1}"
+            elif tag == "op" and e.get("name") == "estop":
+                tag = "E"
+            marks.append((round(float(t), 2), tag))
+        grouped = group_marks(marks, self.end_s - self.start_s)
+        return grouped[:MAX_MARKS]
 
     def seek(self, t_s: float) -> None:
         with self._lock:
@@ -139,6 +164,9 @@ class ReplayFeed:
         latest = {k: float(v[-1]) for k, v in w.items()} if w["t_s"].size else {}
         events = [e for e in ix.events if float(e.get("t_s", 0.0)) <= cursor]
         state = run_state_name(latest.get("run_state"))
+        states = [e for e in events if e.get("kind") == "state"]
+        if states and cursor >= self.end_s - 1e-6:
+            state = str(states[-1]["name"])  # the run's end (DONE, FAULT, ESTOP), not RETRACT
         fault = None
         if state in ("FAULT", "ESTOP"):
             faults = [e for e in events if e.get("kind") == "fault"]
