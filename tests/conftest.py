@@ -22,6 +22,9 @@ os.environ["STAGECTL_LOCK_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-locks-"
 # ... and their CLI credentials in a private folder of their own (cli_credential.py).
 os.environ["STAGECTL_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-run-")
 
+#: The browser tests' fixtures (Chromium, a served daemon), for every module that asks.
+pytest_plugins = ("browser_fixtures",)
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
 

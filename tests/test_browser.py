@@ -12,100 +12,17 @@ import re
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
-from playwright.sync_api import Browser, BrowserContext, Page, expect, sync_playwright
+from playwright.sync_api import Browser, BrowserContext, Page, expect
 
-from browser_support import choose_view, field, launch_chromium
+from browser_fixtures import Served, open_page, sample_t, shot, unlock
+from browser_support import choose_view, field
 from conftest import run_cli, write_toml
-from daemon_process import Daemon
 from stage_support import live_demo
 from stagectl.recording.reader import read_run
-
-TOKEN = "browser-test-token-0123456789"
-ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "browser"
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Iterator[Browser]:
-    with sync_playwright() as p:
-        b = launch_chromium(p)
-        yield b
-        b.close()
-
-
-@pytest.fixture
-def browser(chromium: Browser) -> Iterator[BrowserContext]:
-    """A fresh context per test, closed whatever the test did: no page outlives its test."""
-    context = chromium.new_context(viewport={"width": 1280, "height": 900})
-    yield context
-    context.close()
-
-
-class Served:
-    def __init__(self, daemon: Daemon, dashboard: str, api: str, runs: Path) -> None:
-        self.daemon = daemon
-        self.dashboard = dashboard
-        self.api = httpx.Client(base_url=api, timeout=10.0)
-        self.runs = runs
-
-    def status(self) -> dict[str, Any]:
-        return dict(self.api.get("/api/status").json())
-
-    def until(self, check: Any, timeout: float = 15.0) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            st = self.status()
-            if check(st):
-                return st
-            time.sleep(0.05)
-        raise AssertionError(f"not reached; last status {self.status()}")
-
-
-@pytest.fixture
-def served(tmp_path: Path) -> Iterator[Served]:
-    data = live_demo(tmp_path / "runs", 30.0, autostart=True)
-    data["web"].update(token=TOKEN)
-    cfg = write_toml(tmp_path / "serve.toml", data)
-    d = Daemon(tmp_path, "--config", str(cfg))
-    try:
-        dash = d.wait_for(r"dashboard: (http://127\.0\.0\.1:\d+/)").group(1)
-        api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
-        d.wait_for("run started")
-        s = Served(d, dash, api, tmp_path / "runs")
-        yield s
-        s.api.close()
-    finally:
-        if d.proc.poll() is None:
-            d.stop()
-
-
-def open_page(browser: BrowserContext, url: str) -> Page:
-    page = browser.new_page()
-    page.set_default_timeout(60_000)  # this VM draws WebGL in software: pages are slow
-    page.goto(url)
-    page.wait_for_selector("[data-stagectl=sample]", state="attached", timeout=60_000)
-    return page
-
-
-def shot(page: Page, name: str) -> None:
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
-
-
-def sample_t(page: Page) -> float:
-    probe = page.locator("[data-stagectl=sample]")
-    expect(probe).to_have_count(1, timeout=10_000)
-    return float(probe.get_attribute("data-t-s") or "nan")
-
-
-def unlock(page: Page, token: str = TOKEN) -> None:
-    field(page, "token").fill(token)
-    page.get_by_role("button", name="Unlock controls").click()
 
 
 def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, served: Served) -> None:

@@ -52,6 +52,7 @@ MARK_SERIES = viser.uplot.Series(
     label="fault / E-stop",
     stroke="#c92a2a",
     width=0,
+    auto=False,  # a series of gaps must not take part in the y range: it blanked the chart
     points={"show": True, "size": 12, "fill": "#c92a2a", "space": 0},
 )
 MARKED = frozenset({("fault", None), ("operator", "estop")})

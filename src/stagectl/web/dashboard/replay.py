@@ -64,7 +64,9 @@ class ReplayFeed:
     def __init__(self, index: RunIndex) -> None:
         self.index = index
         self.start_s = index.first_t_s
-        self.end_s = index.last_t_s
+        # the timeline reaches every event: a run's end (an E-stop) comes after its last tick
+        times = [float(e["t_s"]) for e in index.events if isinstance(e.get("t_s"), int | float)]
+        self.end_s = max([index.last_t_s, *times])
         self.cursor_s = min(self.end_s, self.start_s + WINDOW_S)
         self.playing = False
         self.speed = 1.0

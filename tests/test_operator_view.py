@@ -1,0 +1,209 @@
+"""What an operator sees, in a real Chromium: the layout at two window sizes, charts
+that keep drawing under load and keep their window after a fault, faults that
+explain themselves, refusals by their control, buttons that follow the state,
+and a replay on one clock. Screenshots go to test-artifacts/browser/.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from playwright.sync_api import Browser, Page, expect
+
+from browser_fixtures import TOKEN, Served, drawn_pixels, open_page, shot, unlock
+from conftest import write_toml
+from daemon_process import Daemon
+from stage_support import live_demo
+
+FORCE_BLUE = (0x1F, 0x77, 0xB4)  # f's colour in the force chart
+
+
+def _within_window(page: Page, locator: Any) -> bool:
+    """Whole inside the window, with no scrolling."""
+    box = locator.bounding_box()
+    size = page.viewport_size
+    assert size is not None
+    return bool(
+        box
+        and box["width"] > 0
+        and box["y"] >= 0
+        and box["x"] >= 0
+        and box["y"] + box["height"] <= size["height"]
+        and box["x"] + box["width"] <= size["width"]
+    )
+
+
+@pytest.mark.parametrize("size", [(1600, 1000), (1280, 720)], ids=["1600x1000", "1280x720"])
+def test_the_essentials_are_on_screen_without_scrolling(
+    chromium: Browser, served: Served, size: tuple[int, int]
+) -> None:
+    context = chromium.new_context(viewport={"width": size[0], "height": size[1]})
+    try:
+        page = open_page(context, served.dashboard)  # type: ignore[arg-type]
+        time.sleep(2.0)
+        state = page.get_by_text(re.compile(r"^(IN_CONTACT|APPROACH|ARMED)$")).first
+        estop = page.get_by_role("button", name="E-STOP")
+        table = page.get_by_text("1-fixed-still", exact=True).first
+        force = page.locator(".uplot").first
+        for what, locator in (("state", state), ("E-STOP", estop), ("force chart", force)):
+            assert _within_window(page, locator), what
+        if size == (1600, 1000):
+            assert _within_window(page, table), "stage table"
+            assert _within_window(page, page.locator("[data-stagectl=drawing]").first)
+        assert page.get_by_text("Software WebGL rendering").count() == 0  # closed
+        shot(page, f"layout-{size[0]}x{size[1]}")
+        page.close()
+    finally:
+        context.close()
+
+
+def _burn() -> None:
+    while True:
+        pass
+
+
+def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, served: Served) -> None:
+    burners = [mp.get_context("fork").Process(target=_burn, daemon=True) for _ in range(2)]
+    for b in burners:
+        b.start()
+    try:
+        for load in range(3):
+            context = chromium.new_context(viewport={"width": 1600, "height": 1000})
+            page = open_page(context, served.dashboard)  # type: ignore[arg-type]
+            chart = page.locator(".uplot canvas").first
+            expect(chart).to_be_visible(timeout=20_000)
+            time.sleep(3.0)
+            before = chart.screenshot()
+            time.sleep(2.0)
+            after = chart.screenshot()
+            shot(page, f"charts-under-load-{load + 1}")
+            assert before != after, f"load {load + 1}: the force chart stood still"
+            assert drawn_pixels(after, FORCE_BLUE) > 200, f"load {load + 1}: no force line"
+            context.close()
+    finally:
+        for b in burners:
+            b.terminate()
+
+
+@pytest.fixture
+def faulting(tmp_path: Path) -> Iterator[Served]:
+    """A daemon whose run faults at 6 s: the sensor stops for a second."""
+    data = live_demo(tmp_path / "runs", 30.0, autostart=True)
+    data["web"].update(token=TOKEN)
+    data["sim"] = {"faults": [{"at_s": 6.0, "kind": "sensor_dropout", "duration_s": 1.0}]}
+    d = Daemon(tmp_path, "--config", str(write_toml(tmp_path / "serve.toml", data)))
+    try:
+        dash = d.wait_for(r"dashboard: (http://127\.0\.0\.1:\d+/)").group(1)
+        api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
+        s = Served(d, dash, api, tmp_path / "runs")
+        yield s
+        s.api.close()
+    finally:
+        if d.proc.poll() is None:
+            d.stop()
+
+
+def test_after_a_fault_the_chart_keeps_its_window_and_the_banner_explains(
+    chromium: Browser, faulting: Served
+) -> None:
+    context = chromium.new_context(viewport={"width": 1600, "height": 1000})
+    page = open_page(context, faulting.dashboard)  # type: ignore[arg-type]
+    faulting.until(lambda st: st["fault"] == "sensor_timeout", timeout=30)
+    banner = page.locator("[data-stagectl=fault]")
+    expect(banner).to_contain_text("sensor_timeout", timeout=10_000)
+    expect(banner).to_contain_text("No fresh force sample arrived")
+    expect(banner).to_contain_text("What to do")
+    time.sleep(2.0)  # the retract is over and the run has ended
+    chart = page.locator(".uplot canvas").first
+    first = chart.screenshot()
+    time.sleep(2.0)
+    assert chart.screenshot() == first  # the last window stays: no collapse, no scrolling on
+    assert drawn_pixels(first, FORCE_BLUE) > 200  # with the seconds before the fault drawn
+    assert drawn_pixels(first, (0xC9, 0x2A, 0x2A), tolerance=30) > 30  # and the fault marked
+    shot(page, "fault-kept-and-explained")
+    status = faulting.status()
+    assert status["fault_help"]["action"].startswith("Check the force sensor")
+    context.close()
+
+
+def test_a_refusal_shows_by_its_control_and_buttons_follow_the_state(
+    chromium: Browser, served: Served
+) -> None:
+    context = chromium.new_context(viewport={"width": 1600, "height": 1000})
+    page = open_page(context, served.dashboard)  # type: ignore[arg-type]
+    unlock(page)
+    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
+    served.until(lambda st: st["state"] == "IN_CONTACT")
+    start = page.get_by_role("button", name="Start", exact=True)
+    pause = page.get_by_role("button", name="Pause", exact=True)
+    resume = page.get_by_role("button", name="Resume", exact=True)
+    expect(start).to_be_disabled(timeout=10_000)  # a run is under way
+    expect(pause).to_be_enabled()
+    expect(resume).to_be_disabled()
+    page.get_by_label("f_d N (stage 1)").fill("500")
+    apply = page.get_by_role("button", name="Apply f_d (stage 1)")
+    apply.click()
+    note = page.get_by_text(re.compile(r"refused.*safety\.force_max_n"))
+    expect(note).to_be_visible(timeout=10_000)
+    a, n = apply.bounding_box(), note.bounding_box()
+    assert a is not None and n is not None
+    assert 0 <= n["y"] - a["y"] <= 120  # right under the button that was refused
+    shot(page, "refusal-by-its-control")
+    page.get_by_role("button", name="Stop", exact=True).click()
+    served.until(lambda st: st["state"] == "DONE", timeout=20)
+    expect(start).to_be_enabled(timeout=10_000)
+    expect(pause).to_be_disabled()
+    context.close()
+
+
+def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Path) -> None:
+    data = live_demo(tmp_path / "runs", 3.0, autostart=True)
+    data["web"].update(token=TOKEN)
+    d = Daemon(tmp_path, "--config", str(write_toml(tmp_path / "serve.toml", data)))
+    api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
+    d.wait_for("run started")
+    time.sleep(4.0)
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    for _ in range(4):  # a burst of actions, close together on the timeline
+        httpx.post(api + "/api/stages/1/ilc", headers=auth, json={"enabled": False})
+    httpx.post(api + "/api/estop", headers=auth)
+    d.wait_for(r"run ended \(ESTOP\)")
+    d.stop()
+    [run] = (tmp_path / "runs").glob("*.mcap")
+    log = tmp_path / "replay.log"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stagectl", "replay", str(run), "--port", "0"],
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+    )
+    context = chromium.new_context(viewport={"width": 1600, "height": 1000})
+    try:
+        url = None
+        deadline = time.monotonic() + 60
+        while url is None and time.monotonic() < deadline:
+            m = re.search(r"replay dashboard: (http://\S+/)", log.read_text())
+            url = m.group(1) if m else None
+            time.sleep(0.1)
+        assert url, log.read_text()
+        page = open_page(context, url)  # type: ignore[arg-type]
+        assert page.get_by_role("button", name="E-STOP").count() == 0  # nothing to command
+        expect(page.get_by_text("E+4op", exact=False).first).to_be_visible()  # one mark
+        page.get_by_role("slider").first.focus()
+        page.keyboard.press("End")
+        expect(page.get_by_text("ESTOP", exact=True).first).to_be_visible(timeout=10_000)
+        events = page.get_by_text(re.compile(r"operator.* estop"))
+        expect(events.first).to_be_attached()  # the E-stop is within the data's time
+        shot(page, "replay-one-clock")
+    finally:
+        context.close()
+        proc.terminate()
+        proc.wait(10)
