@@ -83,7 +83,7 @@ def attach_web(runtime: DaemonRuntime) -> Callable[[], None]:
             f"warning: web.host = {web.host}: the dashboard and the API listen beyond this"
             " machine; anyone who reaches it can watch the stage, and the token is the only"
             " key to command it. Put a TLS reverse proxy in front and name it in"
-            " web.allowed_hosts (README: Security)"
+            " web.allowed_hosts (README, Security)"
         )
     policy = HostPolicy(web.host_names, (web.port, web.api_port))
     token = configured_token(runtime.cfg)
