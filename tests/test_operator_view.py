@@ -200,6 +200,8 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
         page.get_by_role("slider").first.focus()
         page.keyboard.press("End")
         expect(page.get_by_text("ESTOP", exact=True).first).to_be_visible(timeout=10_000)
+        banner = page.locator("[data-stagectl=fault]")
+        expect(banner).to_contain_text("E-STOP: the stage is stopped")  # not a "fault"
         events = page.get_by_text(re.compile(r"operator.* estop"))
         expect(events.first).to_be_attached()  # the E-stop is within the data's time
         shot(page, "replay-one-clock")

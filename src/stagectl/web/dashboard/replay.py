@@ -170,9 +170,9 @@ class ReplayFeed:
         if states and cursor >= self.end_s - 1e-6:
             state = str(states[-1]["name"])  # the run's end (DONE, FAULT, ESTOP), not RETRACT
         fault = None
-        if state in ("FAULT", "ESTOP"):
+        if state == "FAULT":  # an E-stop is no fault: the banner says E-STOP for it
             faults = [e for e in events if e.get("kind") == "fault"]
-            fault = str(faults[-1]["name"]) if faults else state.lower()
+            fault = str(faults[-1]["name"]) if faults else "fault"
         stage = int(latest.get("stage_index", 0.0)) if latest else 0
         return Frame(
             state=state,
