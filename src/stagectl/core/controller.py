@@ -151,7 +151,8 @@ def initial_controller(
 
 
 @jitable
-def _ramp(value: float, target: float, step: float) -> float:
+def ramp(value: float, target: float, step: float) -> float:
+    """``value`` moved towards ``target`` by at most ``step``: f_d's ramp, a rapid move."""
     if target > value + step:
         return value + step
     if target < value - step:
@@ -184,9 +185,9 @@ def controller_step(
         f_d = force_n  # so that the ramp after contact starts from the force measured there
     elif approach and not state.ramped:
         # the first ramp after contact; an operator's later change of f_d ramps as usual
-        f_d = _ramp(state.force_desired_n, target, params.contact_ramp_n_per_tick)
+        f_d = ramp(state.force_desired_n, target, params.contact_ramp_n_per_tick)
     else:
-        f_d = _ramp(state.force_desired_n, target, params.force_ramp_n_per_tick)
+        f_d = ramp(state.force_desired_n, target, params.force_ramp_n_per_tick)
     ramped = state.ramped or (touched and f_d >= target)
     force_error_n = f_d - force_n
 

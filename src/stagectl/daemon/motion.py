@@ -21,6 +21,7 @@ from enum import IntEnum
 from typing import NamedTuple
 
 from stagectl.config.schema import RunConfig
+from stagectl.core.controller import ramp
 from stagectl.daemon.events import Axis
 
 ARRIVED_TOLERANCE_MM = 5e-3  # the axis within 5 µm of the command (it may be under load)
@@ -45,6 +46,8 @@ class Leg(NamedTuple):
 
 
 class MotionLimits(NamedTuple):
+    """Speeds and distances of positioning moves, from the config's safety and motion."""
+
     period_s: float
     safe_z_mm: float  # the safe height (safety.retract_position_mm)
     rapid_mm_per_s: float  # Z, away from the plate and down to the clearance
@@ -54,6 +57,11 @@ class MotionLimits(NamedTuple):
     feed_acceleration_mm_per_s2: float
     contact_n: float
     timeout_margin_s: float
+
+    @property
+    def rapid_step_mm(self) -> float:
+        """How far Z goes in one tick at the rapid speed."""
+        return self.rapid_mm_per_s * self.period_s
 
     @classmethod
     def from_config(cls, cfg: RunConfig) -> MotionLimits:
@@ -171,9 +179,9 @@ class Move:
 
     def _z_step(self, leg: Leg) -> float:
         lim, z, goal = self.lim, self.z_mm, leg.target_mm
-        rapid = lim.rapid_mm_per_s * lim.period_s
+        rapid = lim.rapid_step_mm
         if not leg.guarded:  # away from the plate (or along it): rapid all the way
-            return goal if abs(goal - z) <= rapid else z + math.copysign(rapid, goal - z)
+            return ramp(z, goal, rapid)
         slow_from = leg.rapid_to_mm
         probe = lim.probe_mm_per_s * lim.period_s
         nxt = z + rapid if z + rapid <= slow_from else max(slow_from, z + probe)

@@ -26,6 +26,7 @@ from stagectl.core.controller import (
     ControllerState,
     controller_step,
     initial_controller,
+    ramp,
 )
 from stagectl.core.ilc import ilc_memory
 from stagectl.core.run_state import CONTROLLING, RunState
@@ -89,7 +90,6 @@ class Supervisor:
         self.period_s = 1.0 / cfg.run.rate_hz
         sf = cfg.safety
         self.contact_lost_ticks = max(1, round(sf.contact_lost_s * cfg.run.rate_hz))
-        self.retract_step_mm = sf.retract_velocity_mm_per_s * self.period_s
         self.limits = MotionLimits.from_config(cfg)
         self.state = RunState.IDLE
         self.fault = Fault.NONE
@@ -490,8 +490,7 @@ class Supervisor:
         """FAULT, and a lifting E-stop: the command ramps to the safe height; the run ends there."""
         here = self._command_mm
         goal = min(here, self.limits.safe_z_mm)  # above the safe height already: stay
-        step = self.retract_step_mm
-        nxt = goal if abs(goal - here) <= step else here + math.copysign(step, goal - here)
+        nxt = ramp(here, goal, self.limits.rapid_step_mm)
         if nxt == goal:
             self._end_run()
         return nxt
