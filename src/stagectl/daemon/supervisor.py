@@ -62,9 +62,6 @@ _BACKEND_FAULTS = {
 _BACKEND_FAULT_SET = frozenset(_BACKEND_FAULTS.values())
 
 AT_START_MM = 1e-4  # a run begins where the tool is if its command is this close to the start
-#: After a Reset the drives are enabled again at the end of that tick; a reading up to
-#: this long after may still carry the old fault (it predates the reset, or a stale PDO).
-REENABLE_GRACE_NS = 250_000_000
 
 
 class Event(NamedTuple):
@@ -116,7 +113,6 @@ class Supervisor:
         self._time_ns = 0
         self._reading: StageReading | None = None
         self._reactivate = False
-        self._reset_ns: int | None = None  # when the drives were last enabled again
         self.ctrl: ControllerState = initial_controller(self.params, first_settings(cfg))
         self.memory = ilc_memory(self.params.ilc)
 
@@ -239,7 +235,6 @@ class Supervisor:
         self.fault = Fault.NONE
         self._stop_in_place = False
         self._reactivate = True
-        self._reset_ns = self._time_ns
         self._hold_mm = self._command_mm = reading.position_mm  # the drives hold where they are
         if reading.position_mm > self.limits.safe_z_mm + ARRIVED_TOLERANCE_MM:
             self._set_state(RunState.MOVING)
@@ -355,11 +350,12 @@ class Supervisor:
         for cmd in self.pending:
             self._apply(cmd, r)
         self.pending.clear()
-        waking = self._reset_ns is not None and r.time_ns - self._reset_ns < REENABLE_GRACE_NS
         if self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
             found = self._check(r, overrun_streak)
-            if found in _BACKEND_FAULT_SET and waking:
-                return self._hold(self._take_reactivate())  # the drives wake up
+            if found in _BACKEND_FAULT_SET and self._reactivate:
+                # A Reset applied this tick enables the drives only after it (apply_output):
+                # this tick's reading predates it and still carries the fault it clears.
+                return self._hold(self._take_reactivate())
             if found is not Fault.NONE:
                 self.raise_fault(found, r.drive_fault if found in _BACKEND_FAULT_SET else 0)
         else:
