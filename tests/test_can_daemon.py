@@ -64,3 +64,5 @@ def test_a_driver_error_says_why_in_the_mcap(tmp_path: Path) -> None:
         _until(lambda: bool(rt.recorder.notes))
         notes = list(rt.recorder.notes)
     assert any("refused ENABLE OPERATION" in n for n in notes), notes
+    journal = rt.recorder.journal_path.read_text()  # the session's record has it too
+    assert '"kind": "note"' in journal and "refused ENABLE OPERATION" in journal

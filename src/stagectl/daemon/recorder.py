@@ -96,10 +96,9 @@ class Recorder(threading.Thread):
         self.notes_in = notes  # (time_ns, text) from the control process: why a driver failed
         self.notes: list[str] = []
         self._pending_notes: list[tuple[int, str]] = []
-        self._new_notes: list[tuple[int, str]] = []  # for the journal
         self._outside: queue.SimpleQueue[tuple[int, str, str, str, dict[str, Any]]] = (
             queue.SimpleQueue()
-        )  # events from outside the control process (the web layer's access log)
+        )  # events for the journal that do not come through the event ring
         self.flush_s = cfg.daemon.flush_interval_s
         self._config = public_config(cfg)
         self._stop_event = threading.Event()
@@ -170,9 +169,6 @@ class Recorder(threading.Thread):
         if self.error is None:
             try:
                 self._journal_events(ev.rows)
-                for time_ns, text in self._new_notes:
-                    self._journal_line(time_ns, "note", "driver_error", "daemon", {"message": text})
-                self._new_notes = []
                 while not self._outside.empty():
                     self._journal_line(*self._outside.get_nowait())
                 if self._journal is not None:
@@ -186,9 +182,18 @@ class Recorder(threading.Thread):
             except OSError as exc:
                 self._fail(exc)
 
-    def journal(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None:
-        """An event from outside the control process, for the journal (any thread)."""
-        self._outside.put((time.monotonic_ns(), kind, name, source, detail))
+    def journal(
+        self,
+        kind: str,
+        name: str,
+        source: str,
+        detail: dict[str, Any],
+        time_ns: int | None = None,
+    ) -> None:
+        """An event that does not come through the event ring (the web layer's access
+        log, the driver's notes), for the journal; from any thread."""
+        when = time.monotonic_ns() if time_ns is None else int(time_ns)
+        self._outside.put((when, kind, name, source, detail))
 
     def _journal_events(self, rows: np.ndarray) -> None:
         for row in rows:
@@ -218,7 +223,7 @@ class Recorder(threading.Thread):
             while self.notes_in.poll(0):
                 time_ns, text = self.notes_in.recv()
                 self._pending_notes.append((int(time_ns), str(text)))
-                self._new_notes.append((int(time_ns), str(text)))
+                self.journal("note", "driver_error", "daemon", {"message": str(text)}, time_ns)
                 if len(self.notes) < 100:
                     self.notes.append(str(text))
 
