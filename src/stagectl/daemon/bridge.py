@@ -229,9 +229,7 @@ class StageBridge:
             "backend": self.cfg.driver.backend,
             "state": state.name,
             "fault": None if fault is Fault.NONE else fault.label,
-            "fault_help": None
-            if fault is Fault.NONE or fault.label not in FAULT_HELP
-            else FAULT_HELP[fault.label]._asdict(),
+            "fault_help": _as_dict(fault_help(None if fault is Fault.NONE else fault.label)),
             "stage": int(sb.field("stage")),
             "run_active": bool(sb.field("run_active")),
             "ticks": int(sb.field("ticks")),
@@ -266,6 +264,10 @@ class StageBridge:
                 "lost_rows": self.recorder.lost_rows,
             }
         return out
+
+
+def _as_dict(found: FaultHelp | None) -> dict[str, str] | None:
+    return None if found is None else found._asdict()
 
 
 def _axis_op(axis: str, relative: bool) -> Op:

@@ -85,12 +85,12 @@ def claim(cfg: RunConfig) -> Claim:
     """
     files: list[IO[str]] = []
     if cfg.web.enabled:
-        _check_port(Resource("", f"web.host {cfg.web.host}", "web.host", cfg.web.host, 0))
+        _check_bind(cfg.web.host, 0, f"web.host {cfg.web.host}")
     try:
         for res in owned(cfg):
             files.append(_lock(res))
             if res.host is not None:
-                _check_port(res)
+                _check_bind(res.host, res.port, res.what)
     except BaseException:
         Claim(files).release()
         raise
@@ -120,12 +120,12 @@ def _lock(res: Resource) -> IO[str]:
     return fh
 
 
-def _check_port(res: Resource) -> None:
-    assert res.host is not None
+def _check_bind(host: str, port: int, what: str) -> None:
+    """Bind ``host:port`` once, as the servers will (port 0: only the address)."""
     try:
-        infos = socket.getaddrinfo(res.host, res.port, type=socket.SOCK_STREAM)
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as exc:
-        raise ResourceError(f"web.host: cannot resolve {res.host!r}: {exc}") from None
+        raise ResourceError(f"web.host: cannot resolve {host!r}: {exc}") from None
     family, kind, proto, _, address = infos[0]
     with socket.socket(family, kind, proto) as sock:
         # as the servers will: a port in TIME_WAIT from a daemon that just stopped is free
@@ -134,9 +134,7 @@ def _check_port(res: Resource) -> None:
             sock.bind(address)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ResourceBusy(
-                    f"{res.what} on {res.host} is in use by another program"
-                ) from None
+                raise ResourceBusy(f"{what} on {host} is in use by another program") from None
             raise ResourceError(
-                f"web.host: cannot listen on {res.host}:{res.port}: {exc.strerror or exc}"
+                f"web.host: cannot listen on {host}:{port}: {exc.strerror or exc}"
             ) from None

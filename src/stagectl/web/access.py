@@ -49,6 +49,11 @@ class HostPolicy:
         # name only on the daemon's own ports: another local web app is another origin.
         self._any_port = self.names - LOOPBACK_NAMES
 
+    @classmethod
+    def loopback(cls, host: str) -> HostPolicy:
+        """This machine's loopback names and ``host``; the ports are added as they are bound."""
+        return cls(LOOPBACK_NAMES | {host}, ())
+
     def host_ok(self, header: str | None) -> bool:
         return host_name(header) in self.names
 

@@ -13,7 +13,7 @@ import uvicorn
 
 from stagectl.config.schema import injection_kinds
 from stagectl.config.secrets import configured_token, public_config
-from stagectl.config.web_schema import LOOPBACK_NAMES, WILDCARD_HOSTS, is_loopback
+from stagectl.config.web_schema import WILDCARD_HOSTS, is_loopback
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.index import RunIndex
@@ -36,7 +36,7 @@ class WebServer:
         policy: HostPolicy | None = None,
     ) -> None:
         self.token = token or secrets.token_urlsafe(24)
-        self.policy = policy if policy is not None else HostPolicy(LOOPBACK_NAMES | {host}, ())
+        self.policy = policy if policy is not None else HostPolicy.loopback(host)
         self.cli_token = cli_credential.new_token()
         self.credential: Path | None = None
         app = create_app(bridge, runs_dir, self.token, self.policy, cli_token=self.cli_token)

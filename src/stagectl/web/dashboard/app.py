@@ -17,7 +17,6 @@ from typing import Any, Protocol
 
 import viser
 
-from stagectl.config.web_schema import LOOPBACK_NAMES
 from stagectl.web.access import HostPolicy, Throttle
 from stagectl.web.dashboard.controls import ALL_FREE_FAILURES, Actions, ClientControls
 from stagectl.web.dashboard.displays import Displays
@@ -74,7 +73,7 @@ class Dashboard:
             # viser listens where only the guard reaches it; the guard checks each
             # request's Host and Origin (viser has no hook for either) on the real port
             self.server = viser.ViserServer(host="127.0.0.1", port=0, label=title, verbose=False)
-        self.policy = policy if policy is not None else HostPolicy(LOOPBACK_NAMES | {host}, ())
+        self.policy = policy if policy is not None else HostPolicy.loopback(host)
         try:
             self.guard = Guard(host, port, int(self.server.get_port()), self.policy)
         except GuardError as exc:
