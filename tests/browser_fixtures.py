@@ -4,6 +4,7 @@ context per test, `stagectl serve` as a user starts it, and page helpers.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -58,22 +59,34 @@ class Served:
         raise AssertionError(f"not reached; last status {self.status()}")
 
 
-@pytest.fixture
-def served(tmp_path: Path) -> Iterator[Served]:
-    data = live_demo(tmp_path / "runs", 30.0, autostart=True)
+@contextlib.contextmanager
+def serving(tmp_path: Path, data: dict[str, Any], wait_for_run: bool = True) -> Iterator[Served]:
+    """`stagectl serve` on ``data`` (with the test token), as a user starts it."""
     data["web"].update(token=TOKEN)
-    cfg = write_toml(tmp_path / "serve.toml", data)
-    d = Daemon(tmp_path, "--config", str(cfg))
+    d = Daemon(tmp_path, "--config", str(write_toml(tmp_path / "serve.toml", data)))
     try:
         dash = d.wait_for(r"dashboard: (http://127\.0\.0\.1:\d+/)").group(1)
         api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
-        d.wait_for("run started")
+        if wait_for_run:
+            d.wait_for("run started")
         s = Served(d, dash, api, tmp_path / "runs")
         yield s
         s.api.close()
     finally:
         if d.proc.poll() is None:
             d.stop()
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[Served]:
+    with serving(tmp_path, live_demo(tmp_path / "runs", 30.0, autostart=True)) as s:
+        yield s
+
+
+def page_at(chromium: Browser, url: str, size: tuple[int, int] = (1600, 1000)) -> Page:
+    """A page in a context of its own, ``size`` wide and high (closed with the context)."""
+    context = chromium.new_context(viewport={"width": size[0], "height": size[1]})
+    return open_page(context, url)
 
 
 def open_page(browser: BrowserContext, url: str) -> Page:

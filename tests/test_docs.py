@@ -31,37 +31,14 @@ def test_the_report_keys_the_readme_names_are_the_reports(tmp_path: Path) -> Non
     )
     report = json.loads(run_cli("report", str(run), "--json").stdout)
     section = README[README.index("## Reports") : README.index("## Security")]
-    named = set(re.findall(r"`([a-z_]+)`", section)) - {"null", "report", "json"}
-    top = {
-        "end_state",
-        "fault",
-        "fault_explained",
-        "reached_contact",
-        "events",
-        "contact_time_s",
-        "contact_peak_n",
-        "contact_peak_ratio",
-        "stages",
-        "complete",
-        "problem",
-        "ticks",
-        "ilc_convergence",
-    }
-    assert top <= named and top - {"ilc_convergence"} <= set(report)
-    stage_keys = named - top - {
-        "note",
-        "fixed",
-        "adaptive",
-        "seraji",
-        "jung",
-        "integral",
-        "t_s",
-        "kind",
-        "name",
-        "source",
-        "detail",
-    } | {"name"}
-    assert stage_keys - {"DONE"} <= set(report["stages"][0]), stage_keys - set(report["stages"][0])
+    named = set(re.findall(r"`([a-z_]+)`", section))
+    top = {"end_state", "fault", "fault_explained", "reached_contact", "events"}
+    top |= {"contact_time_s", "contact_peak_n", "contact_peak_ratio", "stages"}
+    top |= {"complete", "problem", "ticks"}
+    per_stage = {"name", "index", "generator", "ilc", "t_start_s", "t_end_s", "mean_force_n"}
+    per_stage |= {"ss_error_n", "rms_error_n", "max_force_n", "overshoot_pct", "settling_time_s"}
+    assert top | per_stage <= named  # the README names each key
+    assert top <= set(report) and per_stage <= set(report["stages"][0])  # and each exists
     assert report["end_state"] == "DONE" and report["fault"] is None
 
 

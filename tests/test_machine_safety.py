@@ -146,12 +146,18 @@ def test_start_after_a_feeding_run_lifts_returns_x_and_finds_the_plate() -> None
     _assert_safe_restart(first, second, rig.cfg.safety.retract_position_mm)
 
 
-def test_start_after_an_estop_and_reset_is_as_safe() -> None:
-    rig = Rig(sloped_feed())
+def _into_the_feed(rig: Rig) -> float:
+    """Start, and run 9 s into contact: 3 s into the feeding stage. Returns X there."""
     rig.send(Op.START)
     rig.until(RunState.IN_CONTACT)
-    rig.tick(9000)  # into the feeding stage
+    rig.tick(9000)
     assert rig.sup.stage == 1 and rig.rows[-1][3] > 10.0
+    return float(rig.rows[-1][3])
+
+
+def test_start_after_an_estop_and_reset_is_as_safe() -> None:
+    rig = Rig(sloped_feed())
+    _into_the_feed(rig)
     rig.send(Op.ESTOP)
     rig.tick(500)
     assert rig.sup.state is RunState.ESTOP
@@ -164,10 +170,7 @@ def test_start_after_an_estop_and_reset_is_as_safe() -> None:
 
 def test_estop_lifts_the_tool_off_the_plate_and_stops_the_feed() -> None:
     rig = Rig(sloped_feed())
-    rig.send(Op.START)
-    rig.until(RunState.IN_CONTACT)
-    rig.tick(9000)
-    x_before = rig.rows[-1][3]
+    x_before = _into_the_feed(rig)
     rig.send(Op.ESTOP)
     rig.tick(300)
     a = rig.table()[-300:]

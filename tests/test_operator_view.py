@@ -19,9 +19,15 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Page, expect
 
-from browser_fixtures import TOKEN, Served, drawn_pixels, open_page, shot, unlock
-from conftest import write_toml
-from daemon_process import Daemon
+from browser_fixtures import (
+    TOKEN,
+    Served,
+    drawn_pixels,
+    page_at,
+    serving,
+    shot,
+    unlock,
+)
 from stage_support import live_demo
 
 FORCE_BLUE = (0x1F, 0x77, 0xB4)  # f's colour in the force chart
@@ -46,9 +52,8 @@ def _within_window(page: Page, locator: Any) -> bool:
 def test_the_essentials_are_on_screen_without_scrolling(
     chromium: Browser, served: Served, size: tuple[int, int]
 ) -> None:
-    context = chromium.new_context(viewport={"width": size[0], "height": size[1]})
+    page = page_at(chromium, served.dashboard, size)
     try:
-        page = open_page(context, served.dashboard)  # type: ignore[arg-type]
         time.sleep(2.0)
         state = page.get_by_text(re.compile(r"^(IN_CONTACT|APPROACH|ARMED)$")).first
         estop = page.get_by_role("button", name="E-STOP")
@@ -61,9 +66,8 @@ def test_the_essentials_are_on_screen_without_scrolling(
             assert _within_window(page, page.locator("[data-stagectl=drawing]").first)
         assert page.get_by_text("Software WebGL rendering").count() == 0  # closed
         shot(page, f"layout-{size[0]}x{size[1]}")
-        page.close()
     finally:
-        context.close()
+        page.context.close()
 
 
 def _burn() -> None:
@@ -77,8 +81,7 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, serve
         b.start()
     try:
         for load in range(3):
-            context = chromium.new_context(viewport={"width": 1600, "height": 1000})
-            page = open_page(context, served.dashboard)  # type: ignore[arg-type]
+            page = page_at(chromium, served.dashboard)
             chart = page.locator(".uplot canvas").first
             expect(chart).to_be_visible(timeout=20_000)
             time.sleep(3.0)
@@ -88,7 +91,7 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, serve
             shot(page, f"charts-under-load-{load + 1}")
             assert before != after, f"load {load + 1}: the force chart stood still"
             assert drawn_pixels(after, FORCE_BLUE) > 200, f"load {load + 1}: no force line"
-            context.close()
+            page.context.close()
     finally:
         for b in burners:
             b.terminate()
@@ -98,25 +101,15 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, serve
 def faulting(tmp_path: Path) -> Iterator[Served]:
     """A daemon whose run faults at 6 s: the sensor stops for a second."""
     data = live_demo(tmp_path / "runs", 30.0, autostart=True)
-    data["web"].update(token=TOKEN)
     data["sim"] = {"faults": [{"at_s": 6.0, "kind": "sensor_dropout", "duration_s": 1.0}]}
-    d = Daemon(tmp_path, "--config", str(write_toml(tmp_path / "serve.toml", data)))
-    try:
-        dash = d.wait_for(r"dashboard: (http://127\.0\.0\.1:\d+/)").group(1)
-        api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
-        s = Served(d, dash, api, tmp_path / "runs")
+    with serving(tmp_path, data, wait_for_run=False) as s:
         yield s
-        s.api.close()
-    finally:
-        if d.proc.poll() is None:
-            d.stop()
 
 
 def test_after_a_fault_the_chart_keeps_its_window_and_the_banner_explains(
     chromium: Browser, faulting: Served
 ) -> None:
-    context = chromium.new_context(viewport={"width": 1600, "height": 1000})
-    page = open_page(context, faulting.dashboard)  # type: ignore[arg-type]
+    page = page_at(chromium, faulting.dashboard)
     faulting.until(lambda st: st["fault"] == "sensor_timeout", timeout=30)
     banner = page.locator("[data-stagectl=fault]")
     expect(banner).to_contain_text("sensor_timeout", timeout=10_000)
@@ -132,14 +125,13 @@ def test_after_a_fault_the_chart_keeps_its_window_and_the_banner_explains(
     shot(page, "fault-kept-and-explained")
     status = faulting.status()
     assert status["fault_help"]["action"].startswith("Check the force sensor")
-    context.close()
+    page.context.close()
 
 
 def test_a_refusal_shows_by_its_control_and_buttons_follow_the_state(
     chromium: Browser, served: Served
 ) -> None:
-    context = chromium.new_context(viewport={"width": 1600, "height": 1000})
-    page = open_page(context, served.dashboard)  # type: ignore[arg-type]
+    page = page_at(chromium, served.dashboard)
     unlock(page)
     expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
     served.until(lambda st: st["state"] == "IN_CONTACT")
@@ -162,22 +154,19 @@ def test_a_refusal_shows_by_its_control_and_buttons_follow_the_state(
     served.until(lambda st: st["state"] == "DONE", timeout=20)
     expect(start).to_be_enabled(timeout=10_000)
     expect(pause).to_be_disabled()
-    context.close()
+    page.context.close()
 
 
 def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Path) -> None:
-    data = live_demo(tmp_path / "runs", 3.0, autostart=True)
-    data["web"].update(token=TOKEN)
-    d = Daemon(tmp_path, "--config", str(write_toml(tmp_path / "serve.toml", data)))
-    api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
-    d.wait_for("run started")
-    time.sleep(4.0)
-    auth = {"Authorization": f"Bearer {TOKEN}"}
-    for _ in range(4):  # a burst of actions, close together on the timeline
-        httpx.post(api + "/api/stages/1/ilc", headers=auth, json={"enabled": False})
-    httpx.post(api + "/api/estop", headers=auth)
-    d.wait_for(r"run ended \(ESTOP\)")
-    d.stop()
+    with serving(tmp_path, live_demo(tmp_path / "runs", 3.0, autostart=True)) as s:
+        time.sleep(4.0)
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        for _ in range(4):  # a burst of actions, close together on the timeline
+            httpx.post(
+                s.api.base_url.join("/api/stages/1/ilc"), headers=auth, json={"enabled": False}
+            )
+        httpx.post(s.api.base_url.join("/api/estop"), headers=auth)
+        s.daemon.wait_for(r"run ended \(ESTOP\)")
     [run] = (tmp_path / "runs").glob("*.mcap")
     log = tmp_path / "replay.log"
     proc = subprocess.Popen(
@@ -185,7 +174,7 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
         stdout=log.open("w"),
         stderr=subprocess.STDOUT,
     )
-    context = chromium.new_context(viewport={"width": 1600, "height": 1000})
+    page = None
     try:
         url = None
         deadline = time.monotonic() + 60
@@ -194,7 +183,7 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
             url = m.group(1) if m else None
             time.sleep(0.1)
         assert url, log.read_text()
-        page = open_page(context, url)  # type: ignore[arg-type]
+        page = page_at(chromium, url)
         assert page.get_by_role("button", name="E-STOP").count() == 0  # nothing to command
         expect(page.get_by_text("E+4op", exact=False).first).to_be_visible()  # one mark
         page.get_by_role("slider").first.focus()
@@ -206,6 +195,7 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
         expect(events.first).to_be_attached()  # the E-stop is within the data's time
         shot(page, "replay-one-clock")
     finally:
-        context.close()
+        if page is not None:
+            page.context.close()
         proc.terminate()
         proc.wait(10)
