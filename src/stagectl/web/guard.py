@@ -59,7 +59,6 @@ class Guard:
         self.host = host
         self.backend_port = backend_port
         self.policy = policy
-        self.refused = 0
         self._loop = asyncio.new_event_loop()
         self._server: asyncio.Server | None = None
         try:
@@ -115,7 +114,6 @@ class Guard:
                 return
             answer = self.refusal(_headers(head))
             if answer is not None:
-                self.refused += 1
                 writer.write(answer)
                 return
             try:
