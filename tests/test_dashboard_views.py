@@ -16,7 +16,7 @@ from stagectl.web.dashboard.client_js import WEB
 from stagectl.web.dashboard.drawing import ARROW_FULL_PX, stage_drawing
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
-from stagectl.web.dashboard.views import PROBE, is_software_renderer
+from stagectl.web.dashboard.views import PROBE, is_software_renderer, parse_report
 
 # a 300 mm plate at x_e = 0.1 mm; 20 N on 1000 N/mm is 0.02 mm, drawn as 20 px
 G = StageGeometry(-50.0, 250.0, 0.1, 0.25 / 0.02, 20.0)
@@ -138,3 +138,19 @@ def test_the_renderer_probe_ships_with_its_uuid_slot() -> None:
     source = (WEB / PROBE).read_text()
     assert "__STAGECTL_REPORT_UUID__" in source
     assert re.search(r"GuiUpdateMessage", source)
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        ("ANGLE (SwiftShader)\t568", ("ANGLE (SwiftShader)", 568)),
+        ("NVIDIA", ("NVIDIA", 0)),  # an older probe: no width
+        ("x\tNaN", ("x", 0)),
+        ("x\t-5", ("x", 0)),
+        ("x\t1e9", ("x", 0)),
+        ("x\t99999999", ("x", 0)),
+        ("r" * 1000, ("r" * 200, 0)),
+    ],
+)
+def test_the_probes_answer_is_read_warily(value: str, expected: tuple[str, int]) -> None:
+    assert parse_report(value) == expected

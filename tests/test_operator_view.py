@@ -28,7 +28,9 @@ from browser_fixtures import (
     shot,
     unlock,
 )
+from browser_support import choose_view
 from stage_support import live_demo
+from stagectl.web.dashboard.app import WORK_PANEL_PX
 
 FORCE_BLUE = (0x1F, 0x77, 0xB4)  # f's colour in the force chart
 
@@ -61,11 +63,19 @@ def test_the_essentials_are_on_screen_without_scrolling(
         force = page.locator(".uplot").first
         for what, locator in (("state", state), ("E-STOP", estop), ("force chart", force)):
             assert _within_window(page, locator), what
+        drawing = page.locator("[data-stagectl=drawing]").first
         if size == (1600, 1000):
             assert _within_window(page, table), "stage table"
-            assert _within_window(page, page.locator("[data-stagectl=drawing]").first)
+            assert _within_window(page, drawing)
+            # no GPU here: the drawing fills the canvas between the panels, which
+            # WebGL cannot use, instead of a corner of the side panel
+            box = drawing.bounding_box()
+            assert box is not None and box["x"] > WORK_PANEL_PX and box["width"] > 400, box
         assert page.get_by_text("Software WebGL rendering").count() == 0  # closed
         shot(page, f"layout-{size[0]}x{size[1]}")
+        if size == (1600, 1000):
+            choose_view(page, "3D (WebGL)")  # the user's choice: the canvas is the scene's
+            expect(page.get_by_role("tab", name="Stage")).to_be_hidden(timeout=10_000)
     finally:
         page.context.close()
 
@@ -199,3 +209,24 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
             page.context.close()
         proc.terminate()
         proc.wait(10)
+
+
+@pytest.fixture
+def idle(tmp_path: Path) -> Iterator[Served]:
+    with serving(tmp_path, live_demo(tmp_path / "runs", 30.0, autostart=False), False) as s:
+        yield s
+
+
+def test_a_page_opened_before_the_run_draws_the_run(chromium: Browser, idle: Served) -> None:
+    """The operator's order of things: open the dashboard, then Start. The charts are
+    created while there is no data yet, and must draw the run's data when it comes."""
+    page = page_at(chromium, idle.dashboard)
+    chart = page.locator(".uplot canvas").first
+    expect(chart).to_be_visible(timeout=20_000)
+    time.sleep(1.0)  # the page has drawn its empty charts
+    assert idle.api.post("/api/start", headers={"Authorization": f"Bearer {TOKEN}"}).is_success
+    idle.until(lambda st: st["state"] == "IN_CONTACT", timeout=30)
+    time.sleep(2.0)
+    shot(page, "opened-before-the-run")
+    assert drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, "no force line"
+    page.context.close()

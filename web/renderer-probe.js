@@ -5,7 +5,9 @@
 // itself loads plotly.js), with __STAGECTL_REPORT_UUID__ replaced by the id
 // of a hidden text input. The script names the renderer (SwiftShader or
 // llvmpipe means no GPU) and writes it into that input as viser's own client
-// would: the server then picks the view this browser can afford.
+// would: the server then picks the view this browser can afford. After a tab,
+// it adds the width in CSS pixels of the canvas between the docked panels, so
+// the server can put the drawing there where WebGL has nothing to show.
 (() => {
   const uuid = "__STAGECTL_REPORT_UUID__";
   let renderer = "none";
@@ -20,13 +22,26 @@
   } catch (err) {
     renderer = "none (" + err + ")";
   }
-  // viser's client exposes its sender once its canvas is up; wait for it (10 s at most).
+  // The canvas viser draws its scene on (not a chart's), as wide as the space
+  // the panels leave.
+  const canvasWidth = () => {
+    let widest = 0;
+    for (const c of document.querySelectorAll("canvas")) {
+      if (!c.closest(".uplot")) widest = Math.max(widest, c.clientWidth);
+    }
+    return Math.round(widest);
+  };
+  // viser's client exposes its sender once its canvas is up, and docks the panels
+  // soon after; wait for both (10 s at most; then the width is what it is).
   let tries = 0;
   const report = () => {
     const viserMutable = window.__viserMutable;
-    if (viserMutable && typeof viserMutable.sendMessage === "function") {
-      viserMutable.sendMessage({ type: "GuiUpdateMessage", uuid: uuid, updates: { value: renderer } });
-    } else if (++tries < 100) {
+    const sender = viserMutable && typeof viserMutable.sendMessage === "function";
+    const docked = canvasWidth() > 0 && canvasWidth() < window.innerWidth - 100;
+    if (sender && (docked || tries >= 100)) {
+      const value = renderer + "\t" + canvasWidth();
+      viserMutable.sendMessage({ type: "GuiUpdateMessage", uuid: uuid, updates: { value: value } });
+    } else if (++tries <= 100) {
       setTimeout(report, 100);
     }
   };

@@ -63,6 +63,24 @@ def _chart_data(frame: Frame, names: tuple[str, ...]) -> tuple[np.ndarray, ...]:
     return (t, *(frame.chart.get(n, np.full(t.shape, np.nan)) for n in names))
 
 
+def drawable(columns: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """``columns`` as a chart may be sent them: at least two distinct times.
+
+    viser's client keeps a chart's x window relative to the data's time span, and a
+    chart that once receives fewer than two distinct times (no sample yet, one sample)
+    computes that window from an empty or zero span: it becomes NaN and stays NaN, and
+    the chart draws nothing for the rest of the page's life, whatever data follows.
+    A browser that renders the chart's creation (sent with its first data) before the
+    next update is in that case; so empty data becomes a second of gaps instead.
+    """
+    t = columns[0]
+    if t.size >= 2 and t[-1] > t[0]:
+        return columns
+    start = float(t[0]) if t.size else 0.0
+    gaps = np.full(2, np.nan)
+    return (np.array([start, start + 1.0]), *(gaps for _ in columns[1:]))
+
+
 def fault_marks(frame: Frame) -> np.ndarray:
     """The force at each fault or E-stop within the chart's window (NaN elsewhere)."""
     t = frame.chart.get("t_s", np.zeros(0))
@@ -123,7 +141,7 @@ class Displays:
         self.banner = gui.add_html("", order=ORDER_BANNER, visible=False)
         x_linear = {"x": viser.uplot.Scale(time=False, auto=True)}
         self.force = gui.add_uplot(
-            data=(np.zeros(0),) * 4,
+            data=drawable((np.zeros(0),) * 4),
             series=(*_series(FORCE_SERIES), MARK_SERIES),
             title="Force",
             scales=x_linear,
@@ -131,7 +149,7 @@ class Displays:
             order=ORDER_CHARTS,
         )
         self.position = gui.add_uplot(
-            data=(np.zeros(0),) * 5,
+            data=drawable((np.zeros(0),) * 5),
             series=_series(POSITION_SERIES),
             title="Z position",
             scales=x_linear,
@@ -175,8 +193,8 @@ class Displays:
         )
         self._set(self.banner, "content", banner)
         self._set(self.banner, "visible", alarm is not None)
-        self.force.data = (*_chart_data(frame, FORCE_SERIES), fault_marks(frame))
-        self.position.data = _chart_data(frame, POSITION_SERIES)
+        self.force.data = drawable((*_chart_data(frame, FORCE_SERIES), fault_marks(frame)))
+        self.position.data = drawable(_chart_data(frame, POSITION_SERIES))
         if not panels:
             return
         if t is not None:

@@ -13,6 +13,10 @@ stage.
 A browser that never answers (the probe script missing from an installed
 package, or a viser client that has changed) stays on the drawing: the
 cheap view is the safe default, the rich one an upgrade.
+
+Where the browser has no GPU, the canvas between the docked panels has nothing
+to show; the probe says how wide it is, and when it is wide enough the drawing
+moves into a panel of this browser's own that fills it (``_widen``).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import viser
 
 from stagectl.web.dashboard.client_js import run_js, script
 from stagectl.web.dashboard.displays import ORDER_CHARTS, ChangedOnly
+from stagectl.web.dashboard.drawing import HEIGHT_PX, WIDTH_PX
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
 from stagectl.web.dashboard.scene import StageScene
@@ -40,6 +45,10 @@ _SOFTWARE = re.compile(r"swiftshader|llvmpipe|softpipe|software|basic render|^no
 PROBE = "renderer-probe.js"  # in web/; missing, every browser starts on the drawing
 SOFTWARE_NOTICE = "software-notice.js"  # closes viser's notice: the page says it itself
 _UUID_SLOT = "__STAGECTL_REPORT_UUID__"
+#: Narrower than this, the drawing stays in the side panel: a strip helps nobody.
+WIDE_DRAWING_MIN_PX = 320
+_MARGIN_PX = 12  # between the floating panel and the docked ones
+_PANEL_CHROME_PX = 64  # the panel's title bar and the drawing's caption
 #: A software renderer draws the WebGL canvas at half resolution: a quarter of
 #: the pixels, about a third of the CPU when its user chooses the 3D view, and
 #: less for the idle canvas viser redraws every second behind the drawing.
@@ -54,6 +63,18 @@ _SET_DPR_JS = (
 
 def is_software_renderer(renderer: str) -> bool:
     return bool(_SOFTWARE.search(renderer.strip()))
+
+
+def parse_report(value: str) -> tuple[str, int]:
+    """The probe's answer, ``renderer<TAB>canvas width``: the renderer's name (at most
+    200 characters) and the width in CSS pixels, 0 where it is missing or not a
+    plausible number (the answer comes from a browser: anything may arrive)."""
+    renderer, _, width = value[:300].partition("\t")
+    try:
+        px = int(width)
+    except ValueError:
+        px = 0
+    return renderer[:200], px if 0 <= px <= 20_000 else 0
 
 
 class ClientView:
@@ -75,6 +96,7 @@ class ClientView:
         # The probe writes the renderer's name here; it is never shown.
         self._report = gui.add_text("webgl renderer", "", visible=False)
         self.chosen_by_user = False
+        self._wide: Any = None  # the panel the drawing moved to, where it did
         self._set = ChangedOnly()
         self.mode = ""
         self._show(VIEW_DRAWING)
@@ -100,15 +122,38 @@ class ClientView:
     def _on_report(self, event: viser.GuiEvent[Any]) -> None:
         if event.client is None:
             return
-        renderer = str(event.target.value)[:200]
+        renderer, canvas_px = parse_report(str(event.target.value))
         software = is_software_renderer(renderer)
         kind = "software, no GPU" if software else "GPU"
         shown = renderer if len(renderer) <= 60 else renderer[:57] + "…"
         self.note.content = f"WebGL renderer: `{shown or 'none'}` ({kind})"
         if software:
             run_js(self._client, _SET_DPR_JS % SOFTWARE_DPR)
+            self._widen(canvas_px)
         if not self.chosen_by_user and not software:
             self.choice.value = VIEW_3D  # type: ignore[misc]  # viser: asymmetric property; fires _on_choice
+
+    def _widen(self, canvas_px: int) -> None:
+        """Move the drawing into a panel of this browser's own over the empty canvas.
+
+        The panel floats at the canvas's top left, as wide as the canvas was when
+        the browser connected (a panel's size is a command in viser, not a layout
+        rule: a user who resizes the window may drag the panel's edge). Docked, it
+        would share the work panel's region and take its width from it.
+        """
+        width = canvas_px - 2 * _MARGIN_PX
+        if self._wide is not None or width < WIDE_DRAWING_MIN_PX:
+            return
+        gui = self._client.gui
+        self._wide = gui.add_panel()
+        with self._wide.add_tab("Stage"):
+            wide = gui.add_html("")
+        height = width * HEIGHT_PX / WIDTH_PX + _PANEL_CHROME_PX
+        self._wide.float(x=_MARGIN_PX, y=_MARGIN_PX, width=width, height=height)
+        self.drawing.visible = False
+        self.drawing = wide
+        self.mode = ""
+        self._show(self.choice.value)
 
     def _show(self, mode: str) -> None:
         if mode == self.mode:
@@ -116,6 +161,8 @@ class ClientView:
         self.mode = mode
         self.scene.set_visible(mode == VIEW_3D)
         self.drawing.visible = mode == VIEW_DRAWING
+        if self._wide is not None:
+            self._wide.visible = mode == VIEW_DRAWING  # the canvas is the scene's again
         self._set.forget()  # shown again: send the drawing afresh
 
     def update(self, frame: Frame, drawing: str | None) -> None:
