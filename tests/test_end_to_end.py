@@ -77,7 +77,7 @@ def test_events_and_metadata(recorded: Path) -> None:
     stages = [n for k, n in kinds if k == "stage"]
     assert stages == [s["name"] for s in config_dict("paper-fig8")["stages"]]
     assert ("contact", "contact") in kinds
-    assert kinds[0] == ("run", "start") and kinds[-1] == ("run", "done")
+    assert kinds[0] == ("run", "start") and kinds[-1] == ("run", "end")
     assert log.config["run"]["name"] == "paper-fig8"
     assert log.config["impedance"]["damping_n_s_per_mm"] == 20.0  # fully resolved
     assert log.config["servo"]["rate_hz"] == 8000.0  # defaults included
@@ -117,11 +117,13 @@ def test_report_on_a_cut_file_reports_what_is_there(
     proc = run_cli("report", str(cut), "--json")
     assert "Traceback" not in proc.stderr + proc.stdout
     assert proc.returncode == 0
-    assert "was cut" in proc.stderr
+    assert "is incomplete (the file is cut inside a record" in proc.stderr
     report = json.loads(proc.stdout)
     assert report["complete"] is False
     full = read_run(recorded)
-    assert 0 < report["ticks"] < full.states["t_s"].size
+    assert 0 < report["ticks"] <= full.states["t_s"].size
+    if fraction < 0.9:  # past that, the cut may take only the summary: all ticks survive
+        assert report["ticks"] < full.states["t_s"].size
     part = read_run(cut)
     n = part.states["t_s"].size
     np.testing.assert_array_equal(part.states["force_n"], full.states["force_n"][:n])

@@ -110,7 +110,7 @@ def test_json_messages_that_are_not_objects_are_skipped_not_fatal(tmp_path: Path
     with RunWriter(path, demo(1.0)) as w:
         w.write_states(cols, (np.arange(10) * 1_000_000).astype(np.int64))
         for data in (b"[1, 2]", b"not json", b"7"):  # another tool's bytes on our topic
-            w._writer.add_message(w._events, 5_000_000, data, 5_000_000)
+            w._writer.message(w._events, w.origin.log_time(5_000_000), data)
         w.write_event(6_000_000, "stage", "two", detail={"index": 1}, t_s=0.006)
     assert [e["name"] for e in read_run(path).events] == ["two"]
     assert [e["name"] for e in RunIndex.build(path).events] == ["two"]

@@ -73,7 +73,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     report = run_metrics(log)
     if not log.complete:
         print(
-            f"warning: {args.run} was cut ({log.problem}); reporting the "
+            f"warning: {args.run} is incomplete ({log.problem}); reporting the "
             f"{report['ticks']} ticks that could be read",
             file=sys.stderr,
         )
@@ -120,10 +120,11 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else Path(args.run).with_suffix(".recovered.mcap")
     result = recover(args.run, out)
+    dropped = result.dropped
     print(
         f"{out}: {result.messages} messages recovered"
-        f" ({result.state_messages} state, last at {result.last_time_s:.3f} s)"
-        + ("; the input was complete" if result.complete else f"; input was cut: {result.problem}")
+        f" ({result.state_messages} state, spanning {result.last_time_s:.3f} s)"
+        + ("; the input was intact" if dropped is None else f"; the input: {dropped}")
     )
     return EXIT_OK
 

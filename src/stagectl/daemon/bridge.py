@@ -99,6 +99,10 @@ class StageBridge:
     def _send(self, cmd: Command) -> None:
         reason = reject_reason(cmd, self.cfg, self.situation())
         if reason is not None:
+            detail: dict[str, Any] = {"reason": reason}
+            if cmd.stage >= 0:
+                detail["stage"] = cmd.stage
+            self.log("rejected", cmd.op.label, cmd.source.label, detail)  # refused, on record
             raise CommandRejected(reason)
         with self._lock:
             self._commands.send(cmd)

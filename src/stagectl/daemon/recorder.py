@@ -42,7 +42,7 @@ from stagectl.daemon.events import Fault
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
 from stagectl.recording.schema import HEALTH_TOPIC, STATE_NAMES, STATS_TOPIC
-from stagectl.recording.writer import RunWriter
+from stagectl.recording.writer import RunWriter, TimeOrigin
 
 STATS_PERIOD_NS = 100_000_000  # 10 Hz
 HEALTH_EVERY = 5  # backend health with every 5th statistics message: 2 Hz
@@ -257,7 +257,10 @@ class Recorder(threading.Thread):
 
     def _open(self, run_id: int) -> None:
         path = self.runs_dir / f"{_stamp()}-{self.cfg.run.name}.mcap"
-        self._writer = RunWriter(path, self._config, flush_every_s=1e9)
+        # log times in epoch ns, from one offset taken now: the rows carry CLOCK_MONOTONIC
+        self._writer = RunWriter(
+            path, self._config, origin=TimeOrigin.monotonic_now(), flush_every_s=1e9
+        )
         self._writer.write_metadata("daemon", {"run_id": str(run_id), "version": __version__})
         self._run_id = run_id
         self._run_start_ns = 0.0

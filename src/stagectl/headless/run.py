@@ -29,7 +29,7 @@ from stagectl.config.secrets import public_config
 from stagectl.core.controller import initial_controller
 from stagectl.core.ilc import ilc_memory
 from stagectl.headless.kernel import COLUMN, SIGNALS, run_ticks, run_ticks_interpreted
-from stagectl.recording.writer import RunWriter
+from stagectl.recording.writer import RunWriter, TimeOrigin
 from stagectl.sim.sensor import force_ring
 from stagectl.sim.stage import stage_at_rest
 
@@ -52,15 +52,15 @@ def _events_in_block(
         values = block[:, col]
         before = np.concatenate(([prev[0] if kind == "stage" else prev[1]], values[:-1]))
         for i in np.nonzero(values != before)[0]:
-            t_ns = round(block[i, 0] * 1e9)
+            t_s = float(block[i, 0])
+            t_ns = round(t_s * 1e9)
             if kind == "stage":
                 idx = int(values[i])
-                writer.write_event(t_ns, "stage", names[idx], detail={"index": idx})
+                writer.write_event(t_ns, "stage", names[idx], t_s=t_s, detail={"index": idx})
             else:
                 name = "contact" if values[i] > 0.5 else "lift-off"
-                writer.write_event(
-                    t_ns, "contact", name, detail={"force_n": float(block[i, COLUMN["force_n"]])}
-                )
+                force = {"force_n": float(block[i, COLUMN["force_n"]])}
+                writer.write_event(t_ns, "contact", name, t_s=t_s, detail=force)
     return float(block[-1, COLUMN["stage_index"]]), float(block[-1, COLUMN["in_contact"]])
 
 
@@ -89,7 +89,7 @@ def simulate(
     buffer = np.empty((block, len(SIGNALS)))
     kept: list[np.ndarray] = []
     config: dict[str, Any] = public_config(cfg)
-    writer = RunWriter(out, config) if out is not None else None
+    writer = RunWriter(out, config, origin=TimeOrigin.simulation()) if out is not None else None
     names = [s.name for s in cfg.stages]
     period_ns = 1e9 / cfg.run.rate_hz
     prev = (-1.0, 0.0)
@@ -100,7 +100,7 @@ def simulate(
     started = time.perf_counter()
     try:
         if writer is not None:
-            writer.write_event(0, "run", "start", detail={"recipe": cfg.run.name})
+            writer.write_event(0, "run", "start", t_s=0.0, detail={"recipe": cfg.run.name})
         tick = 0
         while tick < total:
             n = min(block, total - tick)
@@ -118,7 +118,8 @@ def simulate(
         wall = time.perf_counter() - started
         if writer is not None:
             end_ns = round(total * period_ns)
-            writer.write_event(end_ns, "run", "done", detail={"ticks": total})
+            ended = {"fault": None, "ticks": total}
+            writer.write_event(end_ns, "run", "end", t_s=end_ns / 1e9, detail=ended)
             writer.write_metadata(
                 "summary",
                 {

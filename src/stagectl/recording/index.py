@@ -1,40 +1,45 @@
 """Random access into a long recording without loading it: `stagectl replay`'s reader.
 
-One pass over the file (streamed from the start, so a cut file works too)
-notes where each chunk lies and what time it covers, and keeps only what is
-small: the events, the loop statistics' scalars, and an overview of the
-state at OVERVIEW_HZ. A window of full-rate state is then read on demand from
-the few chunks that cover it, with a small cache, so an hour at 1 kHz
-(3.6 M ticks, about 0.5 GB of State messages) replays in tens of MB.
+One pass over the file (scan.py: from the start, every chunk checked against
+its CRC, so a cut or damaged file works too) notes where each intact chunk
+lies and what time it covers, and keeps only what is small: the events, the
+loop statistics' scalars, and an overview of the state at OVERVIEW_HZ. A
+window of full-rate state is then read on demand from the few chunks that
+cover it, with a small cache, so an hour at 1 kHz (3.6 M ticks) replays in
+tens of MB.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import struct
-import zlib
 from collections import OrderedDict
-from io import BytesIO
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from stagectl.core.run_state import RunState
-from stagectl.recording.reader import RecordingError, decode_states, json_object
-from stagectl.recording.schema import EVENT_TOPIC, STATE_NAMES, STATE_TOPIC, STATS_TOPIC
+from stagectl.recording.mcap_records import Channel, Schema
+from stagectl.recording.reader import (
+    check_ours,
+    decode_states,
+    foreign_state,
+    json_object,
+    missing_stretches,
+)
+from stagectl.recording.scan import ChunkMessages, read_chunk, scan
+from stagectl.recording.schema import (
+    EVENT_TOPIC,
+    STATE_NAMES,
+    STATE_TOPIC,
+    STATS_TOPIC,
+    StateLayout,
+    layout_of_schema,
+)
 
 OVERVIEW_HZ = 20.0
 CACHED_CHUNKS = 64
-_MESSAGE = 0x05
-_CHANNEL = 0x04
-_SCHEMA = 0x03
-_MESSAGE_HEADER = 22  # channel id u16, sequence u32, log time u64, publish time u64
 
 
 def run_state_name(code: float | None) -> str:
@@ -65,12 +70,16 @@ class RunIndex:
         self.metadata: dict[str, dict[str, str]] = {}
         self.complete = False
         self.problem: str | None = None
+        self.missing: list[str] = []
         self.ticks = 0
         self.first_t_s = 0.0
         self.last_t_s = 0.0
         self.overview: dict[str, np.ndarray] = {}
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
+        self._layouts: dict[int, StateLayout | None] = {}
+        self._parts: list[dict[str, np.ndarray]] = []
+        self._spans: list[tuple[int, float, float]] = []
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._rate_hz: float | None = None
 
@@ -78,107 +87,70 @@ class RunIndex:
     @classmethod
     def build(cls, path: str | Path) -> RunIndex:
         index = cls(Path(path))
-        try:
-            stream = open(index.path, "rb")  # noqa: SIM115 - closed below
-        except OSError as exc:
-            raise RecordingError(f"{path}: cannot open: {exc.strerror or exc}") from None
-        parts: list[dict[str, np.ndarray]] = []
-        records = 0
-        try:
-            reader = StreamReader(stream, emit_chunks=True)
-            offset = 8  # after the magic
-            for record in reader.records:
-                end = stream.tell()
-                records += 1
-                if isinstance(record, Chunk):
-                    part = index._take_chunk(record, offset, end - offset)
-                    if part is not None:
-                        parts.append(part)
-                elif isinstance(record, Metadata):
-                    index.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Schema):
-                    index._schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    index._channels[record.id] = record
-                elif isinstance(record, Message):
-                    index._take_message(record.channel_id, record.data)
-                elif isinstance(record, Footer):
-                    index.complete = True
-                offset = end
-        except (McapError, EOFError, struct.error, zlib.error, ValueError, OSError) as exc:
-            index.problem = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
-        except Exception as exc:  # noqa: BLE001 - a decompressor's own error types
-            index.problem = f"{type(exc).__name__}: {exc}"
-        finally:
-            stream.close()
-        if records == 0:
-            raise RecordingError(f"{path}: not an MCAP file ({index.problem or 'empty'})")
-        if not index.complete and index.problem is None:
-            index.problem = "file ends before its footer"
+        verdict = scan(index.path, index)
+        check_ours(index.path, index.metadata, index._channels, index._schemas)
+        index.missing = missing_stretches(verdict, index._spans)
+        ended = any(e.get("kind") == "run" and e.get("name") == "end" for e in index.events)
+        parts = [p for p in (verdict.problem(), "; ".join(index.missing)) if p]
+        if not ended:
+            parts.append("no run end event")
+        index.problem = "; ".join(parts) or None
+        index.complete = index.problem is None
         index.overview = (
-            {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            if parts
+            {k: np.concatenate([p[k] for p in index._parts]) for k in index._parts[0]}
+            if index._parts
             else {name: np.zeros(0) for name in STATE_NAMES}
         )
+        index._parts = []
         index.events.sort(key=lambda e: float(e.get("t_s", 0.0)))
         return index
 
-    def _take_chunk(self, chunk: Chunk, offset: int, length: int) -> dict[str, np.ndarray] | None:
-        columns = self._decode_chunk(chunk, collect=True)
+    # -- the scan's visitor ---------------------------------------------------------
+    def on_schema(self, schema: Schema) -> None:
+        self._schemas[schema.id] = schema
+
+    def on_channel(self, channel: Channel) -> None:
+        self._channels[channel.id] = channel
+
+    def on_metadata(self, name: str, values: dict[str, str]) -> None:
+        self.metadata[name] = values
+
+    def on_chunk(self, messages: ChunkMessages) -> None:
+        for cid in messages.by_channel:
+            channel = self._channels.get(cid)
+            if channel is not None and channel.message_encoding == "json":
+                for blob in messages.payloads(cid):
+                    self._take_message(channel, blob)
+        columns = self._states(messages)
         if columns is None:
-            return None
+            return
         t = columns["t_s"]
-        self.chunks.append(ChunkRef(float(t[0]), float(t[-1]), offset, length))
+        self.chunks.append(ChunkRef(float(t[0]), float(t[-1]), messages.offset, messages.length))
+        self._spans.append((messages.offset, float(t[0]), float(t[-1])))
         if not self.ticks:
             self.first_t_s = float(t[0])
         self.last_t_s = float(t[-1])
         self.ticks += t.size
-        size = t.size
         rate = self.rate_hz
         stride = max(1, round(rate / OVERVIEW_HZ)) if rate > 0 else 50
-        first = (size - self.ticks) % stride  # one phase across chunks
-        return {k: v[first::stride].copy() for k, v in columns.items()}
+        first = (t.size - self.ticks) % stride  # one phase across chunks
+        self._parts.append({k: v[first::stride].copy() for k, v in columns.items()})
 
-    def _decode_chunk(self, chunk: Chunk, *, collect: bool) -> dict[str, np.ndarray] | None:
-        """The chunk's state columns; with ``collect``, keep its events and statistics."""
-        stream, size = get_chunk_data_stream(chunk)
-        data = stream.read(size)
-        blobs: list[bytes] = []
-        state_ids = {cid for cid, ch in self._channels.items() if ch.topic == STATE_TOPIC}
-        pos = 0
-        unpack = struct.unpack_from
-        while pos + 9 <= size:
-            opcode, length = unpack("<BQ", data, pos)
-            body = pos + 9
-            pos = body + length
-            if pos > size:
-                raise RecordingError("a chunk's record runs past its end")
-            if opcode == _MESSAGE:
-                (channel_id,) = unpack("<H", data, body)
-                if channel_id in state_ids:
-                    blobs.append(data[body + _MESSAGE_HEADER : pos])
-                elif collect:
-                    self._take_message(channel_id, data[body + _MESSAGE_HEADER : pos])
-            elif opcode in (_CHANNEL, _SCHEMA):
-                self._take_definition(opcode, data[body:pos])
-                state_ids = {cid for cid, ch in self._channels.items() if ch.topic == STATE_TOPIC}
-        if not blobs:
-            return None
-        return decode_states(blobs, self._state_schema())
+    def _states(self, messages: ChunkMessages) -> dict[str, np.ndarray] | None:
+        for cid in messages.by_channel:
+            channel = self._channels.get(cid)
+            if channel is None or channel.topic != STATE_TOPIC:
+                continue
+            schema = self._schemas.get(channel.schema_id)
+            if schema is None or foreign_state(channel, schema) is not None:
+                return None  # refused once the pass is over
+            if cid not in self._layouts:
+                self._layouts[cid] = layout_of_schema(schema.data, schema.name)
+            columns = decode_states(messages, cid, schema, self._layouts[cid])
+            return columns if columns["t_s"].size else None
+        return None
 
-    def _take_definition(self, opcode: int, body: bytes) -> None:
-        stream = ReadDataStream(BytesIO(body))
-        if opcode == _CHANNEL:
-            channel = Channel.read(stream)
-            self._channels[channel.id] = channel
-        else:
-            schema = Schema.read(stream)
-            self._schemas[schema.id] = schema
-
-    def _take_message(self, channel_id: int, data: bytes) -> None:
-        channel = self._channels.get(channel_id)
-        if channel is None or channel.message_encoding != "json":
-            return
+    def _take_message(self, channel: Channel, data: bytes) -> None:
         body = json_object(data)
         if body is None:
             return  # one bad message does not lose the rest
@@ -186,12 +158,6 @@ class RunIndex:
             self.events.append(body)
         elif channel.topic == STATS_TOPIC:
             self.stats.append({k: v for k, v in body.items() if not isinstance(v, list)})
-
-    def _state_schema(self) -> Schema | None:
-        for ch in self._channels.values():
-            if ch.topic == STATE_TOPIC:
-                return self._schemas.get(ch.schema_id)
-        return None
 
     # -- reading -------------------------------------------------------------------
     @property
@@ -237,13 +203,7 @@ class RunIndex:
             self._cache.move_to_end(i)
             return cached
         ref = self.chunks[i]
-        with open(self.path, "rb") as f:
-            f.seek(ref.offset)
-            raw = f.read(ref.length)
-        chunk = next(iter(StreamReader(BytesIO(raw), skip_magic=True, emit_chunks=True).records))
-        if not isinstance(chunk, Chunk):
-            raise RecordingError(f"{self.path}: the file changed since it was indexed")
-        decoded = self._decode_chunk(chunk, collect=False)
+        decoded = self._states(read_chunk(self.path, ref.offset, ref.length))
         columns = decoded if decoded else {name: np.zeros(0) for name in STATE_NAMES}
         self._cache[i] = columns
         if len(self._cache) > CACHED_CHUNKS:

@@ -1,24 +1,22 @@
-"""`stagectl recover`: rewrite a cut MCAP into a valid one with everything that survived.
+"""`stagectl recover`: rebuild a valid MCAP from everything intact in a cut or
+damaged one.
 
-Streams the input's records from the start (the footer and summary of a cut
-file are missing, so nothing can be looked up), and writes the schemas,
-channels, messages and metadata it finds into a fresh, finished file.
+The input is scanned as every reader scans it (scan.py): each chunk is checked
+against its CRC, a damaged one is dropped and named, and the scan goes on past
+it, so every intact chunk before and after the damage is kept. Intact chunks
+are copied record for record into a fresh file with a new index and summary;
+schemas, channels and metadata are written again with their ids.
 """
 
 from __future__ import annotations
 
-import struct
-import zlib
 from pathlib import Path
 from typing import NamedTuple
 
-from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
-
 from stagectl import __version__
-from stagectl.recording.reader import RecordingError
+from stagectl.recording.mcap_records import Channel, Schema
+from stagectl.recording.mcap_writer import McapWriter
+from stagectl.recording.scan import ChunkMessages, RecordingError, Verdict, scan
 from stagectl.recording.schema import STATE_TOPIC
 
 
@@ -26,8 +24,63 @@ class Recovered(NamedTuple):
     messages: int
     state_messages: int
     last_time_s: float  # log time of the last message, relative to the first
-    complete: bool
-    problem: str | None
+    verdict: Verdict
+
+    @property
+    def dropped(self) -> str | None:
+        """What the input lacked or lost, in one line (None: it was intact)."""
+        return self.verdict.problem()
+
+
+class _Copy:
+    def __init__(self, writer: McapWriter) -> None:
+        self.writer = writer
+        self.schemas: set[int] = set()
+        self.channels: dict[int, Channel] = {}
+        self.messages = 0
+        self.states = 0
+        self.first: int | None = None
+        self.last = 0
+
+    def on_schema(self, schema: Schema) -> None:
+        if schema.id not in self.schemas:
+            self.schemas.add(schema.id)
+            self.writer.schema(schema.name, schema.encoding, schema.data, schema_id=schema.id)
+
+    def on_channel(self, channel: Channel) -> None:
+        if channel.id not in self.channels:
+            self.channels[channel.id] = channel
+            self.writer.channel(
+                channel.topic,
+                channel.message_encoding,
+                channel.schema_id,
+                channel.metadata,
+                channel_id=channel.id,
+            )
+
+    def on_metadata(self, name: str, values: dict[str, str]) -> None:
+        self.writer.metadata(name, values)
+
+    def on_chunk(self, messages: ChunkMessages) -> None:
+        known = {c: v for c, v in messages.by_channel.items() if c in self.channels}
+        if not known:
+            return
+        index = {cid: (times, offsets) for cid, (times, offsets, _) in known.items()}
+        start = min(int(t.min()) for t, _ in index.values())
+        end = max(int(t.max()) for t, _ in index.values())
+        if len(known) == len(messages.by_channel):
+            self.writer.raw_records(messages.data, index, start, end)
+        else:  # drop messages of channels never defined: no reader could decode them
+            for cid in known:
+                for t, blob in zip(known[cid][0].tolist(), messages.payloads(cid), strict=True):
+                    self.writer.message(cid, t, blob)
+        self.writer.flush_chunk()
+        for cid, (times, _) in index.items():
+            self.messages += times.shape[0]
+            if self.channels[cid].topic == STATE_TOPIC:
+                self.states += times.shape[0]
+        self.first = start if self.first is None else min(self.first, start)
+        self.last = max(self.last, end)
 
 
 def recover(source: str | Path, target: str | Path) -> Recovered:
@@ -35,68 +88,18 @@ def recover(source: str | Path, target: str | Path) -> Recovered:
     if src.resolve() == dst.resolve():
         raise RecordingError("recover needs a different output file (the input is kept)")
     try:
-        stream = open(src, "rb")  # noqa: SIM115
+        out = open(dst, "wb")  # noqa: SIM115 - closed below
     except OSError as exc:
-        raise RecordingError(f"{src}: cannot open: {exc.strerror or exc}") from None
-    schemas: dict[int, int] = {}
-    channels: dict[int, int] = {}
-    state_channels: set[int] = set()
-    pending_channels: dict[int, Channel] = {}
-    count = states = 0
-    first = last = None
-    complete = False
-    problem: str | None = None
-    records = 0
-    with stream, open(dst, "wb") as out:
-        writer = Writer(out, compression=CompressionType.ZSTD)
-        writer.start(profile="", library=f"stagectl-recover/{__version__}")
+        raise RecordingError(f"{dst}: cannot write: {exc.strerror or exc}") from None
+    with out:
+        writer = McapWriter(out, library=f"stagectl-recover/{__version__}")
+        copy = _Copy(writer)
         try:
-            for record in StreamReader(stream).records:
-                records += 1
-                if isinstance(record, Schema):
-                    schemas[record.id] = writer.register_schema(
-                        record.name, record.encoding, record.data
-                    )
-                elif isinstance(record, Channel):
-                    pending_channels[record.id] = record
-                elif isinstance(record, Message):
-                    ch = record.channel_id
-                    if ch not in channels and ch in pending_channels:
-                        c = pending_channels[ch]
-                        channels[ch] = writer.register_channel(
-                            c.topic,
-                            c.message_encoding,
-                            schemas.get(c.schema_id, 0),
-                            dict(c.metadata),
-                        )
-                        if c.topic == STATE_TOPIC:
-                            state_channels.add(ch)
-                    if ch not in channels:
-                        continue
-                    writer.add_message(
-                        channels[ch],
-                        record.log_time,
-                        record.data,
-                        record.publish_time,
-                        record.sequence,
-                    )
-                    count += 1
-                    states += ch in state_channels
-                    first = record.log_time if first is None else min(first, record.log_time)
-                    last = record.log_time if last is None else max(last, record.log_time)
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
-                elif isinstance(record, Footer):
-                    complete = True
-        except (McapError, EOFError, struct.error, zlib.error, ValueError, OSError) as exc:
-            problem = f"{type(exc).__name__}: {exc}"
-        except Exception as exc:  # noqa: BLE001 - decompressors' own errors
-            problem = f"{type(exc).__name__}: {exc}"
-        writer.finish()  # type: ignore[no-untyped-call]
-    if records == 0:
-        dst.unlink(missing_ok=True)
-        raise RecordingError(f"{src}: not an MCAP file ({problem or 'empty'})")
-    if not complete and problem is None:
-        problem = "file ends before its footer"
-    span = 0.0 if first is None or last is None else (last - first) / 1e9
-    return Recovered(count, states, span, complete, problem)
+            verdict = scan(src, copy)
+        except RecordingError:
+            out.close()
+            dst.unlink(missing_ok=True)
+            raise
+        writer.finish()
+    span = 0.0 if copy.first is None else (copy.last - copy.first) / 1e9
+    return Recovered(copy.messages, copy.states, span, verdict)

@@ -1,22 +1,30 @@
 """Write a run to MCAP: per-tick state, events, resolved config, software version.
 
-Encoding is done in blocks (see schema.py) and the file is flushed every
+State goes in blocks (schema.py, mcap_writer.py); the file is flushed every
 ``flush_every_s`` of run time, which closes a chunk: a process killed mid-run
 loses at most that much, and the reader recovers everything before the cut.
+
+Log times are Unix epoch nanoseconds, as every MCAP tool expects: the caller
+passes times on its own clock (CLOCK_MONOTONIC in the daemon, simulated time
+headless) and ``TimeOrigin`` maps them, with one offset taken when the run
+starts, so time never jumps inside a run even if the wall clock is stepped.
+The ``clock`` metadata keeps the origin for analysis on the loop's own clock.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, NamedTuple
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
 from stagectl import __version__
+from stagectl.recording.mcap_writer import McapWriter
 from stagectl.recording.schema import (
+    EVENT_KINDS,
     EVENT_SCHEMA_NAME,
     EVENT_TOPIC,
     STATE_SCHEMA_NAME,
@@ -25,6 +33,38 @@ from stagectl.recording.schema import (
     event_schema_bytes,
     state_descriptor_set,
 )
+
+#: zstd level 3 (the format's usual): higher levels bought < 3 % of size here for
+#: 2-4× the compression time (benchmarks/recording_size.py).
+ZSTD_LEVEL = 3
+
+
+class TimeOrigin(NamedTuple):
+    """Where the caller's clock stood when the wall clock read ``epoch_ns``."""
+
+    clock: str  # "CLOCK_MONOTONIC" or "simulation"
+    origin_ns: int
+    epoch_ns: int
+
+    @classmethod
+    def monotonic_now(cls) -> TimeOrigin:
+        return cls("CLOCK_MONOTONIC", time.monotonic_ns(), time.time_ns())
+
+    @classmethod
+    def simulation(cls) -> TimeOrigin:
+        """Simulated time starts at 0 when the run does, now."""
+        return cls("simulation", 0, time.time_ns())
+
+    def log_time(self, clock_ns: np.ndarray | int) -> Any:
+        return clock_ns - self.origin_ns + self.epoch_ns
+
+    def metadata(self) -> dict[str, str]:
+        return {
+            "log_time": "Unix epoch ns",
+            "source_clock": self.clock,
+            "source_origin_ns": str(self.origin_ns),
+            "epoch_at_origin_ns": str(self.epoch_ns),
+        }
 
 
 class RunWriter:
@@ -35,29 +75,32 @@ class RunWriter:
         path: str | Path,
         config: dict[str, Any],
         *,
-        chunk_size: int = 1 << 20,
+        origin: TimeOrigin | None = None,
         flush_every_s: float = 1.0,
     ) -> None:
+        """``origin`` maps the caller's times to epoch time; by default they count
+        from the run's start (``TimeOrigin.simulation``)."""
+        origin = origin if origin is not None else TimeOrigin.simulation()
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.origin = origin
         self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"stagectl/{__version__}")
-        state_schema = self._writer.register_schema(
-            STATE_SCHEMA_NAME, "protobuf", state_descriptor_set()
+        self._writer = McapWriter(
+            self._stream, library=f"stagectl/{__version__}", zstd_level=ZSTD_LEVEL
         )
-        event_schema = self._writer.register_schema(
-            EVENT_SCHEMA_NAME, "jsonschema", event_schema_bytes()
-        )
-        self._state = self._writer.register_channel(STATE_TOPIC, "protobuf", state_schema)
-        self._events = self._writer.register_channel(EVENT_TOPIC, "json", event_schema)
+        state_schema = self._writer.schema(STATE_SCHEMA_NAME, "protobuf", state_descriptor_set())
+        event_schema = self._writer.schema(EVENT_SCHEMA_NAME, "jsonschema", event_schema_bytes())
+        self._state = self._writer.channel(STATE_TOPIC, "protobuf", state_schema)
+        self._events = self._writer.channel(EVENT_TOPIC, "json", event_schema)
         self._extra: dict[str, int] = {}
         self._sequence = 0
+        self._event_sequence = 0
         self._flush_every_ns = int(flush_every_s * 1e9)
-        self._next_flush_ns = self._flush_every_ns
+        self._next_flush_ns: int | None = None
         self._closed = False
-        self._writer.add_metadata("software", {"name": "stagectl", "version": __version__})
-        self._writer.add_metadata("config", {"json": json.dumps(config, sort_keys=True)})
+        self._writer.metadata("software", {"name": "stagectl", "version": __version__})
+        self._writer.metadata("config", {"json": json.dumps(config, sort_keys=True)})
+        self._writer.metadata("clock", origin.metadata())
 
     def __enter__(self) -> RunWriter:
         return self
@@ -70,65 +113,63 @@ class RunWriter:
     ) -> None:
         self.close()
 
-    def write_states(self, columns: np.ndarray, log_time_ns: np.ndarray) -> None:
-        """Append a block of ticks: rows of ``columns`` in STATE_FIELDS order."""
-        encoded = encode_states(columns).tobytes()
-        size = len(encoded) // max(1, columns.shape[0])
-        add = self._writer.add_message
-        channel = self._state
-        seq = self._sequence
-        times = log_time_ns.tolist()
-        for i, t in enumerate(times):
-            add(channel, t, encoded[i * size : (i + 1) * size], t, seq + i)
-        self._sequence = seq + len(times)
-        if times and times[-1] >= self._next_flush_ns:
-            self._writer.flush()  # type: ignore[no-untyped-call]
-            self._next_flush_ns = times[-1] + self._flush_every_ns
+    def write_states(self, columns: np.ndarray, clock_ns: np.ndarray) -> None:
+        """Append a block of ticks: rows of ``columns`` in STATE_FIELDS order, at
+        ``clock_ns`` on the origin's clock."""
+        n = int(columns.shape[0])
+        if n == 0:
+            return
+        times = self.origin.log_time(np.asarray(clock_ns, dtype=np.int64))
+        self._writer.messages(self._state, times, encode_states(columns), self._sequence)
+        self._sequence += n
+        last = int(times[-1])
+        if self._next_flush_ns is None:
+            self._next_flush_ns = int(times[0]) + self._flush_every_ns
+        if last >= self._next_flush_ns:
+            self._writer.flush_chunk()
+            self._next_flush_ns = last + self._flush_every_ns
 
     def flush(self) -> None:
         """Close the current chunk and push it to the file (bounds the loss on a kill)."""
-        self._writer.flush()  # type: ignore[no-untyped-call]
-        self._stream.flush()
+        self._writer.flush()
 
     def write_event(
         self,
-        log_time_ns: int,
+        clock_ns: int,
         kind: str,
         name: str,
         *,
+        t_s: float,
         source: str = "run",
         detail: dict[str, Any] | None = None,
-        t_s: float | None = None,
     ) -> None:
-        """An event; ``t_s`` is run time (defaults to the log time, as in headless runs)."""
-        body = {
-            "t_s": log_time_ns / 1e9 if t_s is None else t_s,
-            "kind": kind,
-            "name": name,
-            "source": source,
-            "detail": detail or {},
-        }
+        """An event at ``clock_ns``; ``t_s`` is its run time, as the state's ``t_s``."""
+        if kind not in EVENT_KINDS:
+            raise ValueError(f"unknown event kind {kind!r}")  # the schema would not admit it
+        body = {"t_s": t_s, "kind": kind, "name": name, "source": source, "detail": detail or {}}
         data = json.dumps(body, allow_nan=False, default=str).encode()
-        self._writer.add_message(self._events, log_time_ns, data, log_time_ns)
+        log_time = int(self.origin.log_time(int(clock_ns)))
+        self._writer.message(self._events, log_time, data, self._event_sequence)
+        self._event_sequence += 1
 
-    def write_json(self, topic: str, log_time_ns: int, body: dict[str, Any]) -> None:
+    def write_json(self, topic: str, clock_ns: int, body: dict[str, Any]) -> None:
         """A message on a further JSON topic (loop statistics and the like)."""
         if topic not in self._extra:
-            schema = self._writer.register_schema(
+            schema = self._writer.schema(
                 topic.strip("/").replace("/", "."), "jsonschema", b'{"type": "object"}'
             )
-            self._extra[topic] = self._writer.register_channel(topic, "json", schema)
+            self._extra[topic] = self._writer.channel(topic, "json", schema)
         data = json.dumps(body, default=str).encode()
-        self._writer.add_message(self._extra[topic], log_time_ns, data, log_time_ns)
+        self._writer.message(self._extra[topic], int(self.origin.log_time(int(clock_ns))), data)
 
     def write_metadata(self, name: str, values: dict[str, str]) -> None:
-        self._writer.add_metadata(name, values)
+        self._writer.metadata(name, values)
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
         try:
-            self._writer.finish()  # type: ignore[no-untyped-call]
+            self._writer.finish()
         finally:
             self._stream.close()

@@ -53,7 +53,7 @@ def print_report(report: dict[str, Any]) -> None:
     for title, _ in STAGE_COLUMNS:
         table.add_column(title, justify="right")
     for number, stage in enumerate(report["stages"], start=1):
-        cells = [literal(fmt(stage[key])) for _, key in STAGE_COLUMNS]
+        cells = [literal(fmt(stage.get(key))) for _, key in STAGE_COLUMNS]
         cells[0] = f"{number} {cells[0]}"  # people count stages from 1
         table.add_row(*cells)
     console.print(table)
@@ -80,6 +80,9 @@ def print_report(report: dict[str, Any]) -> None:
             f" {fmt(conv['integral_gain_margin'])},"
             f" {'converges' if conv['converges'] else 'does NOT converge'}"
         )
+    for stage in report["stages"]:
+        if stage.get("note"):
+            console.print(f"stage {literal(stage['name'])}: {literal(stage['note'])}")
     if not report["complete"]:
         console.print(f"incomplete recording: {literal(report['problem'])}")
     for path in report.get("plots", []):

@@ -23,6 +23,7 @@ report/ending.py's.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -87,8 +88,14 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
     controlled = np.isin(log.states["run_state"], CONTROLLED_STATES)
     st = {name: col[controlled] for name, col in log.states.items()}
     t = st["t_s"]
-    stages_cfg = log.config.get("stages", [])
-    rate = float(log.config.get("run", {}).get("rate_hz", 0.0)) or None
+    found_stages = log.config.get("stages")
+    stages_cfg = [c if isinstance(c, dict) else {} for c in found_stages or []]
+    if not isinstance(found_stages, list):
+        stages_cfg = []
+    found_run = log.config.get("run")
+    run_cfg: dict[str, Any] = found_run if isinstance(found_run, dict) else {}
+    rate_found = run_cfg.get("rate_hz")
+    rate = float(rate_found) if isinstance(rate_found, int | float) and rate_found > 0 else None
     period = 1.0 / rate if rate else (float(np.median(np.diff(t))) if t.size > 1 else 0.0)
     contact_idx = np.nonzero(st["in_contact"] > 0.5)[0]
     contact_t = float(t[contact_idx[0]]) if contact_idx.size else None
@@ -108,9 +115,11 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
                 "ilc": bool(cfg.get("ilc", False)),
                 "index": k,
                 "force_desired_n": f_d,
+                "ticks": b - a,
             }
             entry.update(stage_metrics(t[a:b], st["force_n"][a:b], f_d, period, contact_t))
             stages.append(entry)
+    stages.extend(_unrecorded(stages, stages_cfg))
     peak: float | None = None
     ratio: float | None = None
     found = first_contact_peak(st["force_n"], index, st["in_contact"])
@@ -120,7 +129,7 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
             if entry["index"] == contact_stage:
                 ratio = peak / entry["force_desired_n"]
     report: dict[str, Any] = {
-        "run": str(log.config.get("run", {}).get("name", log.path.stem)),
+        "run": str(run_cfg.get("name", log.path.stem)),
         "contact_time_s": contact_t,
         "contact_peak_n": peak,
         "contact_peak_ratio": ratio,
@@ -128,6 +137,7 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
         "ticks": int(t.size),
         "complete": log.complete,
         "problem": log.problem,
+        "missing": log.missing,
         "stages": stages,
     }
     report.update(run_ending(log))
@@ -135,9 +145,32 @@ def run_metrics(log: RunLog) -> dict[str, Any]:
     if "ilc_convergence" in summary:
         import json
 
-        report["ilc_convergence"] = json.loads(summary["ilc_convergence"])
+        with contextlib.suppress(ValueError):
+            report["ilc_convergence"] = json.loads(summary["ilc_convergence"])
     cleaned: dict[str, Any] = json_clean(report)
     return cleaned
+
+
+def _unrecorded(
+    stages: list[dict[str, Any]], configured: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """The recipe's stages with no controlled tick in the file, so the table shows
+    them (with 0 ticks) instead of leaving them out: the run ended before them, or
+    the file lost them."""
+    seen = {entry["index"] for entry in stages}
+    return [
+        {
+            "name": str(cfg.get("name", f"stage{k}")),
+            "generator": str(cfg.get("generator", "adaptive")),
+            "ilc": bool(cfg.get("ilc", False)),
+            "index": k,
+            "force_desired_n": cfg.get("force_desired_n"),
+            "ticks": 0,
+            "note": "no ticks recorded",
+        }
+        for k, cfg in enumerate(configured)
+        if k not in seen
+    ]
 
 
 def first_contact_peak(

@@ -1,0 +1,283 @@
+"""Recordings you can trust: damage is found and named, never read as data; recovery
+keeps every intact chunk; completeness means one thing; events keep to their
+schema; log times are epoch time; foreign files get a one-line verdict.
+
+Files are real MCAP files written by stagectl and damaged byte by byte; the
+recovered ones are read back with mcap's own reader, CRCs checked.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from conftest import config_dict, run_cli, short, until, write_toml
+from stage_support import demo
+from stagectl.config import parse_config
+from stagectl.daemon.bridge import CommandRejected
+from stagectl.daemon.events import Source
+from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.recording.index import RunIndex
+from stagectl.recording.reader import RecordingError, read_run
+from stagectl.recording.schema import EVENT_SCHEMA, STATE_FIELDS, STATE_TOPIC
+
+_until = functools.partial(until, timeout=30.0)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper-fig8 recipe, sensor noise and all, 3 s a stage: 12 one-second chunks."""
+    folder = tmp_path_factory.mktemp("recordings")
+    cfg = write_toml(folder / "short.toml", short(config_dict("paper-fig8"), 3.0))
+    out = folder / "run.mcap"
+    proc = run_cli("sim", str(cfg), "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def _chunks(path: Path) -> list[tuple[int, int]]:
+    """(offset, length) of each chunk, from the file's own index."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return sorted((c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes)
+
+
+def _damaged(good: Path, tmp: Path, *offsets: int, name: str = "bad.mcap") -> Path:
+    data = bytearray(good.read_bytes())
+    for off in offsets:
+        data[off] ^= 0x5A
+    bad = tmp / name
+    bad.write_bytes(bytes(data))
+    return bad
+
+
+def _middle_of_chunk(chunk: tuple[int, int]) -> int:
+    return chunk[0] + chunk[1] // 2
+
+
+def test_a_flipped_byte_is_named_and_skipped_never_read_as_data(
+    recorded: Path, tmp_path: Path
+) -> None:
+    chunks = _chunks(recorded)
+    bad = _damaged(recorded, tmp_path, _middle_of_chunk(chunks[len(chunks) // 2]))
+    good, log = read_run(recorded), read_run(bad)
+    assert good.complete and good.problem is None
+    assert not log.complete
+    assert log.problem is not None and "damaged chunk" in log.problem
+    [missing] = log.missing
+    assert missing.startswith("t = ") and "CRC" in missing or "decompress" in missing
+    # what was read is exactly the good file's data, with one stretch left out
+    t_good, t_bad = good.states["t_s"], log.states["t_s"]
+    assert 0.9 * t_good.size < t_bad.size < t_good.size
+    kept = np.isin(t_good, t_bad)
+    for name in ("force_n", "position_mm", "stiffness_estimate_n_per_mm"):
+        np.testing.assert_array_equal(log.states[name], good.states[name][kept])
+    proc = run_cli("report", str(bad), "--json")
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "damaged chunk" in proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["complete"] is False and report["missing"] == [missing]
+    assert RunIndex.build(bad).missing == [missing]  # replay sees the same gap
+
+
+def test_recover_keeps_every_intact_chunk_past_the_damage(recorded: Path, tmp_path: Path) -> None:
+    chunks = _chunks(recorded)
+    flips = [_middle_of_chunk(chunks[i]) for i in (2, len(chunks) // 2, len(chunks) - 3)]
+    bad = _damaged(recorded, tmp_path, *flips)
+    fixed = tmp_path / "fixed.mcap"
+    proc = run_cli("recover", str(bad), "--out", str(fixed))
+    assert proc.returncode == 0, proc.stderr
+    assert len(proc.stdout.strip().splitlines()) == 1
+    assert "3 damaged chunk(s) skipped" in proc.stdout
+    with open(recorded, "rb") as f:
+        truth = {m.log_time: m.data for _, _, m in make_reader(f).iter_messages([STATE_TOPIC])}
+    kept = 0
+    with open(fixed, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for _, _, m in reader.iter_messages(topics=[STATE_TOPIC]):
+            kept += 1
+            assert truth[m.log_time] == m.data
+    assert kept >= len(truth) - 3 * 1000 - 10  # only the three damaged chunks are gone
+    again = read_run(fixed)
+    assert again.problem is not None and "run end" not in again.problem or again.complete
+
+
+def test_a_damaged_length_field_does_not_lose_the_rest(recorded: Path, tmp_path: Path) -> None:
+    chunks = _chunks(recorded)
+    offset, _ = chunks[len(chunks) // 2]
+    bad = _damaged(recorded, tmp_path, offset + 3)  # inside the chunk's record length
+    log = read_run(bad)
+    assert log.missing and not log.complete
+    assert log.states["t_s"].size > 0.9 * read_run(recorded).states["t_s"].size
+
+
+def test_a_file_without_its_closing_magic_is_not_complete(recorded: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "nomagic.mcap"
+    cut.write_bytes(recorded.read_bytes()[:-8])
+    log = read_run(cut)
+    assert log.complete is False and log.problem is not None and "magic" in log.problem
+    proc = run_cli("recover", str(cut), "--out", str(tmp_path / "r.mcap"))
+    assert proc.returncode == 0 and "magic" in proc.stdout
+    assert not proc.stdout.rstrip().endswith(":")
+
+
+def test_damage_outside_the_chunks_is_found_by_the_data_crc(recorded: Path, tmp_path: Path) -> None:
+    chunks = _chunks(recorded)
+    offset, length = chunks[1]
+    bad = _damaged(recorded, tmp_path, offset + length + 9 + 6 + 3)  # a message index entry
+    log = read_run(bad)
+    assert not log.complete and "data section's CRC" in (log.problem or "")
+    assert log.states["t_s"].size == read_run(recorded).states["t_s"].size
+
+
+def test_log_times_are_epoch_time_and_the_clock_origin_is_kept(recorded: Path) -> None:
+    log = read_run(recorded)
+    now = time.time_ns()
+    assert abs(int(log.log_time_ns[0]) - now) < 3600 * 10**9
+    clock = log.metadata["clock"]
+    assert clock["log_time"] == "Unix epoch ns" and clock["source_clock"] == "simulation"
+    offset = int(clock["epoch_at_origin_ns"]) - int(clock["source_origin_ns"])
+    assert abs((log.log_time_ns[1:] - offset) / 1e9 - log.states["t_s"][1:]).max() < 1e-5
+
+
+def test_recorded_resolution_is_what_the_schema_says(recorded: Path) -> None:
+    log = read_run(recorded)
+    for f in STATE_FIELDS:
+        x = log.states[f.name]
+        if f.resolution is None or not np.isfinite(x).any():
+            continue
+        steps = x[np.isfinite(x)] / f.resolution
+        assert np.abs(steps - np.round(steps)).max() < 1e-3, f.name
+
+
+# -- events --------------------------------------------------------------------------
+def _validate(events: list[dict[str, object]]) -> None:
+    validator = jsonschema.Draft202012Validator(EVENT_SCHEMA)
+    for e in events:
+        errors = [err.message for err in validator.iter_errors(e)]
+        assert not errors, (e, errors)
+
+
+def test_every_event_of_a_daemon_run_keeps_to_the_schema(tmp_path: Path) -> None:
+    data = demo(3.0)
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=False)
+    data["safety"]["overrun_streak_max"] = 1000
+    data["sim"] = {"faults": [{"at_s": 5.0, "kind": "sensor_dropout", "duration_s": 1.0}]}
+    cfg = parse_config(data)
+    with DaemonRuntime(cfg, lambda _m: None) as rt:
+        b = rt.bridge
+        b.start(source=Source.API)
+        _until(lambda: b.status()["state"] == "IN_CONTACT")
+        b.set_ilc(0, False, Source.API)  # applied
+        with pytest.raises(CommandRejected):
+            b.resume(Source.DASHBOARD)  # refused: nothing is paused
+        with pytest.raises(CommandRejected):
+            b.set_force(1, 1e6, Source.CLI)  # refused: above force_max
+        _until(lambda: b.status()["fault"] == "sensor_timeout")
+        _until(lambda: rt.recorder.current is None)
+        b.reset_fault(Source.API)
+        _until(lambda: b.status()["state"] == "IDLE")
+        [path] = rt.recorder.paths
+        journal = rt.recorder.journal_path
+    log = read_run(path)
+    kinds = {e["kind"] for e in log.events}
+    assert {"run", "stage", "contact", "state", "fault", "operator"} <= kinds
+    _validate(log.events)
+    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    _validate(
+        [
+            {
+                "t_s": j["daemon_t_s"],
+                **{k: j[k] for k in ("kind", "name", "source", "detail")},
+            }
+            for j in lines
+        ]
+    )
+    assert {"recording", "operator", "fault", "rejected"} <= {j["kind"] for j in lines}
+    refused = [j for j in lines if j["kind"] == "rejected"]
+    assert [(j["name"], j["source"]) for j in refused] == [
+        ("resume", "dashboard"),
+        ("set_force", "cli"),
+    ]
+    assert all(j["detail"]["reason"] for j in refused)
+    ends = [e for e in log.events if e["kind"] == "run" and e["name"] == "end"]
+    assert len(ends) == 1 and ends[0]["detail"]["fault"] == "sensor_timeout"
+    # run time goes on through the retract: the state's clock and the events' are one
+    t = log.states["t_s"]
+    assert (np.diff(t) > 0).all()
+    assert t[-1] >= ends[0]["t_s"] - 0.05
+
+
+def test_headless_and_daemon_runs_end_with_the_same_event(recorded: Path) -> None:
+    [end] = [e for e in read_run(recorded).events if e["kind"] == "run" and e["name"] == "end"]
+    assert end["detail"] == {"fault": None, "ticks": read_run(recorded).states["t_s"].size}
+    _validate(read_run(recorded).events)
+
+
+# -- foreign files -------------------------------------------------------------------
+def _foreign(path: Path, topic: str, encoding: str, schema_name: str, data: bytes) -> Path:
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(schema_name, "jsonschema" if encoding == "json" else encoding, b"{}")
+        cid = w.register_channel(topic, encoding, sid)
+        for i in range(10):
+            w.add_message(cid, i * 1000, data, i * 1000)
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize(
+    ("topic", "encoding", "schema", "why"),
+    [
+        ("/stage/state", "json", "other.State", "are json, not protobuf"),
+        ("/stage/state", "protobuf", "other.State", "'other.State', not stagectl.State"),
+        ("/camera", "json", "Image", "no stagectl metadata"),
+    ],
+)
+def test_a_foreign_file_gets_a_one_line_verdict(
+    tmp_path: Path, topic: str, encoding: str, schema: str, why: str
+) -> None:
+    path = _foreign(tmp_path / "other.mcap", topic, encoding, schema, b'{"x": 1}')
+    with pytest.raises(RecordingError, match="not a stagectl recording"):
+        read_run(path)
+    for command in ("report", "recover"):
+        args = [command, str(path)] + (["--out", str(tmp_path / "o.mcap")] * (command == "recover"))
+        proc = run_cli(*args)
+        if command == "report":
+            assert proc.returncode == 2 and why in proc.stderr
+            assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_a_config_that_is_not_json_is_a_problem_not_a_crash(recorded: Path, tmp_path: Path) -> None:
+    from stagectl.recording.writer import RunWriter
+
+    path = tmp_path / "odd.mcap"
+    log = read_run(recorded)
+    cols = np.column_stack([log.states[f.name] for f in STATE_FIELDS])[:2000]
+    with RunWriter(path, {}) as w:
+        w.write_metadata("config", {"json": "{not json"})
+        w.write_states(cols, np.rint(cols[:, 0] * 1e9).astype(np.int64))
+        w.write_event(int(2e9), "run", "end", t_s=2.0, detail={"fault": None})
+    proc = run_cli("report", str(path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "config metadata is not a JSON object" in json.loads(proc.stdout)["problem"]
+
+
+def test_a_stage_without_ticks_is_listed_not_dropped(recorded: Path, tmp_path: Path) -> None:
+    data = recorded.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 3])
+    report = json.loads(run_cli("report", str(cut), "--json").stdout)
+    names = [s["name"] for s in report["stages"]]
+    assert names == [s["name"] for s in read_run(recorded).config["stages"]]
+    assert report["stages"][-1]["ticks"] == 0 and report["stages"][-1]["note"]
