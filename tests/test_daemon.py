@@ -182,10 +182,15 @@ def test_kill_9_loses_at_most_250_ms_and_recover_repairs_the_file(tmp_path: Path
     from mcap.reader import make_reader
 
     with open(fixed, "rb") as fh:
-        reader = make_reader(fh)
+        reader = make_reader(fh, validate_crcs=True)
         last = max(m.log_time for _, _, m in reader.iter_messages(topics=[STATE_TOPIC]))
-    assert killed_ns - last <= 250_000_000, (killed_ns - last) / 1e6
-    assert read_run(fixed).complete
+    clock = read_run(fixed).metadata["clock"]  # log times are epoch; back to the loop's clock
+    last_monotonic = last - int(clock["epoch_at_origin_ns"]) + int(clock["source_origin_ns"])
+    assert killed_ns - last_monotonic <= 250_000_000, (killed_ns - last_monotonic) / 1e6
+    # a valid file; and honest: nothing recorded how the run ended
+    problem = read_run(fixed).problem or ""
+    assert problem.startswith(f"recovered from {cut.name}, which had: the file ")  # cut short
+    assert problem.endswith("; no run end event")
 
 
 @pytest.fixture

@@ -30,11 +30,11 @@ def test_the_report_keys_the_readme_names_are_the_reports(tmp_path: Path) -> Non
         == 0
     )
     report = json.loads(run_cli("report", str(run), "--json").stdout)
-    section = README[README.index("## Reports") : README.index("## Security")]
+    section = README[README.index("## Reports") : README.index("## Recordings")]
     named = set(re.findall(r"`([a-z_]+)`", section))
     top = {"end_state", "fault", "fault_explained", "reached_contact", "events"}
     top |= {"contact_time_s", "contact_peak_n", "contact_peak_ratio", "stages"}
-    top |= {"complete", "problem", "ticks"}
+    top |= {"complete", "problem", "missing", "ticks"}
     per_stage = {"name", "index", "generator", "ilc", "t_start_s", "t_end_s", "mean_force_n"}
     per_stage |= {"ss_error_n", "rms_error_n", "max_force_n", "overshoot_pct", "settling_time_s"}
     assert top | per_stage <= named  # the README names each key

@@ -230,3 +230,27 @@ def test_a_page_opened_before_the_run_draws_the_run(chromium: Browser, idle: Ser
     shot(page, "opened-before-the-run")
     assert drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, "no force line"
     page.context.close()
+
+
+def test_a_chart_whose_window_was_lost_finds_its_data_again(
+    chromium: Browser, served: Served
+) -> None:
+    """What a busy browser does to a chart now and then (viser's client computes its
+    time window from a scale uPlot has not set yet), done on purpose: the window
+    comes back to the data within a couple of seconds, and the line is drawn."""
+    page = page_at(chromium, served.dashboard)
+    chart = page.locator(".uplot canvas").first
+    expect(chart).to_be_visible(timeout=20_000)
+    time.sleep(2.0)
+    page.evaluate(
+        "() => { for (const e of Object.values(window.__viserTestpoints.uplots))"
+        " e.chart.setScale('x', {min: -30, max: -29}); }"
+    )
+    time.sleep(3.0)
+    window = page.evaluate(
+        "() => Object.values(window.__viserTestpoints.uplots).map(e =>"
+        " [e.chart.scales.x.min, e.chart.data[0][e.chart.data[0].length - 1]])"
+    )
+    assert all(lo > -1.0 for lo, _ in window), window  # back on the data (the run's time)
+    assert drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200
+    page.context.close()

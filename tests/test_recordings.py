@@ -74,7 +74,7 @@ def test_a_flipped_byte_is_named_and_skipped_never_read_as_data(
     assert not log.complete
     assert log.problem is not None and "damaged chunk" in log.problem
     [missing] = log.missing
-    assert missing.startswith("t = ") and "CRC" in missing or "decompress" in missing
+    assert missing.startswith("t = ") and ("CRC" in missing or "decompress" in missing)
     # what was read is exactly the good file's data, with one stretch left out
     t_good, t_bad = good.states["t_s"], log.states["t_s"]
     assert 0.9 * t_good.size < t_bad.size < t_good.size
@@ -107,8 +107,9 @@ def test_recover_keeps_every_intact_chunk_past_the_damage(recorded: Path, tmp_pa
             kept += 1
             assert truth[m.log_time] == m.data
     assert kept >= len(truth) - 3 * 1000 - 10  # only the three damaged chunks are gone
-    again = read_run(fixed)
-    assert again.problem is not None and "run end" not in again.problem or again.complete
+    again = read_run(fixed)  # a valid file that still says what it lost
+    assert not again.complete and not again.missing
+    assert again.problem == "recovered from bad.mcap, which had: 3 damaged chunk(s) skipped"
 
 
 def test_a_damaged_length_field_does_not_lose_the_rest(recorded: Path, tmp_path: Path) -> None:
@@ -228,7 +229,8 @@ def _foreign(path: Path, topic: str, encoding: str, schema_name: str, data: byte
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
-        sid = w.register_schema(schema_name, "jsonschema" if encoding == "json" else encoding, b"{}")
+        kind = "jsonschema" if encoding == "json" else encoding
+        sid = w.register_schema(schema_name, kind, b"{}")
         cid = w.register_channel(topic, encoding, sid)
         for i in range(10):
             w.add_message(cid, i * 1000, data, i * 1000)
@@ -281,3 +283,52 @@ def test_a_stage_without_ticks_is_listed_not_dropped(recorded: Path, tmp_path: P
     names = [s["name"] for s in report["stages"]]
     assert names == [s["name"] for s in read_run(recorded).config["stages"]]
     assert report["stages"][-1]["ticks"] == 0 and report["stages"][-1]["note"]
+
+
+# -- viewers -------------------------------------------------------------------------
+def test_the_foxglove_layout_names_only_what_a_recording_holds(recorded: Path) -> None:
+    root = Path(__file__).resolve().parent.parent
+    layout = json.loads((root / "configs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    paths = [p["value"] for panel in panels.values() for p in panel.get("paths", [])]
+    fields = {f.name for f in STATE_FIELDS}
+    assert paths and all(p.startswith(STATE_TOPIC + ".") for p in paths)
+    assert {p.split(".", 1)[1] for p in paths} <= fields
+    for must in ("force_n", "force_desired_n", "position_mm", "stiffness_estimate_n_per_mm"):
+        assert f"{STATE_TOPIC}.{must}" in paths
+    with open(recorded, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}  # type: ignore[union-attr]
+    assert {panel["topicPath"] for panel in panels.values() if "topicPath" in panel} <= topics
+
+    def leaves(node: object) -> list[str]:
+        if isinstance(node, str):
+            return [node]
+        assert isinstance(node, dict)
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel placed once
+
+
+def test_every_field_of_every_message_decodes_with_stock_protobuf(recorded: Path) -> None:
+    """What Foxglove and PlotJuggler do: the schema from the file, protobuf's own parser."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    names = [f.name for f in STATE_FIELDS]
+    got: dict[str, list[float]] = {name: [] for name in names}
+    with open(recorded, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        rows = 0
+        for schema, _, message in reader.iter_messages(topics=[STATE_TOPIC]):
+            if rows == 0:
+                pool = descriptor_pool.DescriptorPool()
+                for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                    pool.Add(fd)
+                cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            decoded = cls.FromString(message.data)
+            for name in names:
+                got[name].append(float(getattr(decoded, name)))
+            rows += 1
+    ours = read_run(recorded).states
+    for name in names:
+        np.testing.assert_array_equal(np.asarray(got[name]), ours[name], err_msg=name)
+    assert rows == read_run(recorded).states["t_s"].size

@@ -27,6 +27,7 @@ from stagectl.recording.reader import (
     foreign_state,
     json_object,
     missing_stretches,
+    recovery_note,
 )
 from stagectl.recording.scan import ChunkMessages, read_chunk, scan
 from stagectl.recording.schema import (
@@ -92,6 +93,7 @@ class RunIndex:
         index.missing = missing_stretches(verdict, index._spans)
         ended = any(e.get("kind") == "run" and e.get("name") == "end" for e in index.events)
         parts = [p for p in (verdict.problem(), "; ".join(index.missing)) if p]
+        parts.extend(recovery_note(index.metadata))
         if not ended:
             parts.append("no run end event")
         index.problem = "; ".join(parts) or None

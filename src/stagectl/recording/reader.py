@@ -223,6 +223,14 @@ def read_run(path: str | Path) -> RunLog:
     )
 
 
+def recovery_note(metadata: dict[str, dict[str, str]]) -> list[str]:
+    """What `recover` recorded the file it rebuilt this one from had lost."""
+    found = metadata.get("recovery", {})
+    if not found.get("dropped"):
+        return []
+    return [f"recovered from {found.get('source', 'another file')}, which had: {found['dropped']}"]
+
+
 def _event_time(e: dict[str, Any]) -> float:
     t = e.get("t_s")
     return float(t) if isinstance(t, int | float) else 0.0
@@ -235,6 +243,7 @@ def _problem(verdict: Verdict, seen: _Collect, missing: list[str]) -> str | None
         parts.append(found)
     if missing:
         parts.append("missing: " + "; ".join(missing))
+    parts.extend(recovery_note(seen.metadata))
     if not any(e.get("kind") == "run" and e.get("name") == "end" for e in seen.events):
         parts.append("no run end event")
     raw = seen.metadata.get("config", {}).get("json")

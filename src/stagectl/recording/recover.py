@@ -100,6 +100,9 @@ def recover(source: str | Path, target: str | Path) -> Recovered:
             out.close()
             dst.unlink(missing_ok=True)
             raise
+        dropped = verdict.problem()
+        if dropped is not None:  # the new file is intact; what it lacks stays on record
+            writer.metadata("recovery", {"source": src.name, "dropped": dropped})
         writer.finish()
     span = 0.0 if copy.first is None else (copy.last - copy.first) / 1e9
     return Recovered(copy.messages, copy.states, span, verdict)

@@ -60,9 +60,7 @@ STATE_FIELDS: tuple[StateField, ...] = (
     StateField("ilc_correction_mm", "float", "u_f", MM_GRID),
     StateField("stage_index", "fixed32", "index of the active stage"),
     StateField("in_contact", "bool", "contact detected by the controller"),
-    StateField(
-        "force_true_n", "float", "true contact force (simulation only, else NaN)", N_GRID
-    ),
+    StateField("force_true_n", "float", "true contact force (simulation only, else NaN)", N_GRID),
     StateField("feed_position_mm", "float", "X position of the plate", MM_GRID),
     StateField(
         "stiffness_true_n_per_mm",

@@ -34,9 +34,9 @@ from stagectl.recording.schema import (
     state_descriptor_set,
 )
 
-#: zstd level 3 (the format's usual): higher levels bought < 3 % of size here for
-#: 2-4× the compression time (benchmarks/recording_size.py).
-ZSTD_LEVEL = 3
+#: zstd level 1: on values rounded to their grids it compressed smaller than the
+#: usual 3, and faster; 6 to 9 bought 2 % for 3× the time (docs/performance.md).
+ZSTD_LEVEL = 1
 
 
 class TimeOrigin(NamedTuple):

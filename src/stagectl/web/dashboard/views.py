@@ -44,6 +44,7 @@ ORDER_VIEW = ORDER_CHARTS - 0.5  # the drawing sits above the charts
 _SOFTWARE = re.compile(r"swiftshader|llvmpipe|softpipe|software|basic render|^none$|^$", re.I)
 PROBE = "renderer-probe.js"  # in web/; missing, every browser starts on the drawing
 SOFTWARE_NOTICE = "software-notice.js"  # closes viser's notice: the page says it itself
+CHART_GUARD = "chart-guard.js"  # puts a chart's lost time window back on its data
 _UUID_SLOT = "__STAGECTL_REPORT_UUID__"
 #: Narrower than this, the drawing stays in the side panel: a strip helps nobody.
 WIDE_DRAWING_MIN_PX = 320
@@ -106,9 +107,10 @@ class ClientView:
         if source is not None:
             uuid = self._report._impl.uuid  # viser's wire id of the hidden input
             run_js(client, source.replace(_UUID_SLOT, uuid))
-        notice = script(SOFTWARE_NOTICE)
-        if notice is not None:
-            run_js(client, notice)
+        for name in (SOFTWARE_NOTICE, CHART_GUARD):
+            source = script(name)
+            if source is not None:
+                run_js(client, source)
 
     @property
     def shows_drawing(self) -> bool:
