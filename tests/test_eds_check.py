@@ -150,11 +150,38 @@ def test_one_cycle_object_is_enough(tmp_path: Path, dropped: int) -> None:
     assert not [f for f in findings if f.index in (0x60C2, 0x1006)]
 
 
-def test_cycle_objects_disagreeing_is_an_error(tmp_path: Path) -> None:
+def test_cycle_objects_disagreeing_is_an_error_only_where_the_backend_cannot_set_both(
+    tmp_path: Path,
+) -> None:
     text = with_key(project_text(), "1006", "DefaultValue", "2000")
-    [err] = errors(check_text(tmp_path, text))
+    [warn] = [f for f in check_text(tmp_path, text) if f.index == 0x60C2]
+    assert warn.severity == "warning" and "sets both" in warn.message  # it writes both
+    fixed = with_key(text, "1006", "AccessType", "ro")
+    [err] = errors(check_text(tmp_path, fixed))
     assert err.index == 0x60C2
     assert "1000 µs" in err.message and "2000 µs" in err.message
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "says"),
+    [
+        ("607A", "DataType", "0x0003", "declared INTEGER16, the backend uses it as INTEGER32"),
+        ("6041", "DataType", "0x0005", "declared UNSIGNED8, the backend uses it as UNSIGNED16"),
+        ("6502", "DefaultValue", "-1", "not an UNSIGNED32 bit set"),
+        ("60C2sub2", "DefaultValue", "1000", "exponent 1000"),
+        ("60C2sub2", "DefaultValue", "100", "not a control cycle"),
+    ],
+)
+def test_wrong_types_and_values_are_errors_not_crashes(
+    tmp_path: Path, section: str, key: str, value: str, says: str
+) -> None:
+    text = with_key(project_text(), section, key, value)
+    assert any(says in e.message for e in errors(check_text(tmp_path, text)))
+    path = tmp_path / "bad.eds"
+    path.write_text(text)
+    proc = run_cli("eds-check", str(path))
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "internal error" not in proc.stderr
 
 
 def test_cycle_objects_agreeing_and_unset(tmp_path: Path) -> None:

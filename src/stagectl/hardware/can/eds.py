@@ -59,6 +59,20 @@ _REQUIRED = (
     (0x607D, 2, "writable", False, "the backend writes the stage's upper limit"),
 )
 
+#: CiA 301 data types, by code, as the backend maps and writes each object.
+TYPE_NAMES = {
+    0x0001: "BOOLEAN", 0x0002: "INTEGER8", 0x0003: "INTEGER16", 0x0004: "INTEGER32",
+    0x0005: "UNSIGNED8", 0x0006: "UNSIGNED16", 0x0007: "UNSIGNED32",
+}  # fmt: skip
+_TYPES = {
+    (0x6040, None): 0x0006, (0x6041, None): 0x0006, (0x607A, None): 0x0004,
+    (0x6064, None): 0x0004, (0x6060, None): 0x0002, (0x6061, None): 0x0002,
+    (0x1017, None): 0x0006, (0x607D, 1): 0x0004, (0x607D, 2): 0x0004,
+    (0x6502, None): 0x0007, (0x60C2, 1): 0x0005, (0x60C2, 2): 0x0002,
+    (0x1006, None): 0x0007,
+}  # fmt: skip
+_BITS = {0x0001: 1, 0x0002: 8, 0x0003: 16, 0x0004: 32, 0x0005: 8, 0x0006: 16, 0x0007: 32}
+
 #: Objects the backend runs without, and what is lost then.
 _OPTIONAL = (
     (0x1016, "the drive cannot watch stagectl's heartbeat and keeps going if stagectl dies"),
@@ -241,15 +255,25 @@ def _check_period(od: ObjectDictionary) -> Iterator[Finding]:
     value, power, cycle_us = _val(period), _val(exponent), _val(cycle)
     if value is None or power is None or cycle_us is None:
         return
-    power = power - 256 if power > 127 else power  # an INTEGER8 written as 0xFD
+    power = power - 256 if 127 < power < 256 else power  # an INTEGER8 written as 0xFD
+    if not -128 <= power <= 127:
+        yield _err(0x60C2, 2, f"exponent {power} is not an INTEGER8 (-128..127)")
+        return
+    if not -12 <= power <= 3:
+        yield _err(0x60C2, 2, f"exponent {power}: a period of 10^{power} s is not a control cycle")
+        return
     ip_us = value * 10.0 ** (power + 6)
     if math.isclose(ip_us, cycle_us, rel_tol=1e-9):
         return
+    writes_both = period.writable and exponent.writable and cycle.writable
     if ip_us == 0 or cycle_us == 0:
         unset, other, us = (0x60C2, "0x1006", cycle_us) if ip_us == 0 else (0x1006, "0x60C2", ip_us)
         yield _warn(unset, None, f"0 (unset) while {other} says {us:g} µs; the backend sets both")
+        return
+    said = f"{ip_us:g} µs ({value}·10^{power} s), 0x1006 says {cycle_us} µs"
+    if writes_both:  # both writable: the backend writes both, the defaults do not matter
+        yield _warn(0x60C2, None, f"default disagrees with 0x1006 ({said}); the backend sets both")
     else:
-        said = f"{ip_us:g} µs ({value}·10^{power} s), 0x1006 says {cycle_us} µs"
         yield _err(0x60C2, None, f"disagrees with 0x1006 Communication cycle period: {said}")
 
 
@@ -260,6 +284,8 @@ def _check_modes(od: ObjectDictionary) -> Iterator[Finding]:
         yield _err(0x6502, None, "missing: cannot tell whether the drive supports CSP")
     elif (bits := _val(modes)) is None:
         yield _err(0x6502, None, "no value: cannot tell whether CSP (bit 7) is supported")
+    elif not 0 <= bits <= 0xFFFFFFFF:
+        yield _err(0x6502, None, f"value {bits} is not an UNSIGNED32 bit set")
     elif not bits >> CSP_BIT & 1:
         yield _err(0x6502, None, f"CSP (bit {CSP_BIT}) not set (value 0x{bits:08X})")
     for index, sub, access, mappable, why in _REQUIRED:
@@ -273,9 +299,24 @@ def _check_modes(od: ObjectDictionary) -> Iterator[Finding]:
             yield _err(index, sub, f"not PDO-mappable: {why}")
 
 
+def _check_types(od: ObjectDictionary) -> Iterator[Finding]:
+    """Each object the backend maps or writes, declared with the type it uses: a
+    32-bit target declared INTEGER16 would take half the value off the bus."""
+    for (index, sub), want in _TYPES.items():
+        var = _var(od, index, sub)
+        if var is None or var.data_type == want:
+            continue
+        code = var.data_type if var.data_type is not None else 0
+        have = TYPE_NAMES.get(code, f"type 0x{code:04X}")
+        bits = _BITS[want]
+        yield _err(
+            index, sub, f"declared {have}, the backend uses it as {TYPE_NAMES[want]} ({bits} bits)"
+        )
+
+
 def check_drive_od(od: ObjectDictionary) -> list[Finding]:
     """Everything the backend needs from the drive's object dictionary, errors first."""
-    found = [*_check_modes(od), *_check_period(od)]
+    found = [*_check_modes(od), *_check_types(od), *_check_period(od)]
     found += _check_pdo(od, 0x1400, 0x1600, RPDO1_LAYOUT)
     found += _check_pdo(od, 0x1800, 0x1A00, TPDO1_LAYOUT)
     found += (_warn(index, None, f"missing: {why}") for index, why in _OPTIONAL if index not in od)
