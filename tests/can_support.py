@@ -73,7 +73,8 @@ def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
         run_loop(cfg, driver, sup, ring, events, status, recv, None, max_ticks=ticks)
         health = dict(zip(driver.HEALTH_FIELDS, driver.health_values(), strict=True))
         rig = getattr(driver, "_companion", None)
-        states = {"z": rig.z.state, "x": rig.x.state} if rig is not None else {}
+        snap = rig.snapshot() if rig is not None else None
+        states = {"z": snap["z"]["state"], "x": snap["x"]["state"]} if snap else {}
         rows, ev = ring.read(0).rows, events.read(0).rows
     finally:
         shutdown()

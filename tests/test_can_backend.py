@@ -47,12 +47,13 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
     try:
         driver.configure()
         driver.activate()
-        rig = driver._companion
-        assert rig.z.state == rig.x.state == "OPERATION ENABLED" and rig.z.mode == 8
+        rig = driver._companion.snapshot()  # the emulator's own view, from its process
+        z = rig["z"]
+        assert z["state"] == rig["x"]["state"] == "OPERATION ENABLED" and z["mode"] == 8
         # what the host wrote by SDO is in the drive: CSP period, heartbeat, mapping
-        assert rig.z.stored(0x60C2, 1) == 2 and rig.z.stored(0x1006, 0) == 2000
-        assert rig.z.stored(0x1017, 0) == cfg.can.z.heartbeat_ms
-        assert rig.z._rpdos and rig.z._tpdos
+        assert z["stored"]["60C2:1"] == 2 and z["stored"]["1006:0"] == 2000
+        assert z["stored"]["1017:0"] == cfg.can.z.heartbeat_ms
+        assert z["rpdos"] and z["tpdos"]
         # the calibration matrix came over the bus, row by row, as float32
         np.testing.assert_allclose(driver._sensor.calibration, CALIBRATION, rtol=1e-6)
         t = time.monotonic_ns()
@@ -63,7 +64,7 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
                 time.sleep(0.0002)
             r = driver.read(t)
             driver.write(t, StageCommand(goal, 1.0))
-        true_force = float(rig.physics.state.contact_force_n)
+        true_force = driver._companion.snapshot()["contact_force_n"]
         # the Z servo (k_p = 5000 N/mm) gives way by f/k_p under load
         assert r.position_mm == pytest.approx(goal - true_force / 5000, abs=5e-4)
         assert true_force > 10 and r.force_n == pytest.approx(true_force, abs=0.5)
@@ -236,7 +237,7 @@ def test_startup_tare_averages_the_unloaded_gauges() -> None:
         bias = driver._sensor.bias
         # Before the first SYNC the emulated cell holds one sample: the tare is its gauges,
         # which are the cell's offsets plus that sample's noise (0.05 N ≈ 10 counts).
-        np.testing.assert_array_equal(bias, driver._companion.sensor.gauges())
+        np.testing.assert_array_equal(bias, driver._companion.snapshot()["sensor_gauges"])
         offsets = cfg.can.emulator.gauge_offset_counts  # type: ignore[union-attr]
         np.testing.assert_allclose(bias, offsets, atol=30)
     finally:

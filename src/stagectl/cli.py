@@ -144,11 +144,48 @@ def cmd_eds_check(args: argparse.Namespace) -> int:
     return EXIT_OK if report.ok else EXIT_FAILURE
 
 
+def cmd_emulate(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from stagectl.config import load_config
+    from stagectl.config.web_schema import LOOPBACK_NAMES
+    from stagectl.hardware.can_emulator.server import serve_emulator
+
+    cfg = load_config(args.config)
+    if cfg.can is None:
+        print(f"error: {args.config}: emulate needs a [can] section", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    can_cfg = cfg.can
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if args.host not in LOOPBACK_NAMES:
+        print(f"warning: listening on {args.host}: whoever reaches it can put frames on the bus")
+
+    def ready(url: str) -> None:
+        nodes = f"drives {can_cfg.z.node_id} (z) and {can_cfg.x.node_id} (x)"
+        sensor = (
+            f"sensor node {can_cfg.sensor.node_id}"
+            if can_cfg.sensor.kind == "canopen"
+            else f"ATI sensor at 0x{can_cfg.sensor.base_id:02X}"
+        )
+        print(f"emulator: {url} ({nodes}, {sensor})", flush=True)
+        print(f'connect: can.Bus(interface="remote", channel="{url}"); Ctrl-C stops', flush=True)
+
+    try:
+        serve_emulator(cfg, args.host, args.port, ready, lambda _e: stop.wait())
+    except OSError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return EXIT_OK
+
+
 DESCRIPTION = (
     "stagectl: force-controlled contact work on a simulated or a CAN stage. Run the daemon"
     " (serve), operate it (ctl), simulate a config (sim), report on and replay recordings"
-    " (report, replay, recover), study methods (compare, tune) and check drive files"
-    " (eds-check)."
+    " (report, replay, recover), study methods (compare, tune), check drive files"
+    " (eds-check) and run an emulated CAN rig (emulate)."
 )
 
 
@@ -201,6 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("run", help="cut MCAP file")
     rec.add_argument("--out", help="output (default RUN.recovered.mcap)")
     rec.set_defaults(func=cmd_recover)
+
+    emu = sub.add_parser(
+        "emulate", help="run a config's emulated CAN rig alone, for any CANopen master to use"
+    )
+    emu.add_argument("config", help="config (TOML) with a [can] section")
+    emu.add_argument("--host", default="127.0.0.1", help="address to listen on (default loopback)")
+    emu.add_argument("--port", type=int, default=54701, help="WebSocket port (0: any free)")
+    emu.set_defaults(func=cmd_emulate)
 
     eds = sub.add_parser("eds-check", help="does a drive's EDS/DCF hold what the CAN backend needs")
     eds.add_argument("file", help="EDS or DCF file of the servo drive")

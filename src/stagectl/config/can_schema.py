@@ -99,7 +99,10 @@ CAN_INJECTION_KINDS: tuple[str, ...] = get_args(CanFaultInjection.model_fields["
 class CanEmulatorSection(Strict):
     """The software rig: drives and sensor on the same bus, moved by the simulator's physics."""
 
-    enabled: bool = False  # start it inside the control process (virtual bus only)
+    # Start it with the daemon, in a process of its own: its devices on the virtual
+    # bus `channel` there, shared with the control process over loopback.
+    enabled: bool = False
+    port: Annotated[int, Field(ge=0, le=65535)] = 0  # its WebSocket port; 0: any free one
     gauge_offset_counts: Annotated[list[int], Field(min_length=6, max_length=6)] = [0] * 6
     faults: list[CanFaultInjection] = []
 
@@ -131,7 +134,7 @@ class CanSection(Strict):
             raise ValueError("the drives' and the sensor's node_id must differ")
         if self.emulator.enabled and self.interface != "virtual":
             raise ValueError(
-                'emulator.enabled needs interface = "virtual": the software rig lives in the'
-                " control process; on a real bus the devices are real"
+                'emulator.enabled needs interface = "virtual": the software rig\'s devices sit'
+                " on a virtual bus in its own process; on a real bus the devices are real"
             )
         return self

@@ -32,15 +32,16 @@ def preflight(cfg: RunConfig) -> None:
 
 
 def create_can_driver(cfg: RunConfig) -> Driver:
-    """The CAN backend, with the emulated rig on its bus if the config asks for one."""
+    """The CAN backend; with the emulated rig in a process of its own, started with the
+    driver, if the config asks for one."""
     from stagectl.hardware.can.driver import CanDriver
 
     assert cfg.can is not None
     companion = None
     if cfg.can.emulator.enabled:
-        from stagectl.hardware.can_emulator.rig import EmulatedRig
+        from stagectl.hardware.can_emulator.process import EmulatorProcess
 
-        companion = EmulatedRig(cfg)
+        companion = EmulatorProcess(cfg)
     return CanDriver(cfg, companion)
 
 

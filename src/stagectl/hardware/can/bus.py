@@ -23,18 +23,17 @@ BUS_ACTIVE, BUS_WARNING, BUS_PASSIVE, BUS_OFF = 0, 1, 2, 3
 BUS_STATE_NAMES = ("error-active", "error-warning", "error-passive", "bus-off")
 
 
-def open_bus(section: CanSection) -> can.BusABC:
+def open_bus(section: CanSection, interface: str, channel: str) -> can.BusABC:
+    """``interface``/``channel``: the section's own, or where an emulator shares its bus."""
     try:
         return can.Bus(
-            interface=section.interface,
-            channel=section.channel,
+            interface=interface,
+            channel=channel,
             bitrate=section.bitrate,
             receive_own_messages=False,
         )
     except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise DriverError(
-            f"can: cannot open {section.interface} channel {section.channel!r}: {exc}"
-        ) from None
+        raise DriverError(f"can: cannot open {interface} channel {channel!r}: {exc}") from None
 
 
 class BusMonitor(can.Listener):

@@ -10,8 +10,9 @@ Per tick, on the loop's thread (nothing here blocks):
 The feed axis is commanded as a velocity by the supervisor; in CSP it gets a
 position every cycle, integrated here within the feed's acceleration limit.
 
-A ``companion`` is something to start before bring-up and stop after close:
-the emulated rig when the config asks for one. This module never imports it.
+A ``companion`` is something to start before bring-up and stop after close,
+whose bus the backend then opens: the emulated rig in its own process when the
+config asks for one. This module never imports it.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ class Companion(Protocol):
     def start(self) -> None: ...
     def stop(self) -> None: ...
     def inject(self, kind: str, **params: float) -> None: ...
+    def endpoint(self) -> tuple[str, str]:
+        """The python-can interface and channel its bus is reached by, once started."""
+        ...
 
 
 def cycle_frames(cfg: RunConfig) -> list[Frame]:
@@ -165,9 +169,11 @@ class CanDriver(Driver):
     def _configure(self) -> None:
         c = self._can
         ods = [drive_od(f"can.{n}.eds", a.eds, a.node_id) for n, a in (("z", c.z), ("x", c.x))]
+        where = (c.interface, c.channel)
         if self._companion is not None:
             self._companion.start()
-        bus = open_bus(c)
+            where = self._companion.endpoint()
+        bus = open_bus(c, *where)
         network = canopen.Network(bus)
         self._monitor = BusMonitor(network.subscribers)  # known ids: whatever is subscribed
         network.listeners.append(self._monitor)  # type: ignore[arg-type]

@@ -47,6 +47,12 @@ class EmulatedNode:
         """An object's value as the master would read it (unsigned, little-endian)."""
         return int.from_bytes(self.node.get_data(index, sub), "little")
 
+    def stored_or_none(self, index: int, sub: int) -> int | None:
+        try:
+            return self.stored(index, sub)
+        except Exception:  # noqa: BLE001 - canopen's SdoAbortedError or KeyError: not there
+            return None
+
     # -- hooks for the device ---------------------------------------------------
     def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
         return None

@@ -19,6 +19,7 @@ from __future__ import annotations
 import random
 import threading
 import time
+from typing import Any
 
 import can
 import canopen
@@ -102,6 +103,35 @@ class EmulatedRig:
                 d.stop_heartbeat()
         if self.network.bus is not None:
             self.network.disconnect()
+
+    # -- introspection (the emulator's own window, for tests and probes) ----------
+    #: Objects whose stored values a snapshot reports, as "IIII:S".
+    SNAPSHOT_OBJECTS = (
+        (0x60C2, 1), (0x60C2, 2), (0x1006, 0), (0x1017, 0), (0x6065, 0), (0x6066, 0),
+    )  # fmt: skip
+
+    def snapshot(self) -> dict[str, Any]:
+        """What the rig is, as plain data: drive states and what the master wrote,
+        the physics' true contact force, the sensor's raw gauges."""
+        with self._lock:
+            drives = {
+                name: {
+                    "state": d.state,
+                    "mode": d.mode,
+                    "rpdos": len(d._rpdos),
+                    "tpdos": len(d._tpdos),
+                    "stored": {
+                        f"{i:04X}:{s}": d.stored_or_none(i, s) for i, s in self.SNAPSHOT_OBJECTS
+                    },
+                }
+                for name, d in (("z", self.z), ("x", self.x))
+            }
+            gauges = self.sensor.gauges() if isinstance(self.sensor, EmulatedAtiSensor) else None
+            return {
+                **drives,
+                "contact_force_n": float(self.physics.state.contact_force_n),
+                "sensor_gauges": gauges,
+            }
 
     # -- faults ---------------------------------------------------------------
     def inject(self, kind: str, **params: float) -> None:

@@ -1,0 +1,133 @@
+"""The emulator as the CAN backend's companion: a child process, started for one run
+of the daemon, its bus shared with the control process over loopback.
+
+The child is spawned, not forked: it starts from a clean interpreter, with no
+copy of the control process's threads or locks. It ignores SIGINT, so Ctrl-C
+in the terminal reaches the daemon and the rig stays up while the daemon
+retracts the tool; it ends when the control process asks, or when its pipe
+closes because the control process died (an orphaned rig would hold the
+port). Injections travel over the same pipe and are answered, so a refused
+injection is still refused where it was asked for.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing as mp
+import signal
+from multiprocessing.connection import Connection
+from typing import Any
+
+from stagectl.config.schema import RunConfig
+from stagectl.hardware.interface import DriverError
+
+START_TIMEOUT_S = 30.0  # a cold interpreter importing canopen and numpy, on a busy machine
+ANSWER_TIMEOUT_S = 1.0
+log = logging.getLogger("stagectl.emulator")
+
+
+def _child(cfg: RunConfig, conn: Connection) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon's Ctrl-C: the rig must stay up
+    from stagectl.hardware.can_emulator.server import EmulatorServer, serve_emulator
+
+    def ready(url: str) -> None:
+        conn.send(("ready", url))
+
+    def wait(emulator: EmulatorServer) -> None:
+        while True:
+            try:
+                if not conn.poll(0.2):
+                    continue
+                message = conn.recv()
+            except (EOFError, OSError):
+                return  # the control process is gone
+            if message[0] == "stop":
+                return
+            if message[0] == "snapshot":
+                conn.send(("snapshot", emulator.rig.snapshot()))
+                continue
+            _, kind, params = message
+            try:
+                emulator.inject(kind, **params)
+            except (ValueError, KeyError) as exc:
+                conn.send(("refused", str(exc)))
+            else:
+                conn.send(("done", ""))
+
+    assert cfg.can is not None
+    try:
+        serve_emulator(cfg, "127.0.0.1", cfg.can.emulator.port, ready, wait)
+    except Exception as exc:  # noqa: BLE001 - whatever it was, the parent says it in one line
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class EmulatorProcess:
+    """start / endpoint / inject / stop, as the CAN driver expects of a companion."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self._cfg = cfg
+        self._proc: Any = None
+        self._conn: Connection | None = None
+        self.url: str | None = None
+
+    def start(self) -> None:
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_child, args=(self._cfg, child), name="stagectl-emulator", daemon=True
+        )
+        self._proc.start()
+        child.close()
+        self._conn = parent
+        if not parent.poll(START_TIMEOUT_S):
+            self.stop()
+            raise DriverError(f"can: the emulator did not start within {START_TIMEOUT_S:g} s")
+        kind, value = parent.recv()
+        if kind != "ready":
+            self.stop()
+            raise DriverError(f"can: the emulator failed: {value}")
+        self.url = str(value)
+        log.info("emulator on %s (pid %s)", self.url, self._proc.pid)
+
+    def endpoint(self) -> tuple[str, str]:
+        """The python-can interface and channel its bus is reached by."""
+        if self.url is None:
+            raise DriverError("can: the emulator is not running")
+        return "remote", self.url
+
+    def inject(self, kind: str, **params: float) -> None:
+        if self._conn is None:
+            raise DriverError("can: the emulator is not running")
+        try:
+            self._conn.send(("inject", kind, params))
+            if not self._conn.poll(ANSWER_TIMEOUT_S):
+                raise DriverError("can: the emulator did not answer the injection")
+            answer, why = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            raise DriverError(f"can: the emulator is gone ({exc})") from None
+        if answer == "refused":
+            raise ValueError(why)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The rig's own view of itself (EmulatedRig.snapshot), from its process."""
+        if self._conn is None:
+            raise DriverError("can: the emulator is not running")
+        self._conn.send(("snapshot",))
+        if not self._conn.poll(ANSWER_TIMEOUT_S):
+            raise DriverError("can: the emulator did not answer")
+        _, found = self._conn.recv()
+        return dict(found)
+
+    def stop(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(OSError, ValueError):  # the child may be gone already
+                self._conn.send(("stop",))
+        if self._proc is not None:
+            self._proc.join(5.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(2.0)
+        if self._conn is not None:
+            self._conn.close()
+        self._conn = None
