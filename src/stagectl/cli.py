@@ -181,11 +181,35 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_probe(args: argparse.Namespace) -> int:
+    from stagectl.config import load_config
+    from stagectl.hardware.can.probe import probe_rig, table
+    from stagectl.hardware.interface import DriverError
+    from stagectl.hardware.registry import can_companion
+
+    cfg = load_config(args.config)
+    if cfg.can is None:
+        print(f"error: {args.config}: probe needs a [can] section", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        rows = probe_rig(cfg, can_companion(cfg))
+    except DriverError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(table(rows))
+    differs = [r.what for r in rows if r.verdict == "DIFFERS"]
+    if differs:
+        print(f"the rig differs from {args.config}: " + "; ".join(differs))
+        return EXIT_FAILURE
+    print(f"the rig matches {args.config}")
+    return EXIT_OK
+
+
 DESCRIPTION = (
     "stagectl: force-controlled contact work on a simulated or a CAN stage. Run the daemon"
     " (serve), operate it (ctl), simulate a config (sim), report on and replay recordings"
     " (report, replay, recover), study methods (compare, tune), check drive files"
-    " (eds-check) and run an emulated CAN rig (emulate)."
+    " (eds-check), probe a CAN rig (probe) and run an emulated one (emulate)."
 )
 
 
@@ -238,6 +262,12 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("run", help="cut MCAP file")
     rec.add_argument("--out", help="output (default RUN.recovered.mcap)")
     rec.set_defaults(func=cmd_recover)
+
+    prb = sub.add_parser(
+        "probe", help="check a CAN rig against its config before the first run (no motion)"
+    )
+    prb.add_argument("--config", required=True, help="config (TOML) with a [can] section")
+    prb.set_defaults(func=cmd_probe)
 
     emu = sub.add_parser(
         "emulate", help="run a config's emulated CAN rig alone, for any CANopen master to use"

@@ -12,6 +12,7 @@ from stagectl.hardware.interface import Driver, DriverError
 
 if TYPE_CHECKING:
     from stagectl.config.schema import RunConfig
+    from stagectl.hardware.can.driver import Companion
 
 BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("stagectl.hardware.sim", "SimDriver"),
@@ -31,18 +32,21 @@ def preflight(cfg: RunConfig) -> None:
         can_preflight(cfg)
 
 
+def can_companion(cfg: RunConfig) -> Companion | None:
+    """The emulated rig in a process of its own, if the config asks for one."""
+    assert cfg.can is not None
+    if not cfg.can.emulator.enabled:
+        return None
+    from stagectl.hardware.can_emulator.process import EmulatorProcess
+
+    return EmulatorProcess(cfg)
+
+
 def create_can_driver(cfg: RunConfig) -> Driver:
-    """The CAN backend; with the emulated rig in a process of its own, started with the
-    driver, if the config asks for one."""
+    """The CAN backend, with its companion (can_companion) started with the driver."""
     from stagectl.hardware.can.driver import CanDriver
 
-    assert cfg.can is not None
-    companion = None
-    if cfg.can.emulator.enabled:
-        from stagectl.hardware.can_emulator.process import EmulatorProcess
-
-        companion = EmulatorProcess(cfg)
-    return CanDriver(cfg, companion)
+    return CanDriver(cfg, can_companion(cfg))
 
 
 def create_driver(cfg: RunConfig) -> Driver:

@@ -1,0 +1,109 @@
+"""`stagectl emulate` and `stagectl probe`: the emulated rig in a process of its own, and the
+commissioning check against it, as a person runs both (real processes, real sockets).
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from can_support import DRIVERS, can_demo
+from conftest import ROOT, run_cli, write_toml
+
+
+@pytest.fixture
+def emulator(tmp_path: Path) -> Iterator[str]:
+    """`stagectl emulate` on the CAN demo, alone; yields its URL."""
+    cfg = write_toml(tmp_path / "rig.toml", can_demo())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stagectl", "emulate", str(cfg), "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        found = re.search(r"emulator: (ws://127\.0\.0\.1:\d+/)", line)
+        assert found, line + (proc.stdout.read() if proc.poll() is not None else "")
+        yield found.group(1)
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0  # SIGTERM ends it cleanly
+
+
+def _host_config(tmp_path: Path, url: str, **changes: object) -> Path:
+    """A host's config for a rig reached at ``url``: as for real hardware, no emulator."""
+    data = can_demo()
+    data["can"].update(interface="remote", channel=url)
+    data["can"]["emulator"] = {"enabled": False}
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        data["can"][section][field] = value
+    return write_toml(tmp_path / "host.toml", data)
+
+
+def test_probe_passes_on_the_emulated_config_from_a_fresh_clone() -> None:
+    proc = run_cli("probe", "--config", str(ROOT / "configs" / "can-emulated.toml"))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.stdout.rstrip().endswith(
+        "the rig matches " + str(ROOT / "configs" / "can-emulated.toml")
+    )
+    for row in ("drive z (node 1): supports CSP", "ATI sensor (base 0x20): samples", "bus: errors"):
+        line = next(x for x in proc.stdout.splitlines() if x.startswith(row))
+        assert line.rstrip().endswith("ok"), line
+
+
+def test_a_master_of_ones_own_reaches_the_emulator(emulator: str) -> None:
+    """No stagectl host code: python-can's remote interface and a stock canopen node."""
+    import canopen
+
+    network = canopen.Network(can.Bus(interface="remote", channel=emulator))
+    network.connect()
+    try:
+        node = network.add_node(1, str(DRIVERS / "stagectl-cia402.eds"))
+        assert node.sdo[0x1000].raw == 0x00020192  # a CiA 402 drive answers
+        assert node.sdo[0x6502].raw & 0x80  # and supports CSP
+    finally:
+        network.disconnect()
+
+
+def test_the_emulator_refuses_browsers(emulator: str) -> None:
+    import http.client
+
+    host, port = emulator.removeprefix("ws://").rstrip("/").split(":")
+    for headers, status in (({}, 404), ({"Origin": "http://evil.example"}, 403)):
+        conn = http.client.HTTPConnection(host, int(port), timeout=5)
+        conn.request("GET", "/", headers={"Upgrade": "websocket", **headers} if headers else {})
+        assert conn.getresponse().status == status
+        conn.close()
+
+
+def test_probe_names_a_missing_node_a_wrong_identity_and_a_silent_sensor(
+    tmp_path: Path, emulator: str
+) -> None:
+    eds = (DRIVERS / "stagectl-cia402.eds").read_text()
+    other = tmp_path / "other-drive.eds"
+    other.write_text(eds.replace("DefaultValue=0x00000402", "DefaultValue=0x00000999", 1))
+    cfg = _host_config(tmp_path, emulator, x__node_id=5, z__eds=str(other), sensor__base_id=0x21)
+    proc = run_cli("probe", "--config", str(cfg))
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    verdict = proc.stdout.strip().splitlines()[-1]
+    assert verdict.startswith("the rig differs from")
+    for what in ("drive x (node 5)", "drive z (node 1): product code", "ATI sensor (base 0x21)"):
+        assert what in verdict, verdict
+    row = next(x for x in proc.stdout.splitlines() if "product code" in x and "node 1" in x)
+    assert "0x00000999" in row and "0x00000402" in row and row.rstrip().endswith("DIFFERS")
+
+
+def test_probe_that_cannot_reach_the_bus_says_so_in_one_line(tmp_path: Path) -> None:
+    cfg = _host_config(tmp_path, "ws://127.0.0.1:9/")  # nothing listens on the discard port
+    proc = run_cli("probe", "--config", str(cfg))
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "cannot open remote" in proc.stderr
