@@ -9,12 +9,18 @@ from __future__ import annotations
 
 import copy
 import multiprocessing as mp
+import re
+import subprocess
+import sys
 import uuid
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+import pytest
 
-from conftest import ROOT, config_dict, short
+from conftest import ROOT, config_dict, short, write_toml
 from stagectl.config import parse_config
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
@@ -42,6 +48,27 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
     can["sdo_timeout_s"] = 2.0
     data["daemon"]["autostart"] = False
     return data
+
+
+@pytest.fixture
+def emulator(tmp_path: Path) -> Iterator[str]:
+    """`stagectl emulate` on the CAN demo, alone; yields its URL."""
+    cfg = write_toml(tmp_path / "rig.toml", can_demo())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stagectl", "emulate", str(cfg), "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        found = re.search(r"emulator: (ws://127\.0\.0\.1:\d+/)", line)
+        assert found, line + (proc.stdout.read() if proc.poll() is not None else "")
+        yield found.group(1)
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0  # SIGTERM ends it cleanly
 
 
 class CanRun(NamedTuple):

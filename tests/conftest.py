@@ -23,7 +23,7 @@ os.environ["STAGECTL_LOCK_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-locks-"
 os.environ["STAGECTL_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-run-")
 
 #: The browser tests' fixtures (Chromium, a served daemon), for every module that asks.
-pytest_plugins = ("browser_fixtures",)
+pytest_plugins = ("browser_fixtures", "can_support")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -65,7 +65,7 @@ def test_a_bus_load_above_100_percent_is_refused(tmp_path: Path) -> None:
     data = can_demo()
     data["can"]["bitrate"] = 250_000  # 830 bits × 500 Hz = 415 kbit/s
     rc, err = _serve(tmp_path, data)
-    assert rc == 2 and "refusing to start" in err and "bus load 166" in err
+    assert rc == 2 and "refusing to start" in err and "bus load 167" in err
 
 
 def test_a_dbc_without_the_gauge_replies_is_refused(tmp_path: Path) -> None:

@@ -312,3 +312,11 @@ def test_cli_errors_exit_1_and_are_named(tmp_path: Path) -> None:
 def test_cli_bad_node_id_exits_2() -> None:
     r = run_cli("eds-check", str(PROJECT_EDS), "--node-id", "200")
     assert r.returncode == 2 and "outside 1..127" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_canopens_own_warnings_come_prefixed(tmp_path: Path) -> None:
+    path = tmp_path / "odd.eds"
+    path.write_text(with_key(project_text(), "6064", "DataType", "0x0099"))
+    proc = run_cli("eds-check", str(path))
+    said = [line for line in proc.stderr.splitlines() if "unsupported data type" in line]
+    assert said and all(line.startswith("canopen: warning: ") for line in said), proc.stderr

@@ -63,7 +63,7 @@ def test_the_essentials_are_on_screen_without_scrolling(
         force = page.locator(".uplot").first
         for what, locator in (("state", state), ("E-STOP", estop), ("force chart", force)):
             assert _within_window(page, locator), what
-        drawing = page.locator("[data-stagectl=drawing]").first
+        drawing = page.locator("[data-stagectl=drawing]:visible").first
         if size == (1600, 1000):
             assert _within_window(page, table), "stage table"
             assert _within_window(page, drawing)

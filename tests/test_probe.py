@@ -4,38 +4,12 @@ commissioning check against it, as a person runs both (real processes, real sock
 
 from __future__ import annotations
 
-import re
-import subprocess
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import can
-import pytest
 
 from can_support import DRIVERS, can_demo
 from conftest import ROOT, run_cli, write_toml
-
-
-@pytest.fixture
-def emulator(tmp_path: Path) -> Iterator[str]:
-    """`stagectl emulate` on the CAN demo, alone; yields its URL."""
-    cfg = write_toml(tmp_path / "rig.toml", can_demo())
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "stagectl", "emulate", str(cfg), "--port", "0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        found = re.search(r"emulator: (ws://127\.0\.0\.1:\d+/)", line)
-        assert found, line + (proc.stdout.read() if proc.poll() is not None else "")
-        yield found.group(1)
-    finally:
-        proc.terminate()
-        assert proc.wait(10) == 0  # SIGTERM ends it cleanly
 
 
 def _host_config(tmp_path: Path, url: str, **changes: object) -> Path:

@@ -286,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from stagectl.logs import route_logs
+
+    route_logs()
     from stagectl.config import ConfigError
     from stagectl.recording.reader import RecordingError
 

@@ -35,6 +35,11 @@ class CanAxisSection(Strict):
     # The drive's own following-error window (0x6065), a second line behind the
     # supervisor's tracking clamp.
     following_error_window_mm: Positive = 0.5
+    # The drive watches the host: no heartbeat from the host for this long (0x1016)
+    # and it does `abort_connection` (0x6007). 0: the drive does not watch (a drive
+    # without 0x1016); then a host that hangs leaves it holding its last target.
+    consumer_heartbeat_ms: Annotated[int, Field(ge=0, le=65535)] = 200
+    abort_connection: Literal["quick_stop", "disable_voltage", "fault", "none"] = "quick_stop"
 
 
 class CanSensorSection(Strict):
@@ -115,6 +120,10 @@ class CanSection(Strict):
     x: CanAxisSection = CanAxisSection(node_id=2, eds=DRIVE_EDS)
     sensor: CanSensorSection = CanSensorSection()
     emulator: CanEmulatorSection = CanEmulatorSection()
+    # The host's own heartbeat, sent from the control loop (so it stops when the loop
+    # does), as this node-ID: what the drives' consumer heartbeat watches.
+    host_node_id: NodeId = 127
+    host_heartbeat_ms: Annotated[int, Field(ge=1, le=10000)] = 50
     sdo_timeout_s: Annotated[float, Field(gt=0, le=10)] = 0.3
     bringup_timeout_s: Annotated[float, Field(gt=0, le=60)] = 2.0
     # A drive is lost when no heartbeat came for this many of its heartbeat periods,
@@ -127,11 +136,19 @@ class CanSection(Strict):
 
     @model_validator(mode="after")
     def _nodes(self) -> CanSection:
-        ids = [self.z.node_id, self.x.node_id]
+        ids = [self.z.node_id, self.x.node_id, self.host_node_id]
         if self.sensor.kind == "canopen":
             ids.append(self.sensor.node_id)
         if len(set(ids)) != len(ids):
-            raise ValueError("the drives' and the sensor's node_id must differ")
+            raise ValueError("the drives', the sensor's and host_node_id must differ")
+        for name, axis in (("z", self.z), ("x", self.x)):
+            watch = axis.consumer_heartbeat_ms
+            if watch and watch < 2 * self.host_heartbeat_ms:
+                raise ValueError(
+                    f"{name}.consumer_heartbeat_ms {watch} must be 0 or at least twice"
+                    f" host_heartbeat_ms ({self.host_heartbeat_ms}): one late heartbeat"
+                    " would stop the drive"
+                )
         if self.emulator.enabled and self.interface != "virtual":
             raise ValueError(
                 'emulator.enabled needs interface = "virtual": the software rig\'s devices sit'

@@ -32,6 +32,7 @@ from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBloc
 from stagectl.daemon.timing import Overruns, make_realtime, realtime_helpers, wait_until
 from stagectl.hardware.interface import Driver, StageReading
 from stagectl.hardware.registry import create_driver
+from stagectl.logs import route_logs
 
 PARENT_CHECK_TICKS = 50
 SWITCH_INTERVAL_S = 0.001
@@ -234,6 +235,7 @@ def control_main(
     """Entry point of the control process (spawned by `stagectl serve`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    route_logs()  # canopen's and python-can's warnings, prefixed
     parent = os.getppid()
     cfg = parse_config(json.loads(cfg_json), "config")
     ring = Ring(ring_name, capacity, len(ROW_FIELDS), create=False)

@@ -46,8 +46,10 @@ class Cia402Axis:
         bringup_timeout_s: float,
         heartbeat_tolerance: float,
         pdo_timeout_ticks: int,
+        host_node_id: int,
     ) -> None:
         self.name = name
+        self.host_node_id = host_node_id
         self.section = section
         self.scale = AxisScale.of(
             section.encoder_counts_per_rev,
@@ -140,6 +142,7 @@ class Cia402Axis:
         node.nmt.state = "PRE-OPERATIONAL"
         self.write(p.HEARTBEAT_PRODUCER, None, self.section.heartbeat_ms)
         self._wait_heartbeat()
+        self._watch_host()
         self.write(p.MODES_OF_OPERATION, None, p.MODE_CSP, check=False)
         period_us = round(self.period_s * 1e6)
         if p.INTERPOLATION_PERIOD in od:
@@ -162,6 +165,26 @@ class Cia402Axis:
             (self.tpdo_cob, p.TPDO_ENTRIES),
         )
         node.nmt.state = "OPERATIONAL"
+
+    def _watch_host(self) -> None:
+        """The drive watches the host's heartbeat (0x1016) and stops per 0x6007 when it
+        ends; both written and read back. A drive without them is refused unless the
+        config says it does not watch (consumer_heartbeat_ms = 0)."""
+        ms = self.section.consumer_heartbeat_ms
+        od = self.node.object_dictionary
+        if ms == 0:
+            if p.HEARTBEAT_CONSUMER in od:
+                self.write(p.HEARTBEAT_CONSUMER, 1, 0)
+            return
+        for index in (p.HEARTBEAT_CONSUMER, p.ABORT_CONNECTION):
+            if index not in od:
+                raise DriverError(
+                    f"drive {self.name} (node {self.node.id}): its EDS has no 0x{index:04X},"
+                    f" so it cannot watch the host; set can.{self.name}.consumer_heartbeat_ms"
+                    " = 0 to run without"
+                )
+        self.write(p.ABORT_CONNECTION, None, p.ABORT_CODES[self.section.abort_connection])
+        self.write(p.HEARTBEAT_CONSUMER, 1, (self.host_node_id << 16) | ms)
 
     def _wait_heartbeat(self) -> None:
         seen = self.heartbeats

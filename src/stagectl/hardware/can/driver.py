@@ -67,7 +67,11 @@ def cycle_frames(cfg: RunConfig) -> list[Frame]:
         frames.append(Frame("sensor TPDO", 4))
     for name, axis in (("z", c.z), ("x", c.x)):
         frames.append(Frame(f"heartbeat {name}", 1, period_ms / axis.heartbeat_ms))
+    frames.append(Frame("host heartbeat", 1, min(1.0, period_ms / c.host_heartbeat_ms)))
     return frames
+
+
+HOST_ALIVE = bytes([p.NMT_OPERATIONAL])  # the host's heartbeat: a master, operational
 
 
 def check_bus_load(cfg: RunConfig) -> BusLoad:
@@ -154,6 +158,8 @@ class CanDriver(Driver):
         self._feed_target_mm = 0.0
         self._feed_velocity = 0.0
         self._fault_code = 0
+        self._heartbeat_every = max(1, round(self._can.host_heartbeat_ms / 1e3 * cfg.run.rate_hz))
+        self._heartbeat_ticks = self._heartbeat_every - 1  # the first write sends one
 
     def startup_report(self) -> list[str]:
         c = self._can
@@ -185,6 +191,7 @@ class CanDriver(Driver):
             c.bringup_timeout_s,
             c.heartbeat_tolerance,
             c.pdo_timeout_ticks,
+            c.host_node_id,
         )
         self._z = Cia402Axis(network, "z", c.z, ods[0], *timing)
         self._x = Cia402Axis(network, "x", c.x, ods[1], *timing)
@@ -267,6 +274,10 @@ class CanDriver(Driver):
         self._x.target_counts = self._x.scale.to_counts(self._feed_target_mm)
         self._z.send()
         self._x.send()
+        self._heartbeat_ticks += 1
+        if self._heartbeat_ticks >= self._heartbeat_every:  # from the loop: it stops with it
+            self._heartbeat_ticks = 0
+            self._network.send_message(p.HEARTBEAT_BASE + self._can.host_node_id, HOST_ALIVE)
         self._network.sync.transmit()
         self._sensor.request()
 

@@ -37,6 +37,7 @@ NAMES = {
     0x1017: "Producer heartbeat time",      0x1400: "RPDO1 communication parameter",
     0x1600: "RPDO1 mapping parameter",      0x1800: "TPDO1 communication parameter",
     0x1A00: "TPDO1 mapping parameter",      0x603F: "Error code",
+    0x6007: "Abort connection option code",
     0x6040: "Controlword",                  0x6041: "Statusword",
     0x605A: "Quick stop option code",       0x6060: "Modes of operation",
     0x6061: "Modes of operation display",   0x6064: "Position actual value",
@@ -75,7 +76,16 @@ _BITS = {0x0001: 1, 0x0002: 8, 0x0003: 16, 0x0004: 32, 0x0005: 8, 0x0006: 16, 0x
 
 #: Objects the backend runs without, and what is lost then.
 _OPTIONAL = (
-    (0x1016, "the drive cannot watch stagectl's heartbeat and keeps going if stagectl dies"),
+    (
+        0x1016,
+        "the drive cannot watch stagectl's heartbeat and keeps going if stagectl dies;"
+        " bring-up refuses it unless consumer_heartbeat_ms = 0",
+    ),
+    (
+        0x6007,
+        "what the drive does when it loses stagectl is its own default;"
+        " bring-up refuses it unless consumer_heartbeat_ms = 0",
+    ),
     (0x6065, "the following error window stays at the drive's built-in value"),
     (0x605A, "what a quick stop does is up to the drive"),
     (0x6085, "the quick stop ramp is the drive's built-in one"),

@@ -45,6 +45,10 @@ SUPPORTED_MODES: Final = 0x6502
 ERROR_CODE: Final = 0x603F
 CYCLE_PERIOD: Final = 0x1006
 HEARTBEAT_PRODUCER: Final = 0x1017
+HEARTBEAT_CONSUMER: Final = 0x1016  # sub n: producer node-ID << 16 | time in ms
+ABORT_CONNECTION: Final = 0x6007  # what a drive does when it loses its master
+#: 0x6007 codes (CiA 402): what the config's abort_connection names.
+ABORT_CODES: Final = {"none": 0, "fault": 1, "disable_voltage": 2, "quick_stop": 3}
 MODE_CSP: Final = 8
 AI_INPUT_PV: Final = 0x6130  # CiA 404: analogue input process value (a force sensor's)
 SUPPORTED_CSP_BIT: Final = 1 << 7

@@ -35,7 +35,8 @@ class EmulatedDrive(EmulatedNode):
         self.hold_counts = 0  # where the drive holds when it is not following
         self.target_counts = 0  # taken over at SYNC
         self.fault_code = 0
-        self.following_ticks = 0
+        self.following_since_ns: int | None = None  # outside the window since then
+        self.lost_producers: set[int] = set()  # heartbeats 0x1016 watches that stopped
         self.refuse_enable = False  # injected: enabling never completes
         self.sdo_abort_index: int | None = None  # injected: writes to this object abort
 
@@ -88,6 +89,7 @@ class EmulatedDrive(EmulatedNode):
         if s == "FAULT":
             if cw & p.CW_FAULT_RESET and not previous & p.CW_FAULT_RESET:
                 self.fault_code = 0
+                self.node.emcy.reset()  # EMCY 0x0000: a master's active error clears
                 self._enter("SWITCH ON DISABLED")
             return
         if s == "FAULT REACTION ACTIVE":
@@ -117,19 +119,66 @@ class EmulatedDrive(EmulatedNode):
         self.node.emcy.send(code, 0x01)
         self._enter("FAULT")
 
+    # -- consumer heartbeat (CiA 301 0x1016) and abort connection (CiA 402 0x6007) --
+    def watch_heartbeats(self, heard: dict[int, int], now_ns: int) -> None:
+        """Each producer 0x1016 names, watched from its first heartbeat on (CiA 301):
+        silent for longer than its time, the drive signals EMCY 0x8130 and does what
+        0x6007 says; once per loss, until that producer is heard again."""
+        for sub in range(1, (self.stored_or_none(p.HEARTBEAT_CONSUMER, 0) or 0) + 1):
+            entry = self.stored_or_none(p.HEARTBEAT_CONSUMER, sub) or 0
+            producer, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+            last = heard.get(producer)
+            if not producer or not ms or last is None:
+                continue
+            if now_ns - last <= ms * 1_000_000:
+                self.lost_producers.discard(producer)
+            elif producer not in self.lost_producers:
+                self.lost_producers.add(producer)
+                self._master_lost()
+
+    def _master_lost(self) -> None:
+        code = self.stored_or_none(p.ABORT_CONNECTION, 0) or 0
+        code = code - (1 << 16) if code >= 1 << 15 else code  # INTEGER16
+        if code == p.ABORT_CODES["fault"]:
+            self.fault(p.EMCY_HEARTBEAT)
+            return
+        self.node.emcy.send(p.EMCY_HEARTBEAT, 0x11)  # communication error (bit 4) + generic
+        if self.state not in _POWERED:
+            return
+        if code == p.ABORT_CODES["quick_stop"]:
+            self._enter("QUICK STOP ACTIVE" if self.state == "OPERATION ENABLED" else self.state)
+        elif code == p.ABORT_CODES["disable_voltage"]:
+            self._enter("SWITCH ON DISABLED")
+
+    def _on_reset(self, application: bool) -> None:
+        if application:  # RESET NODE: the drive's application starts over
+            self.fault_code = 0
+            self.controlword = 0
+            self.mode = 0
+            self.hold_counts = self.target_counts = self.actual_counts
+            self.state = "SWITCH ON DISABLED"
+
     # -- per SYNC --------------------------------------------------------
-    def on_sync(self, window_counts: int, timeout_syncs: int) -> int:
-        """Apply the RPDOs, check the following error; returns the position to drive to."""
+    def on_sync(self, window_counts: int, timeout_ms: int, now_ns: int) -> int:
+        """Apply the RPDOs, check the following error; returns the position to drive to.
+
+        The error must stay outside 0x6065's window for 0x6066's time, as on a real
+        drive: measured in time, not in SYNCs, so a master that sends SYNC slower
+        than its own configured cycle still gets the fault on time.
+        """
         self.apply_rpdos()
         if self.state != "OPERATION ENABLED" or self.mode != p.MODE_CSP:
+            self.following_since_ns = None
             return self.hold_counts
         if abs(self.target_counts - self.actual_counts) > window_counts:
-            self.following_ticks += 1
-            if self.following_ticks > timeout_syncs:
+            if self.following_since_ns is None:
+                self.following_since_ns = now_ns
+            elif now_ns - self.following_since_ns >= timeout_ms * 1_000_000:
+                self.following_since_ns = None
                 self.fault(p.EMCY_FOLLOWING_ERROR)
                 return self.hold_counts
         else:
-            self.following_ticks = 0
+            self.following_since_ns = None
         return self.target_counts
 
 

@@ -29,6 +29,9 @@ log = logging.getLogger("stagectl.emulator")
 
 def _child(cfg: RunConfig, conn: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon's Ctrl-C: the rig must stay up
+    from stagectl.logs import route_logs
+
+    route_logs()
     from stagectl.hardware.can_emulator.server import EmulatorServer, serve_emulator
 
     def ready(url: str) -> None:

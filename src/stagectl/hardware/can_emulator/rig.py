@@ -36,6 +36,7 @@ from stagectl.hardware.can_emulator.node import EmulatedNode
 from stagectl.sim.rig import SimRig
 
 BRINGUP_KINDS = frozenset({"refuse_enable", "sdo_abort"})
+WATCH_PERIOD_S = 0.005  # how often the drives' consumer heartbeats are checked
 
 
 def _scale(axis: CanAxisSection) -> AxisScale:
@@ -82,6 +83,15 @@ class EmulatedRig:
         self._x_last_counts = 0
         self._lock = threading.Lock()
         self.network.subscribe(p.SYNC_ID, self._on_sync)
+        # Every node's heartbeat, as each drive's consumer heartbeat (0x1016) may watch
+        # any producer; a thread of its own checks them, since a dead host sends no SYNC.
+        self.heard: dict[int, int] = {}
+        for node_id in range(1, 128):
+            self.network.subscribe(p.HEARTBEAT_BASE + node_id, self._on_heartbeat)
+        self._watching = threading.Event()
+        self._watchdog = threading.Thread(
+            target=self._watch, name="heartbeat-consumer", daemon=True
+        )
         for f in c.emulator.faults:
             self.add_fault(f)
 
@@ -95,9 +105,24 @@ class EmulatedRig:
         if isinstance(self.sensor, EmulatedForceNode):
             self.sensor.boot()
         self.sensor.sample(self.physics.sense()[0])
+        self._watching.set()
+        self._watchdog.start()
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) == 1:
+            self.heard[can_id - p.HEARTBEAT_BASE] = time.monotonic_ns()
+
+    def _watch(self) -> None:
+        while self._watching.is_set():
+            now = time.monotonic_ns()
+            with self._lock:
+                for drive in (self.z, self.x):
+                    drive.watch_heartbeats(self.heard, now)
+            time.sleep(WATCH_PERIOD_S)
 
     def stop(self) -> None:
         """Idempotent, and safe before start(): the bus is released either way."""
+        self._watching.clear()
         for d in (self.z, self.x, self.sensor):
             if isinstance(d, EmulatedNode):  # the ATI board is no CANopen node
                 d.stop_heartbeat()
@@ -240,9 +265,8 @@ class EmulatedRig:
 
     # -- per SYNC -------------------------------------------------------------
     def _window(self, drive: EmulatedDrive) -> tuple[int, int]:
-        window = drive.stored(p.FOLLOWING_ERROR_WINDOW, 0)
-        timeout_ms = drive.stored(0x6066, 0)
-        return window, max(1, round(timeout_ms / 1000.0 / self.period_s))
+        """0x6065 following error window (counts) and 0x6066 timeout (ms)."""
+        return drive.stored(p.FOLLOWING_ERROR_WINDOW, 0), drive.stored(0x6066, 0)
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         now_ns = time.monotonic_ns()
@@ -253,8 +277,8 @@ class EmulatedRig:
             st = self.physics.state
             self.z.actual_counts = self.scale_z.to_counts(float(st.z.position_mm))
             self.x.actual_counts = self.scale_x.to_counts(float(st.feed_mm))
-            z_goal = self.z.on_sync(*self._window(self.z))
-            x_goal = self.x.on_sync(*self._window(self.x))
+            z_goal = self.z.on_sync(*self._window(self.z), now_ns)
+            x_goal = self.x.on_sync(*self._window(self.x), now_ns)
             self.z.transmit()
             self.x.transmit()
             force, _sample = self.physics.sense()

@@ -153,6 +153,7 @@ class ClientView:
         height = width * HEIGHT_PX / WIDTH_PX + _PANEL_CHROME_PX
         self._wide.float(x=_MARGIN_PX, y=_MARGIN_PX, width=width, height=height)
         self.drawing.visible = False
+        self.drawing.content = ""  # one drawing on the page: the side panel's is gone
         self.drawing = wide
         self.mode = ""
         self._show(self.choice.value)
