@@ -1,13 +1,14 @@
-"""The CAN path against the sim path, and frames through the stack (issue #5 benchmark).
+"""The CAN path against the sim path, and frames through the stack.
 
 1. Control-loop lateness p50/p99/max and CPU of `stagectl serve` on the CAN
-   backend (against the emulated rig) and on the sim backend, at 1 kHz and at
-   500 Hz, interleaved in rounds in one run (the machine is shared and noisy:
-   compare medians over rounds). The recipe is one long adaptive + ILC stage
-   of configs/can-emulated.toml; the web server is off. CPU is split by
-   thread: the loop's own thread, and the rest of the control process (on
-   CAN: python-can/canopen receive threads of the host and of the emulated
-   rig, which a real rig would not have, and heartbeat timers).
+   backend (against the emulated rig, in its own process, over loopback) with
+   the ATI board and with a CiA 404 sensor (one TPDO on SYNC), and on the sim
+   backend, at 1 kHz and at 500 Hz, interleaved in rounds in one run (the
+   machine is shared and noisy: compare medians over rounds). The recipe is one
+   long adaptive + ILC stage of configs/can-emulated.toml; the web server is
+   off. CPU is split by thread: the loop's own thread, and the rest of the
+   control process (on CAN: python-can's and canopen's receive threads, as on a
+   real rig; the emulator's process is not counted).
 2. Frames per second through the stack against raw python-can on the same
    virtual bus: a burst of 6-byte frames sent from one bus, received on
    another (a) with `bus.recv()` and (b) through canopen's Network, its
@@ -33,7 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-def _config(backend: str, rate_hz: int, seconds: float, runs: Path) -> dict[str, Any]:
+def _config(
+    backend: str, rate_hz: int, seconds: float, runs: Path, sensor: str = "ati"
+) -> dict[str, Any]:
     from conftest import config_dict
 
     data = config_dict("can-emulated")
@@ -50,17 +53,29 @@ def _config(backend: str, rate_hz: int, seconds: float, runs: Path) -> dict[str,
     drivers = ROOT / "drivers"
     can["z"]["eds"] = can["x"]["eds"] = str(drivers / "stagectl-cia402.eds")
     can["sensor"]["dbc"] = str(drivers / "sensors" / "ati-canoem.dbc")
+    if sensor == "cia404":
+        offset = can["emulator"]["gauge_offset_counts"][0]
+        can["sensor"] = {
+            "kind": "canopen",
+            "node_id": 3,
+            "eds": str(drivers / "sensors" / "stagectl-force404.eds"),
+            "sign": -1,
+            "tare": "fixed",
+            "bias_counts": [offset, 0, 0, 0, 0, 0],
+            "max_age_s": can["sensor"]["max_age_s"],
+        }
     return data
 
 
-def _serve(backend: str, rate_hz: int, seconds: float) -> dict[str, Any]:
+def _serve(backend: str, rate_hz: int, seconds: float, sensor: str = "ati") -> dict[str, Any]:
     from conftest import write_toml
     from daemon_process import Daemon, thread_cpu_seconds
     from stagectl.recording.reader import read_run
 
     with tempfile.TemporaryDirectory() as tmp:
         runs = Path(tmp) / "runs"
-        cfg = write_toml(Path(tmp) / "bench.toml", _config(backend, rate_hz, seconds, runs))
+        data = _config(backend, rate_hz, seconds, runs, sensor)
+        cfg = write_toml(Path(tmp) / "bench.toml", data)
         d = Daemon(Path(tmp), "--config", str(cfg))
         control = int(d.wait_for(r"control pid (\d+)[\s\S]*run started", 120).group(1))
         time.sleep(1.0)  # past the first ticks
@@ -117,7 +132,8 @@ def _frames(count: int) -> dict[str, float]:
     cfg = parse_config(_config("can", 500, 1.0, Path(tempfile.gettempdir())))
     assert cfg.can is not None
     net = canopen.Network(can.Bus(interface="virtual", channel=channel))
-    axis = Cia402Axis(net, "z", cfg.can.z, load_od(cfg.can.z.eds, 1), 0.002, 0.3, 2.0, 3.0, 10)
+    od = load_od(cfg.can.z.eds, 1)
+    axis = Cia402Axis(net, "z", cfg.can.z, od, 0.002, 0.3, 2.0, 3.0, 10, cfg.can.host_node_id)
     send_burst()  # queued before the notifier runs
     t0 = time.perf_counter()
     net.connect()  # the notifier thread: canopen dispatch, then the host's TPDO decode
@@ -136,14 +152,22 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=50_000)
     args = parser.parse_args()
 
-    phases = [("sim", 1000), ("can", 1000), ("sim", 500), ("can", 500)]
+    phases = [
+        ("sim", 1000),
+        ("can-ati", 1000),
+        ("can-cia404", 1000),
+        ("sim", 500),
+        ("can-ati", 500),
+        ("can-cia404", 500),
+    ]
     results: dict[tuple[str, int], list[dict[str, Any]]] = {p: [] for p in phases}
     for r in range(args.rounds):
-        for backend, rate in phases:
-            res = _serve(backend, rate, args.seconds)
-            results[(backend, rate)].append(res)
+        for name, rate in phases:
+            backend, _, sensor = name.partition("-")
+            res = _serve(backend, rate, args.seconds, sensor or "ati")
+            results[(name, rate)].append(res)
             print(
-                f"round {r + 1} {backend:<3} {rate:>4} Hz: p50 {res['p50']:6.1f} µs  "
+                f"round {r + 1} {name:<10} {rate:>4} Hz: p50 {res['p50']:6.1f} µs  "
                 f"p99 {res['p99']:7.1f} µs  max {res['max']:8.0f} µs  "
                 f"CPU loop {100 * res['loop_cpu']:5.1f} %  other threads "
                 f"{100 * res['other_cpu']:5.1f} %  faults {res['faults'] or 'none'}",
@@ -158,14 +182,16 @@ def main() -> int:
         }
         m = med[p]
         print(
-            f"  {p[0]:<3} {p[1]:>4} Hz: p99 {m['p99']:7.1f} µs  max {m['max']:8.0f} µs  "
+            f"  {p[0]:<10} {p[1]:>4} Hz: p99 {m['p99']:7.1f} µs  max {m['max']:8.0f} µs  "
             f"CPU loop {100 * m['loop_cpu']:5.1f} %  other {100 * m['other_cpu']:5.1f} %"
         )
-    for rate in (1000, 500):
-        c, s = med[("can", rate)], med[("sim", rate)]
+    for name, rate in phases:
+        if name == "sim":
+            continue
+        c, s = med[(name, rate)], med[("sim", rate)]
         process = (c["loop_cpu"] + c["other_cpu"]) / max(s["loop_cpu"] + s["other_cpu"], 1e-9)
         print(
-            f"  {rate} Hz, CAN / sim: p99 ×{c['p99'] / max(s['p99'], 1e-9):.2f}, "
+            f"  {rate} Hz, {name} / sim: p99 ×{c['p99'] / max(s['p99'], 1e-9):.2f}, "
             f"loop CPU ×{c['loop_cpu'] / max(s['loop_cpu'], 1e-9):.2f}, "
             f"process CPU ×{process:.2f}"
         )

@@ -1,4 +1,4 @@
-"""Control-loop timing of `stagectl serve` against a bare timer loop (issue #3 benchmark).
+"""Control-loop timing of `stagectl serve` against a bare timer loop.
 
 In one run, one after the other:
 

@@ -1,4 +1,4 @@
-"""Dashboard benchmark (issue #4): sample-to-browser latency, and the control loop's
+"""Dashboard benchmark: sample-to-browser latency, and the control loop's
 lateness with 0, 1 and 3 browsers connected, all in one run of `stagectl serve`.
 
 - Latency is measured in the page: web/latency-probe.js watches the

@@ -1,4 +1,4 @@
-"""Real-time factor of the 45 s paper-fig6 scenario at 1 kHz (issue #2 benchmark).
+"""Real-time factor of the 45 s paper-fig6 scenario at 1 kHz.
 
 Three ways, in one process, on the same config and seed:
 

@@ -1,4 +1,4 @@
-"""Replay of a long recording (issue #4): an hour at 1 kHz, indexed, not loaded.
+"""Replay of a long recording: an hour at 1 kHz, indexed, not loaded.
 
 In one run, on one file that `stagectl sim` writes (the demo recipe stretched
 to ``--minutes``, 60 by default = 3.6 M ticks):

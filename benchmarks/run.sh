@@ -4,15 +4,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=${PYTHON:-python}
-echo "== real-time factor (issue #2)"
+echo "== real-time factor"
 "$py" benchmarks/realtime_factor.py "$@"
-echo "== control-loop timing, daemon vs bare loop (issue #3); --minutes to shorten"
+echo "== control-loop timing, daemon vs bare loop; --minutes to shorten"
 "$py" benchmarks/daemon_timing.py --minutes "${MINUTES:-10}"
-echo "== replay of an hour at 1 kHz: index vs loading the file (issue #4)"
+echo "== replay of an hour at 1 kHz: index vs loading the file"
 "$py" benchmarks/replay_index.py --minutes "${REPLAY_MINUTES:-60}"
-echo "== dashboard: sample-to-browser latency, loop lateness with 0/1/3 browsers (issue #4)"
+echo "== dashboard: sample-to-browser latency, loop lateness with 0/1/3 browsers"
 "$py" benchmarks/dashboard_latency.py
-echo "== CAN path vs sim path at 1 kHz and 500 Hz; frames through the stack (issue #5)"
+echo "== CAN path (ATI and CiA 404 sensors) vs sim path at 1 kHz and 500 Hz; frames through the stack"
 "$py" benchmarks/can_path.py --seconds "${CAN_SECONDS:-40}" --rounds "${CAN_ROUNDS:-3}"
-echo "== tune: vectorised sweep vs the single-scenario simulator, scenario-steps/s (issue #6)"
+echo "== tune: vectorised sweep vs the single-scenario simulator, scenario-steps/s"
 "$py" benchmarks/tune_sweep.py --rounds "${TUNE_ROUNDS:-3}"
+echo "== recording: size per hour and encoding cost against the previous format"
+"$py" benchmarks/recording_size.py --rounds "${RECORDING_ROUNDS:-5}"

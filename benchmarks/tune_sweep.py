@@ -1,6 +1,6 @@
 """Scenario-steps per second: the vectorised sweep against the single-scenario simulator.
 
-Issue #6 benchmark. In one process, interleaved over ``--rounds`` rounds:
+In one process, interleaved over ``--rounds`` rounds:
 
 * sweep: the scenarios of ``stagectl tune configs/paper-fig6.toml --sweep
   configs/sweeps/tune-fig6.toml`` (every gain setting × environment, half of them

@@ -83,7 +83,7 @@ def test_a_recipe_runs_through_the_can_path() -> None:
     late = run.rows[-RATE_HZ:, ROW["force_n"]]
     assert abs(np.mean(late) - 20.0) < 1.0
     assert run.health["sensor_malformed"] == 0 and run.health["bus_state"] == 0
-    assert run.health["bus_load_pct"] == pytest.approx(41.6, abs=0.1)  # 830 bits + heartbeats
+    assert run.health["bus_load_pct"] == pytest.approx(41.8, abs=0.1)  # 830 bits + heartbeats
 
 
 def _faulted(kind: str, expect: Fault, **fault: float | str) -> CanRun:
@@ -248,8 +248,8 @@ def test_start_up_reports_the_bus_load_and_warns_above_70_percent() -> None:
     from stagectl.hardware.can.driver import CanDriver
 
     data = can_demo()
-    assert CanDriver(parse_config(data)).startup_report()[0].startswith("bus load 41.6 %")
+    assert CanDriver(parse_config(data)).startup_report()[0].startswith("bus load 41.8 %")
     data["run"]["rate_hz"] = 1000
     data["ilc"].update(cycle_period_s=0.001, lead_s=0.001)
     lines = CanDriver(parse_config(data)).startup_report()
-    assert lines[0].startswith("bus load 83.1 %") and "warning: bus load above 70 %" in lines[1]
+    assert lines[0].startswith("bus load 83.3 %") and "warning: bus load above 70 %" in lines[1]

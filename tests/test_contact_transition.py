@@ -1,4 +1,4 @@
-"""The contact transition (issue #6 acceptance 2) and the paper's own behaviour kept."""
+"""The contact transition, and the paper's own behaviour kept."""
 
 from __future__ import annotations
 

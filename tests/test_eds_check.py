@@ -234,7 +234,7 @@ def test_missing_optional_object_is_a_warning(tmp_path: Path) -> None:
     assert errors(findings) == []
     assert [str(f) for f in findings if f.index == 0x1016] == [
         "0x1016 Consumer heartbeat time: missing: the drive cannot watch stagectl's heartbeat"
-        " and keeps going if stagectl dies"
+        " and keeps going if stagectl dies; bring-up refuses it unless consumer_heartbeat_ms = 0"
     ]
 
 

@@ -1,4 +1,4 @@
-"""The paper's results, reproduced on the simulated stage (issue #2 acceptance 1-3)."""
+"""The paper's results, reproduced on the simulated stage."""
 
 from __future__ import annotations
 

@@ -186,6 +186,14 @@ class Cia402Axis:
         self.write(p.ABORT_CONNECTION, None, p.ABORT_CODES[self.section.abort_connection])
         self.write(p.HEARTBEAT_CONSUMER, 1, (self.host_node_id << 16) | ms)
 
+    def unwatch_host(self) -> None:
+        """Stop watching the host's heartbeat (0x1016 sub1 = 0), before it ends on purpose."""
+        if (
+            self.section.consumer_heartbeat_ms
+            and p.HEARTBEAT_CONSUMER in self.node.object_dictionary
+        ):
+            self.write(p.HEARTBEAT_CONSUMER, 1, 0, check=False)
+
     def _wait_heartbeat(self) -> None:
         seen = self.heartbeats
         deadline = time.monotonic() + max(self.bringup_timeout_s, 3 * self.heartbeat_lost_ns / 1e9)

@@ -30,6 +30,7 @@ from stagectl.hardware.can.bus import BUS_STATE_NAMES, BusMonitor, open_bus
 from stagectl.hardware.can.busload import BusLoad, Frame, bus_load
 from stagectl.hardware.can.cia402 import Cia402Axis
 from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
+from stagectl.hardware.can.host_heartbeat import HostHeartbeat
 from stagectl.hardware.can.sensors import ForceSensor, load_dbc, make_sensor
 from stagectl.hardware.interface import (
     Driver,
@@ -69,9 +70,6 @@ def cycle_frames(cfg: RunConfig) -> list[Frame]:
         frames.append(Frame(f"heartbeat {name}", 1, period_ms / axis.heartbeat_ms))
     frames.append(Frame("host heartbeat", 1, min(1.0, period_ms / c.host_heartbeat_ms)))
     return frames
-
-
-HOST_ALIVE = bytes([p.NMT_OPERATIONAL])  # the host's heartbeat: a master, operational
 
 
 def check_bus_load(cfg: RunConfig) -> BusLoad:
@@ -158,8 +156,7 @@ class CanDriver(Driver):
         self._feed_target_mm = 0.0
         self._feed_velocity = 0.0
         self._fault_code = 0
-        self._heartbeat_every = max(1, round(self._can.host_heartbeat_ms / 1e3 * cfg.run.rate_hz))
-        self._heartbeat_ticks = self._heartbeat_every - 1  # the first write sends one
+        self._heartbeat: HostHeartbeat | None = None
 
     def startup_report(self) -> list[str]:
         c = self._can
@@ -185,6 +182,13 @@ class CanDriver(Driver):
         network.listeners.append(self._monitor)  # type: ignore[arg-type]
         network.connect()
         self._network = network
+        self._heartbeat = HostHeartbeat(network, c.host_node_id, c.host_heartbeat_ms)
+        self._heartbeat.start()
+        with self._heartbeat.holding():  # bring-up blocks: the loop is not ticking yet
+            self._bring_up(network, ods)
+
+    def _bring_up(self, network: canopen.Network, ods: list[canopen.ObjectDictionary]) -> None:
+        c = self._can
         timing = (
             self._period_s,
             c.sdo_timeout_s,
@@ -202,26 +206,38 @@ class CanDriver(Driver):
         self._x.configure((sf.feed_position_min_mm, sf.feed_position_max_mm))
         self._sensor.configure()
 
+    def _blocking(self) -> contextlib.AbstractContextManager[None]:
+        """A step that blocks the loop's thread: the host's heartbeat goes on meanwhile."""
+        if self._heartbeat is None:
+            return contextlib.nullcontext()
+        return self._heartbeat.holding()
+
     def _activate(self) -> None:
-        for axis in self._axes:
-            axis.enable()
-            axis.restart_watchdogs()
+        with self._blocking():
+            for axis in self._axes:
+                axis.enable()
+                axis.restart_watchdogs()
         self._feed_target_mm = self._x.position_mm
         self._feed_velocity = 0.0
         self._fault_code = 0
 
     def _deactivate(self) -> None:
         """Disable voltage: from any state but FAULT, back to SWITCH ON DISABLED."""
-        for axis in self._axes:
-            axis.controlword = p.CW_DISABLE_VOLTAGE
-            axis.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
+        with self._blocking():
+            for axis in self._axes:
+                axis.controlword = p.CW_DISABLE_VOLTAGE
+                axis.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
 
     def _close(self) -> None:
         try:
-            for axis in self._axes:
-                # a drive that cannot be reached on the way down stays where it is
-                with contextlib.suppress(DriverError):
-                    axis.disable()
+            with self._blocking():
+                for axis in self._axes:
+                    # a drive that cannot be reached on the way down stays where it is
+                    with contextlib.suppress(DriverError):
+                        axis.disable()
+                        axis.unwatch_host()  # a deliberate goodbye is no lost host
+            if self._heartbeat is not None:
+                self._heartbeat.stop()
             if self._network is not None:
                 self._network.disconnect()
         finally:
@@ -239,14 +255,17 @@ class CanDriver(Driver):
         self._network.sync.transmit()
 
     def _reset_fault(self) -> None:
-        for axis in self._axes:
-            if p.state_name(axis.read(p.STATUSWORD)) == "FAULT":
-                axis.reset_fault()
+        with self._blocking():
+            for axis in self._axes:
+                if p.state_name(axis.read(p.STATUSWORD)) == "FAULT":
+                    axis.reset_fault()
         self._fault_code = 0
 
     # -- per tick -------------------------------------------------------------
     def _read(self, time_ns: int) -> StageReading:
         now = time.monotonic_ns()
+        if self._heartbeat is not None:
+            self._heartbeat.kick()  # the loop ticks: the host is alive
         # Both axes every tick: fault_code also keeps each one's TPDO watchdog counting.
         z, x = self._z.fault_code(now), self._x.fault_code(now)
         code = self._monitor.fault_code or z or x
@@ -274,10 +293,6 @@ class CanDriver(Driver):
         self._x.target_counts = self._x.scale.to_counts(self._feed_target_mm)
         self._z.send()
         self._x.send()
-        self._heartbeat_ticks += 1
-        if self._heartbeat_ticks >= self._heartbeat_every:  # from the loop: it stops with it
-            self._heartbeat_ticks = 0
-            self._network.send_message(p.HEARTBEAT_BASE + self._can.host_node_id, HOST_ALIVE)
         self._network.sync.transmit()
         self._sensor.request()
 
