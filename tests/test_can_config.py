@@ -77,3 +77,39 @@ def test_a_dbc_without_the_gauge_replies_is_refused(tmp_path: Path) -> None:
     data["can"]["sensor"]["dbc"] = str(dbc)
     rc, err = _serve(tmp_path, data)
     assert rc == 2 and "can.sensor.dbc" in err and "opcode 0x1" in err
+
+
+def test_a_consumer_heartbeat_shorter_than_two_host_periods_is_a_config_error(
+    tmp_path: Path,
+) -> None:
+    data = can_demo()
+    data["can"]["z"]["consumer_heartbeat_ms"] = 60  # the host beats every 50 ms
+    proc = run_cli("sim", str(write_toml(tmp_path / "c.toml", data)))
+    assert proc.returncode == 2
+    assert "z.consumer_heartbeat_ms 60 must be 0 or at least twice host_heartbeat_ms" in proc.stderr
+
+
+def test_a_drive_that_cannot_watch_the_host_is_refused_unless_the_config_says_so(
+    tmp_path: Path,
+) -> None:
+    from stagectl.config import parse_config
+    from stagectl.hardware.interface import DriverError
+    from stagectl.hardware.registry import create_driver
+    from test_eds_check import project_text, without
+
+    eds = tmp_path / "no-1016.eds"
+    eds.write_text(without(without(project_text(), 0x1016), 0x6007))
+    data = can_demo()
+    data["can"]["z"]["eds"] = str(eds)
+    driver = create_driver(parse_config(data))
+    try:
+        with pytest.raises(DriverError, match=r"drive z .*no 0x1016, so it cannot watch the host"):
+            driver.configure()
+    finally:
+        driver.close()
+    data["can"]["z"]["consumer_heartbeat_ms"] = 0  # a person's explicit choice
+    driver = create_driver(parse_config(data))
+    try:
+        driver.configure()  # brought up: the drive simply does not watch
+    finally:
+        driver.close()
