@@ -17,6 +17,7 @@ page cannot put frames on the bus.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 from collections.abc import Callable
 from http import HTTPStatus
@@ -28,6 +29,7 @@ from stagectl.config.schema import RunConfig
 from stagectl.hardware.can_emulator.rig import EmulatedRig
 
 log = logging.getLogger("stagectl.emulator")
+SWITCH_INTERVAL_S = 0.0002
 
 
 class _MastersOnly(ClientRequestHandler):  # type: ignore[misc]  # untyped library
@@ -91,6 +93,10 @@ def serve_emulator(
     wait: Callable[[EmulatorServer], Any],
 ) -> None:
     """Run the emulator until ``wait`` returns: ``ready(url)`` once it listens."""
+    # A SYNC crosses four threads here (the server's reader, the bus, the rig, the
+    # server's writer); at Python's default 5 ms GIL switch interval each hand-off
+    # may wait that long, a whole cycle at 500 Hz. The control process uses 1 ms.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     for name in ("can_remote", "can_remote.server", "can_remote.protocol"):
         logging.getLogger(name).setLevel(logging.WARNING)  # a line per connection is noise
     emulator = EmulatorServer(cfg, host, port)
