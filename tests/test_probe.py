@@ -81,3 +81,16 @@ def test_probe_that_cannot_reach_the_bus_says_so_in_one_line(tmp_path: Path) -> 
     proc = run_cli("probe", "--config", str(cfg))
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "cannot open remote" in proc.stderr
+
+
+def test_a_second_emulator_on_a_taken_port_says_so_in_one_line(
+    tmp_path: Path, emulator: str
+) -> None:
+    port = emulator.rstrip("/").rsplit(":", 1)[1]
+    cfg = write_toml(tmp_path / "again.toml", can_demo())
+    proc = run_cli("emulate", str(cfg), "--port", port)
+    assert proc.returncode == 2
+    assert (
+        proc.stderr.strip()
+        == f"error: emulator: cannot listen on 127.0.0.1:{port}: Address already in use"
+    )

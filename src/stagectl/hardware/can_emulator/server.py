@@ -60,6 +60,7 @@ class EmulatorServer:
                 receive_own_messages=False,
             )
         except OSError as exc:
+            self.rig.stop()  # its bus is open already: close it, or python-can complains
             raise OSError(f"emulator: cannot listen on {host}:{port}: {exc.strerror}") from None
         self._server.RequestHandlerClass = _MastersOnly
         self.host = host
