@@ -11,7 +11,6 @@ tens of MB.
 
 from __future__ import annotations
 
-import json
 import math
 from collections import OrderedDict
 from pathlib import Path
@@ -20,14 +19,11 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from stagectl.core.run_state import RunState
-from stagectl.recording.mcap_records import Channel, Schema
 from stagectl.recording.reader import (
-    check_ours,
-    decode_states,
-    foreign_state,
-    json_object,
+    StagectlVisitor,
+    config_of,
     missing_stretches,
-    recovery_note,
+    problem_of,
 )
 from stagectl.recording.scan import ChunkMessages, read_chunk, scan
 from stagectl.recording.schema import (
@@ -35,8 +31,6 @@ from stagectl.recording.schema import (
     STATE_NAMES,
     STATE_TOPIC,
     STATS_TOPIC,
-    StateLayout,
-    layout_of_schema,
 )
 
 OVERVIEW_HZ = 20.0
@@ -60,15 +54,15 @@ class ChunkRef(NamedTuple):
     length: int  # bytes of the whole record
 
 
-class RunIndex:
+class RunIndex(StagectlVisitor):
     """What one pass learnt of a recording; :meth:`window` reads state on demand."""
 
     def __init__(self, path: Path) -> None:
+        super().__init__()
         self.path = path
         self.chunks: list[ChunkRef] = []
         self.events: list[dict[str, Any]] = []
         self.stats: list[dict[str, Any]] = []
-        self.metadata: dict[str, dict[str, str]] = {}
         self.complete = False
         self.problem: str | None = None
         self.missing: list[str] = []
@@ -76,9 +70,6 @@ class RunIndex:
         self.first_t_s = 0.0
         self.last_t_s = 0.0
         self.overview: dict[str, np.ndarray] = {}
-        self._schemas: dict[int, Schema] = {}
-        self._channels: dict[int, Channel] = {}
-        self._layouts: dict[int, StateLayout | None] = {}
         self._parts: list[dict[str, np.ndarray]] = []
         self._spans: list[tuple[int, float, float]] = []
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
@@ -89,14 +80,9 @@ class RunIndex:
     def build(cls, path: str | Path) -> RunIndex:
         index = cls(Path(path))
         verdict = scan(index.path, index)
-        check_ours(index.path, index.metadata, index._channels, index._schemas)
+        index.check_ours(index.path)
         index.missing = missing_stretches(verdict, index._spans)
-        ended = any(e.get("kind") == "run" and e.get("name") == "end" for e in index.events)
-        parts = [p for p in (verdict.problem(), "; ".join(index.missing)) if p]
-        parts.extend(recovery_note(index.metadata))
-        if not ended:
-            parts.append("no run end event")
-        index.problem = "; ".join(parts) or None
+        index.problem = problem_of(verdict, index.metadata, index.events, index.missing)
         index.complete = index.problem is None
         index.overview = (
             {k: np.concatenate([p[k] for p in index._parts]) for k in index._parts[0]}
@@ -108,21 +94,16 @@ class RunIndex:
         return index
 
     # -- the scan's visitor ---------------------------------------------------------
-    def on_schema(self, schema: Schema) -> None:
-        self._schemas[schema.id] = schema
-
-    def on_channel(self, channel: Channel) -> None:
-        self._channels[channel.id] = channel
-
-    def on_metadata(self, name: str, values: dict[str, str]) -> None:
-        self.metadata[name] = values
-
     def on_chunk(self, messages: ChunkMessages) -> None:
         for cid in messages.by_channel:
-            channel = self._channels.get(cid)
-            if channel is not None and channel.message_encoding == "json":
-                for blob in messages.payloads(cid):
-                    self._take_message(channel, blob)
+            channel = self.channels.get(cid)
+            if channel is None or channel.message_encoding != "json":
+                continue
+            for body in self.json_bodies(messages, cid):
+                if channel.topic == EVENT_TOPIC:
+                    self.events.append(body)
+                elif channel.topic == STATS_TOPIC:
+                    self.stats.append({k: v for k, v in body.items() if not isinstance(v, list)})
         columns = self._states(messages)
         if columns is None:
             return
@@ -139,36 +120,18 @@ class RunIndex:
         self._parts.append({k: v[first::stride].copy() for k, v in columns.items()})
 
     def _states(self, messages: ChunkMessages) -> dict[str, np.ndarray] | None:
+        """The chunk's state columns (None: it holds no state)."""
         for cid in messages.by_channel:
-            channel = self._channels.get(cid)
-            if channel is None or channel.topic != STATE_TOPIC:
-                continue
-            schema = self._schemas.get(channel.schema_id)
-            if schema is None or foreign_state(channel, schema) is not None:
-                return None  # refused once the pass is over
-            if cid not in self._layouts:
-                self._layouts[cid] = layout_of_schema(schema.data, schema.name)
-            columns = decode_states(messages, cid, schema, self._layouts[cid])
-            return columns if columns["t_s"].size else None
+            channel = self.channels.get(cid)
+            if channel is not None and channel.topic == STATE_TOPIC:
+                columns = self.states(messages, channel)
+                return columns if columns is not None and columns["t_s"].size else None
         return None
-
-    def _take_message(self, channel: Channel, data: bytes) -> None:
-        body = json_object(data)
-        if body is None:
-            return  # one bad message does not lose the rest
-        if channel.topic == EVENT_TOPIC:
-            self.events.append(body)
-        elif channel.topic == STATS_TOPIC:
-            self.stats.append({k: v for k, v in body.items() if not isinstance(v, list)})
 
     # -- reading -------------------------------------------------------------------
     @property
     def config(self) -> dict[str, Any]:
-        raw = self.metadata.get("config", {}).get("json")
-        try:
-            return {} if raw is None else dict(json.loads(raw))
-        except ValueError:
-            return {}
+        return config_of(self.metadata.get("config", {}).get("json"))
 
     @property
     def rate_hz(self) -> float:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import bisect
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -104,19 +105,15 @@ def decode_states(
     return {name: columns.get(name, np.full(n, np.nan)) for name in STATE_NAMES}
 
 
-class _Collect:
-    """The scan's visitor: what read_run keeps."""
+class StagectlVisitor:
+    """What every reader of a stagectl file keeps from the scan (scan.Visitor): its
+    schemas, channels and metadata; and its state, decoded with the layout the
+    file's own schema implies, found once per channel."""
 
     def __init__(self) -> None:
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.metadata: dict[str, dict[str, str]] = {}
-        self.parts: list[dict[str, np.ndarray]] = []
-        self.times: list[np.ndarray] = []
-        self.events: list[dict[str, Any]] = []
-        self.topics: dict[str, list[dict[str, Any]]] = {}
-        self.spans: list[tuple[int, float, float]] = []  # file offset, first and last t_s
-        self.foreign: str | None = None
         self._layouts: dict[int, StateLayout | None] = {}
 
     def on_schema(self, schema: Schema) -> None:
@@ -128,37 +125,61 @@ class _Collect:
     def on_metadata(self, name: str, values: dict[str, str]) -> None:
         self.metadata[name] = values
 
+    def json_bodies(self, messages: ChunkMessages, channel_id: int) -> Iterator[dict[str, Any]]:
+        """The JSON objects a chunk holds on a channel; one bad message loses no other."""
+        for blob in messages.payloads(channel_id):
+            body = json_object(blob)
+            if body is not None:
+                yield body
+
+    def states(self, messages: ChunkMessages, channel: Channel) -> dict[str, np.ndarray] | None:
+        """A chunk's state columns, or None for another tool's state channel (which
+        check_ours refuses once the scan is over)."""
+        schema = self.schemas.get(channel.schema_id)
+        if schema is None or foreign_state(channel, schema) is not None:
+            return None
+        if channel.id not in self._layouts:
+            self._layouts[channel.id] = layout_of_schema(schema.data, schema.name)
+        return decode_states(messages, channel.id, schema, self._layouts[channel.id])
+
+    def check_ours(self, path: Path) -> None:
+        check_ours(path, self.metadata, self.channels, self.schemas)
+
+
+class _Collect(StagectlVisitor):
+    """The scan's visitor: what read_run keeps."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.parts: list[dict[str, np.ndarray]] = []
+        self.times: list[np.ndarray] = []
+        self.events: list[dict[str, Any]] = []
+        self.topics: dict[str, list[dict[str, Any]]] = {}
+        self.spans: list[tuple[int, float, float]] = []  # file offset, first and last t_s
+
     def on_chunk(self, messages: ChunkMessages) -> None:
         for cid, (times, _, _) in messages.by_channel.items():
             channel = self.channels.get(cid)
             if channel is None:
                 continue
             if channel.topic == STATE_TOPIC:
-                self._states(messages, channel, times)
+                part = self.states(messages, channel)
+                if part is not None:
+                    self._keep(messages.offset, part, times)
             elif channel.message_encoding == "json":
-                for blob in messages.payloads(cid):
-                    body = json_object(blob)
-                    if body is None:
-                        continue  # one bad message does not lose the rest
-                    if channel.topic == EVENT_TOPIC:
-                        self.events.append(body)
-                    else:
-                        self.topics.setdefault(channel.topic, []).append(body)
+                kept = (
+                    self.events
+                    if channel.topic == EVENT_TOPIC
+                    else self.topics.setdefault(channel.topic, [])
+                )
+                kept.extend(self.json_bodies(messages, cid))
 
-    def _states(self, messages: ChunkMessages, channel: Channel, times: np.ndarray) -> None:
-        schema = self.schemas.get(channel.schema_id)
-        verdict = foreign_state(channel, schema)
-        if verdict is not None or schema is None:
-            self.foreign = verdict or "its state messages have no schema"
-            return
-        if channel.id not in self._layouts:
-            self._layouts[channel.id] = layout_of_schema(schema.data, schema.name)
-        part = decode_states(messages, channel.id, schema, self._layouts[channel.id])
+    def _keep(self, offset: int, part: dict[str, np.ndarray], times: np.ndarray) -> None:
         self.parts.append(part)
         self.times.append(times)
         t = part["t_s"]
         if t.size:
-            self.spans.append((messages.offset, float(np.nanmin(t)), float(np.nanmax(t))))
+            self.spans.append((offset, float(np.nanmin(t)), float(np.nanmax(t))))
 
 
 def foreign_state(channel: Channel, schema: Schema | None) -> str | None:
@@ -194,9 +215,7 @@ def read_run(path: str | Path) -> RunLog:
     p = Path(path)
     seen = _Collect()
     verdict = scan(p, seen)
-    if seen.foreign is not None:
-        raise RecordingError(f"{p}: not a stagectl recording: {seen.foreign}")
-    check_ours(p, seen.metadata, seen.channels, seen.schemas)
+    seen.check_ours(p)
     states = (
         {k: np.concatenate([part[k] for part in seen.parts]) for k in STATE_NAMES}
         if seen.parts
@@ -209,7 +228,7 @@ def read_run(path: str | Path) -> RunLog:
         times = times[order]
     seen.events.sort(key=_event_time)
     missing = missing_stretches(verdict, seen.spans)
-    problem = _problem(verdict, seen, missing)
+    problem = problem_of(verdict, seen.metadata, seen.events, missing)
     return RunLog(
         p,
         states,
@@ -236,17 +255,23 @@ def _event_time(e: dict[str, Any]) -> float:
     return float(t) if isinstance(t, int | float) else 0.0
 
 
-def _problem(verdict: Verdict, seen: _Collect, missing: list[str]) -> str | None:
+def problem_of(
+    verdict: Verdict,
+    metadata: dict[str, dict[str, str]],
+    events: list[dict[str, Any]],
+    missing: list[str],
+) -> str | None:
+    """Everything a file falls short in, one line; None only for a complete file."""
     parts: list[str] = []
     found = verdict.problem()
     if found is not None:
         parts.append(found)
     if missing:
         parts.append("missing: " + "; ".join(missing))
-    parts.extend(recovery_note(seen.metadata))
-    if not any(e.get("kind") == "run" and e.get("name") == "end" for e in seen.events):
+    parts.extend(recovery_note(metadata))
+    if not any(e.get("kind") == "run" and e.get("name") == "end" for e in events):
         parts.append("no run end event")
-    raw = seen.metadata.get("config", {}).get("json")
+    raw = metadata.get("config", {}).get("json")
     if raw is not None and not config_of(raw):
         parts.append("its config metadata is not a JSON object")
     return "; ".join(parts) or None
