@@ -109,8 +109,15 @@ def sample_t(page: Page) -> float:
 
 
 def unlock(page: Page, token: str = TOKEN) -> None:
+    """Enter ``token`` and press Unlock, as a person does (right or wrong)."""
     field(page, "token").fill(token)
     page.get_by_role("button", name="Unlock controls").click()
+
+
+def become_operator(page: Page) -> None:
+    """Unlock with the daemon's token, and see the page say the controls are enabled."""
+    unlock(page)
+    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
 
 
 def drawn_pixels(png: bytes, rgb: tuple[int, int, int], tolerance: int = 40) -> int:

@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 from playwright.sync_api import Browser, BrowserContext, Page, expect
 
-from browser_fixtures import Served, open_page, sample_t, shot, unlock
+from browser_fixtures import Served, become_operator, open_page, sample_t, shot, unlock
 from browser_support import choose_view, field
 from conftest import run_cli, write_toml
 from stage_support import live_demo
@@ -92,8 +92,7 @@ def test_an_operator_toggles_ilc_on_stage_2_and_the_mcap_records_it(
 ) -> None:
     assert served.status()["stages"][1]["ilc"] is True  # stage 2 of the demo learns
     page = open_page(browser, served.dashboard)
-    unlock(page)
-    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
+    become_operator(page)
     expect(page.get_by_role("button", name="Stop", exact=True)).to_be_enabled()
     checkbox = page.get_by_label("ILC (stage 2)")
     expect(checkbox).to_be_enabled()
@@ -124,8 +123,7 @@ def test_an_operator_picks_a_baseline_then_jogs_between_runs(
     browser: BrowserContext, served: Served
 ) -> None:
     page = open_page(browser, served.dashboard)
-    unlock(page)
-    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
+    become_operator(page)
     served.until(lambda st: st["state"] == "IN_CONTACT")
     field(page, "generator (stage 1)").click()
     page.get_by_role("option", name="seraji", exact=True).click()

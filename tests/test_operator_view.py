@@ -22,11 +22,11 @@ from playwright.sync_api import Browser, Page, expect
 from browser_fixtures import (
     TOKEN,
     Served,
+    become_operator,
     drawn_pixels,
     page_at,
     serving,
     shot,
-    unlock,
 )
 from browser_support import choose_view
 from stage_support import live_demo
@@ -35,9 +35,20 @@ from stagectl.web.dashboard.app import WORK_PANEL_PX
 FORCE_BLUE = (0x1F, 0x77, 0xB4)  # f's colour in the force chart
 
 
+def _box(locator: Any) -> Any:
+    """The element's box; read again if the element was being redrawn (the drawing's
+    HTML is replaced five times a second, and between the two it has no box)."""
+    for _ in range(30):
+        box = locator.bounding_box()
+        if box is not None:
+            return box
+        time.sleep(0.1)
+    return None
+
+
 def _within_window(page: Page, locator: Any) -> bool:
     """Whole inside the window, with no scrolling."""
-    box = locator.bounding_box()
+    box = _box(locator)
     size = page.viewport_size
     assert size is not None
     return bool(
@@ -65,11 +76,14 @@ def test_the_essentials_are_on_screen_without_scrolling(
             assert _within_window(page, locator), what
         drawing = page.locator("[data-stagectl=drawing]:visible").first
         if size == (1600, 1000):
+            # the drawing moves once the browser has reported its renderer and canvas
+            expect(page.get_by_role("tab", name="Stage")).to_be_visible(timeout=15_000)
+            expect(drawing).to_be_visible(timeout=5_000)
             assert _within_window(page, table), "stage table"
-            assert _within_window(page, drawing)
+            assert _within_window(page, drawing), _box(drawing)
             # no GPU here: the drawing fills the canvas between the panels, which
             # WebGL cannot use, instead of a corner of the side panel
-            box = drawing.bounding_box()
+            box = _box(drawing)
             assert box is not None and box["x"] > WORK_PANEL_PX and box["width"] > 400, box
         assert page.get_by_text("Software WebGL rendering").count() == 0  # closed
         shot(page, f"layout-{size[0]}x{size[1]}")
@@ -142,8 +156,7 @@ def test_a_refusal_shows_by_its_control_and_buttons_follow_the_state(
     chromium: Browser, served: Served
 ) -> None:
     page = page_at(chromium, served.dashboard)
-    unlock(page)
-    expect(page.get_by_text("controls enabled")).to_be_visible(timeout=10_000)
+    become_operator(page)
     served.until(lambda st: st["state"] == "IN_CONTACT")
     start = page.get_by_role("button", name="Start", exact=True)
     pause = page.get_by_role("button", name="Pause", exact=True)

@@ -148,11 +148,5 @@ def test_losing_the_masters_heartbeat_quick_stops_the_drive(
     stopped = time.monotonic()
     emcy = node.emcy.wait(0x8130, timeout=1.0)
     assert emcy is not None and time.monotonic() - stopped < 0.1 + 0.05
-    assert p402_state(int(node.sdo[0x6041].raw)) == "QUICK STOP ACTIVE"
-
-
-def p402_state(statusword: int) -> str:
-    for name, (mask, value) in canopen.profiles.p402.State402.SW_MASK.items():
-        if statusword & mask == value:
-            return name
-    return "UNKNOWN"
+    time.sleep(0.05)  # a SYNC or two: the statusword TPDO after the stop
+    assert node.state == "QUICK STOP ACTIVE"  # canopen's own reading of the statusword

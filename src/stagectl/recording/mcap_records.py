@@ -129,9 +129,6 @@ class Cursor:
     def u32(self) -> int:
         return self.unpack("<I")[0]
 
-    def u64(self) -> int:
-        return self.unpack("<Q")[0]
-
     def string(self) -> str:
         return self.take(self.u32()).decode()
 

@@ -25,7 +25,6 @@ import zstandard
 from stagectl.recording.mcap_records import (
     MAGIC,
     MESSAGE_HEAD,
-    RECORD_HEAD,
     Channel,
     Op,
     Schema,
@@ -263,6 +262,3 @@ class McapWriter:
         self._out.write(data)
         self._crc = zlib.crc32(data, self._crc)
         self._offset += len(data)
-
-
-RECORD_OVERHEAD = RECORD_HEAD + MESSAGE_HEAD  # bytes a message record adds to its payload

@@ -165,7 +165,6 @@ class _Scan:
         self.size = len(view)
         self.visitor = visitor
         self.damage: list[Damage] = []
-        self.channels: dict[int, Channel] = {}
         self.known_chunks = _chunk_offsets_from_summary(view)
 
     def run(self) -> Verdict:
@@ -229,9 +228,7 @@ class _Scan:
             if op == Op.SCHEMA:
                 self.visitor.on_schema(read_schema(c))
             elif op == Op.CHANNEL:
-                channel = read_channel(c)
-                self.channels[channel.id] = channel
-                self.visitor.on_channel(channel)
+                self.visitor.on_channel(read_channel(c))
             elif op == Op.METADATA:
                 self.visitor.on_metadata(*read_metadata(c))
             elif op == Op.MESSAGE:
@@ -265,9 +262,7 @@ class _Scan:
             if op == Op.SCHEMA:
                 self.visitor.on_schema(read_schema(Cursor(d_body)))
             else:
-                channel = read_channel(Cursor(d_body))
-                self.channels[channel.id] = channel
-                self.visitor.on_channel(channel)
+                self.visitor.on_channel(read_channel(Cursor(d_body)))
         self.visitor.on_chunk(ChunkMessages(pos, end - pos, data, messages))
         return True
 

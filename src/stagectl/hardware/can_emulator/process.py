@@ -99,28 +99,27 @@ class EmulatorProcess:
             raise DriverError("can: the emulator is not running")
         return "remote", self.url
 
-    def inject(self, kind: str, **params: float) -> None:
+    def _ask(self, *message: Any) -> tuple[str, Any]:
+        """A request over the pipe and the child's answer, or a DriverError."""
         if self._conn is None:
             raise DriverError("can: the emulator is not running")
         try:
-            self._conn.send(("inject", kind, params))
+            self._conn.send(message)
             if not self._conn.poll(ANSWER_TIMEOUT_S):
-                raise DriverError("can: the emulator did not answer the injection")
-            answer, why = self._conn.recv()
+                raise DriverError(f"can: the emulator did not answer ({message[0]})")
+            answer, value = self._conn.recv()
         except (EOFError, OSError) as exc:
             raise DriverError(f"can: the emulator is gone ({exc})") from None
+        return str(answer), value
+
+    def inject(self, kind: str, **params: float) -> None:
+        answer, why = self._ask("inject", kind, params)
         if answer == "refused":
             raise ValueError(why)
 
     def snapshot(self) -> dict[str, Any]:
         """The rig's own view of itself (EmulatedRig.snapshot), from its process."""
-        if self._conn is None:
-            raise DriverError("can: the emulator is not running")
-        self._conn.send(("snapshot",))
-        if not self._conn.poll(ANSWER_TIMEOUT_S):
-            raise DriverError("can: the emulator did not answer")
-        _, found = self._conn.recv()
-        return dict(found)
+        return dict(self._ask("snapshot")[1])
 
     def stop(self) -> None:
         if self._conn is not None:
