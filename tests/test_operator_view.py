@@ -184,11 +184,10 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
     with serving(tmp_path, live_demo(tmp_path / "runs", 3.0, autostart=True)) as s:
         time.sleep(4.0)
         auth = {"Authorization": f"Bearer {TOKEN}"}
-        for _ in range(4):  # a burst of actions, close together on the timeline
-            httpx.post(
-                s.api.base_url.join("/api/stages/1/ilc"), headers=auth, json={"enabled": False}
-            )
-        httpx.post(s.api.base_url.join("/api/estop"), headers=auth)
+        with httpx.Client(base_url=s.api.base_url, headers=auth) as client:
+            for _ in range(4):  # a burst of actions, close together on the timeline
+                client.post("/api/stages/1/ilc", json={"enabled": False})
+            client.post("/api/estop")
         s.daemon.wait_for(r"run ended \(ESTOP\)")
     [run] = (tmp_path / "runs").glob("*.mcap")
     log = tmp_path / "replay.log"
@@ -208,7 +207,10 @@ def test_replay_shows_the_whole_run_on_one_clock(chromium: Browser, tmp_path: Pa
         assert url, log.read_text()
         page = page_at(chromium, url)
         assert page.get_by_role("button", name="E-STOP").count() == 0  # nothing to command
-        expect(page.get_by_text("E+4op", exact=False).first).to_be_visible()  # one mark
+        # the burst is one mark ("4op"; "E+4op" when the E-stop came within the gap too,
+        # which depends on how quickly a loaded machine served the five requests)
+        expect(page.get_by_text(re.compile(r"(^|[ +])4op")).first).to_be_visible(timeout=10_000)
+        expect(page.get_by_text(re.compile(r"opop|op\d"))).to_have_count(0)  # never run together
         page.get_by_role("slider").first.focus()
         page.keyboard.press("End")
         expect(page.get_by_text("ESTOP", exact=True).first).to_be_visible(timeout=10_000)
