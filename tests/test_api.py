@@ -6,6 +6,7 @@ import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -21,17 +22,22 @@ from stagectl.web.server import WebServer
 TOKEN = "test-token-0123456789abcdef"
 
 
-@pytest.fixture
-def api(tmp_path: Path) -> Iterator[tuple[httpx.Client, DaemonRuntime, str]]:
-    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
-    cfg = parse_config(data)
-    with DaemonRuntime(cfg, lambda _m: None) as rt:
+Served = tuple[httpx.Client, DaemonRuntime, str]
+
+
+def _serve(data: dict[str, Any]) -> Iterator[Served]:
+    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
         web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
         web.start()
         base = f"http://127.0.0.1:{web.port}"
         with httpx.Client(base_url=base, timeout=10.0) as client:
             yield client, rt, base
         web.stop()
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[Served]:
+    yield from _serve(live_demo(tmp_path / "runs", 3.0, autostart=False))
 
 
 def _until(client: httpx.Client, state: str, timeout: float = 10.0) -> dict:  # type: ignore[type-arg]
@@ -163,3 +169,35 @@ def test_jog_and_lift_between_runs_from_the_api_and_the_shell(api) -> None:  # t
     log = read_run(rt.recorder.paths[0])
     moves = [e for e in log.events if e["kind"] == "operator" and e["name"] == "jog_x"]
     assert moves and moves[0]["detail"]["step_mm"] == 2.5  # and in the next run's file
+
+
+@pytest.fixture
+def unhomed(tmp_path: Path) -> Iterator[Served]:
+    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
+    data["sim"] = {"zero_unknown": True, "homing_speed_mm_per_s": 0.5}
+    yield from _serve(data)
+
+
+def test_home_from_the_api_and_the_shell_before_a_run(unhomed) -> None:  # type: ignore[no-untyped-def]
+    client, rt, base = unhomed
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    st = _until(client, "IDLE")
+    assert st["homed"] is False
+    r = client.post("/api/start", headers=auth)
+    assert r.status_code == 409 and "not homed" in r.json()["detail"]
+    assert client.post("/api/home").status_code == 401  # homing moves the axes: a write
+    r = run_cli("ctl", "--url", base, "home")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["state"] == "HOMING"  # the reply is the state after it
+    st = _until(client, "IDLE", timeout=15)
+    assert st["homed"] is True
+    assert json.loads(run_cli("ctl", "--url", base, "status").stdout)["homed"] is True
+    assert client.post("/api/start", headers=auth).status_code == 200
+    _until(client, "IN_CONTACT", timeout=15)
+    client.post("/api/stop", headers=auth)
+    _until(client, "DONE", timeout=15)
+    rt.stop()
+    journal = [json.loads(line) for line in rt.recorder.journal_path.read_text().splitlines()]
+    seen = {(e["kind"], e["name"]) for e in journal}
+    assert ("operator", "home") in seen and ("state", "HOMING") in seen, seen
+    assert ("rejected", "start") in seen  # the refusal before homing, on record

@@ -269,3 +269,26 @@ def test_a_chart_whose_window_was_lost_finds_its_data_again(
     assert all(lo > -1.0 for lo, _ in window), window  # back on the data (the run's time)
     assert drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200
     page.context.close()
+
+
+def test_an_unhomed_stage_says_so_and_homes_from_its_button(
+    chromium: Browser, tmp_path: Path
+) -> None:
+    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
+    data["sim"] = {"zero_unknown": True, "homing_speed_mm_per_s": 0.5}
+    with serving(tmp_path, data, False) as s:
+        page = page_at(chromium, s.dashboard)
+        try:
+            expect(page.get_by_text("not homed").first).to_be_visible(timeout=20_000)
+            become_operator(page)
+            start = page.get_by_role("button", name="Start", exact=True)
+            home = page.get_by_role("button", name="Home", exact=True)
+            expect(home).to_be_enabled(timeout=10_000)
+            expect(start).to_be_disabled()  # nothing runs on axes that do not know their zero
+            shot(page, "unhomed")
+            home.click()
+            s.until(lambda st: st["homed"] and st["state"] == "IDLE", timeout=20)
+            expect(page.get_by_text("not homed")).to_have_count(0, timeout=10_000)
+            expect(start).to_be_enabled()
+        finally:
+            page.context.close()

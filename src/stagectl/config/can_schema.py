@@ -11,13 +11,30 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import Field, model_validator
 
-from stagectl.config.strict import NonNegative, Positive, Strict
+from stagectl.config.strict import NonNegative, Position, Positive, Strict
 
 NodeId = Annotated[int, Field(ge=1, le=127)]
 DRIVE_EDS = (
     "../drivers/stagectl-cia402.eds"  # relative to the config file: configs/ beside drivers/
 )
 FORCE_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
+class CanHomingSection(Strict):
+    """How an axis finds its zero: absolute, or the drive's CiA 402 homing mode (6)."""
+
+    # "absolute": the drive's position is the stage's from power-on (an absolute
+    # encoder, or a drive that keeps its zero); "cia402": its zero is unknown until
+    # the drive has run its homing method, and a run refuses to start before.
+    mode: Literal["absolute", "cia402"] = "absolute"
+    # 0x6098, as CiA 402 numbers them: 17/18 home on the negative/positive limit
+    # switch, 19-30 on a home switch, 33/34 on the index pulse, 35/37 here and now.
+    method: Annotated[int, Field(ge=-128, le=127)] = 17
+    position_mm: Position = 0.0  # 0x607C: what the axis reads where homing ends
+    search_speed_mm_per_s: Positive = 2.0  # 0x6099 sub1: toward the switch
+    zero_speed_mm_per_s: Positive = 0.5  # 0x6099 sub2: back to its edge
+    acceleration_mm_per_s2: Positive = 50.0  # 0x609A
+    timeout_s: Annotated[float, Field(gt=0, le=600)] = 60.0  # homing must finish in this
 
 
 class CanAxisSection(Strict):
@@ -40,6 +57,7 @@ class CanAxisSection(Strict):
     # without 0x1016); then a host that hangs leaves it holding its last target.
     consumer_heartbeat_ms: Annotated[int, Field(ge=0, le=65535)] = 200
     abort_connection: Literal["quick_stop", "disable_voltage", "fault", "none"] = "quick_stop"
+    homing: CanHomingSection = CanHomingSection()
 
 
 class CanSensorSection(Strict):

@@ -331,6 +331,15 @@ INJECTION_VALUES = {"force_spike": 150.0, "stiffness_step": 2.0}
 
 class SimSection(Strict):
     faults: list[FaultInjection] = []
+    # The simulated axes have incremental encoders: each reads from an unknown zero
+    # (up to zero_offset_max_mm away, drawn from run.seed) until Home has run. Homing
+    # moves Z to its home switch at home_z_mm, then X to its switch at home_x_mm, at
+    # homing_speed_mm_per_s; each axis then reads its switch's position there.
+    zero_unknown: bool = False
+    zero_offset_max_mm: Positive = 50.0
+    homing_speed_mm_per_s: Positive = 5.0
+    home_z_mm: Position = 0.0  # above the plate: Z homes upward, away from it
+    home_x_mm: Position = 0.0
 
 
 class RunConfig(Strict):

@@ -106,6 +106,13 @@ FAULT_HELP: dict[str, FaultHelp] = {
         "The control process ended in the middle of the run (it was killed or crashed).",
         "Read the daemon's output for the reason; check the stage before the next start.",
     ),
+    "homing_failed": FaultHelp(
+        "Homing did not finish (the daemon's log says why: no home found in time, a drive"
+        " reported a homing error, or a stop interrupted it); the axes stopped where they are"
+        " and their zero is still unknown.",
+        "Check the home switches and the homing settings (can.<axis>.homing), Reset, then Home"
+        " again.",
+    ),
 }
 
 

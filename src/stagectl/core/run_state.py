@@ -2,8 +2,8 @@
 
 IDLE → ARMED → APPROACH → IN_CONTACT (stage k) → RETRACT → DONE, with FAULT and
 ESTOP reachable from every state. ARMED is the move to the start point; MOVING
-is an operator's move between runs. The numbers are recorded in the MCAP state
-topic: never renumber, only append.
+is an operator's move between runs; HOMING the drives finding their zero. The
+numbers are recorded in the MCAP state topic: never renumber, only append.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ class RunState(IntEnum):
     ESTOP = 7
     PAUSED = 8
     MOVING = 9  # a positioning move outside a run: a jog, a lift, the lift after a reset
+    HOMING = 10  # the drives' own homing procedure: the axes find their zero
 
 
 #: States in which the controller commands the axis.

@@ -76,13 +76,20 @@ class StageBridge:
             float(row[ROW["position_command_mm"]]),
             float(row[ROW["feed_position_mm"]]),
             float(row[ROW["force_n"]]),
+            self.homed,
         )
 
-    def allowed_by_state(self, state: str) -> frozenset[str]:
+    @property
+    def homed(self) -> bool:
+        """The axes' positions mean something (absolute encoders, or homed since start-up)."""
+        return bool(self.status_block.field("homed"))
+
+    def allowed_by_state(self, state: str, homed: bool = True) -> frozenset[str]:
         """The commands valid in ``state`` (by name: start, pause, resume, stop, reset,
-        lift for every move, stage for a stage's settings): what a control shows enabled."""
+        home, lift for every move, stage for a stage's settings): what a control shows
+        enabled."""
         try:
-            now = Situation(RunState[state], self.shutting_down, 0.0, 0.0, 0.0)
+            now = Situation(RunState[state], self.shutting_down, 0.0, 0.0, 0.0, homed)
         except KeyError:
             return frozenset()
         probes = {
@@ -92,6 +99,7 @@ class StageBridge:
             "stop": Command(Op.STOP),
             "reset": Command(Op.RESET),
             "lift": Command(Op.LIFT),
+            "home": Command(Op.HOME),
             "stage": Command(Op.SET_ILC, stage=0, value=1.0),
         }
         return frozenset(k for k, c in probes.items() if reject_reason(c, self.cfg, now) is None)
@@ -147,6 +155,10 @@ class StageBridge:
     def lift(self, source: Source = Source.API) -> None:
         """The tool up to the safe height (between runs)."""
         self._send(Command(Op.LIFT, source))
+
+    def home(self, source: Source = Source.API) -> None:
+        """Home the axes that need it (the drives' own homing); between runs."""
+        self._send(Command(Op.HOME, source))
 
     def jog(self, axis: str, step_mm: float, source: Source = Source.API) -> None:
         """Move ``axis`` ("z" or "x") by ``step_mm``; +Z is towards the plate (guarded)."""
@@ -236,6 +248,7 @@ class StageBridge:
             "fault_help": _as_dict(fault_help(None if fault is Fault.NONE else fault.label)),
             "stage": int(sb.field("stage")),
             "run_active": bool(sb.field("run_active")),
+            "homed": bool(sb.field("homed")),
             "ticks": int(sb.field("ticks")),
             "stages": [
                 {

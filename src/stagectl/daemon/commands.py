@@ -35,6 +35,7 @@ class Situation(NamedTuple):
     z_mm: float  # the Z command (NaN if not known yet)
     x_mm: float  # X, measured
     force_n: float
+    homed: bool = True  # the axes' positions mean something (absolute, or homed)
 
 
 def move_target_mm(cmd: Command, now: Situation) -> float:
@@ -64,9 +65,14 @@ def _stage_reason(cmd: Command, cfg: RunConfig, state: RunState) -> str | None:
     return None
 
 
+UNHOMED = "the axes are not homed: their positions mean nothing until Home has run"
+
+
 def _move_reason(cmd: Command, cfg: RunConfig, now: Situation) -> str | None:
     if now.state not in MOVABLE or now.shutting_down:
         return f"the axes move on command only between runs: IDLE or DONE (state {now.state.name})"
+    if not now.homed:
+        return UNHOMED
     if cmd.op is Op.LIFT:
         return None
     axis = MOVE_OPS[cmd.op]
@@ -102,9 +108,10 @@ def reject_reason(cmd: Command, cfg: RunConfig, now: Situation) -> str | None:
     if cmd.op in MOVE_OPS:
         return _move_reason(cmd, cfg, now)
     s = now.state
-    running = s in CONTROLLING or s in (RunState.ARMED, RunState.MOVING)
+    running = s in CONTROLLING or s in (RunState.ARMED, RunState.MOVING, RunState.HOMING)
     checks = {
         Op.START: (s in STARTABLE and not now.shutting_down, "a run starts only from IDLE or DONE"),
+        Op.HOME: (s in MOVABLE and not now.shutting_down, "the axes home only between runs"),
         Op.PAUSE: (s in (RunState.APPROACH, RunState.IN_CONTACT), "nothing to pause"),
         Op.RESUME: (s is RunState.PAUSED, "not paused"),
         Op.STOP: (running, "no run or move in progress"),
@@ -114,4 +121,6 @@ def reject_reason(cmd: Command, cfg: RunConfig, now: Situation) -> str | None:
         Op.INJECT: (True, ""),
     }
     ok, why = checks[cmd.op]
+    if ok and cmd.op is Op.START and not now.homed:
+        return f"{UNHOMED} (state {s.name})"
     return None if ok else f"{why} (state {s.name})"

@@ -38,6 +38,7 @@ class Fault(_Labelled):
     UNEXPECTED_CONTACT = 19  # force where no contact may be: while X travels
     STOP_TIMEOUT = 20  # a shutdown's retract did not finish in time: stopped in place
     CONTROL_LOST = 21  # the control process ended without ending the run (main process)
+    HOMING_FAILED = 22  # homing did not finish: no home found in time, or a drive refused
 
 
 #: Faults after which the axis cannot be trusted to move: stop where it is. Every
@@ -50,6 +51,7 @@ STOP_IN_PLACE = frozenset(
         Fault.HEARTBEAT_LOST,
         Fault.BUS_ERROR,
         Fault.DRIVE_SILENT,
+        Fault.HOMING_FAILED,  # where the axis is, is not known
     }
 )
 
@@ -86,6 +88,7 @@ class Op(_Labelled):
     JOG_X = 13
     MOVE_Z = 14  # value: a position in mm
     MOVE_X = 15
+    HOME = 16  # the drives find their zero (homing)
 
 
 class Axis(_Labelled):

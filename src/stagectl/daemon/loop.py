@@ -30,7 +30,7 @@ from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.supervisor import Supervisor, TickOutput
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime, realtime_helpers, wait_until
-from stagectl.hardware.interface import Driver, StageReading
+from stagectl.hardware.interface import Driver, DriverError, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.logs import route_logs
 
@@ -66,6 +66,8 @@ def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> None:
     if out.safe_stop:
         driver.safe_stop()
     driver.write(time_ns, out.command)
+    if out.home:
+        driver.home()
 
 
 def _status(status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int) -> None:
@@ -78,6 +80,7 @@ def _status(status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int
     v[5] = overruns.longest
     v[6] = 1.0 if sup.finished else 0.0
     v[7] = ticks
+    v[StatusBlock.FIELDS.index("homed")] = 1.0 if sup.homed else 0.0
     base = len(StatusBlock.FIELDS)
     n = status.stages
     t = sup.table
@@ -174,6 +177,8 @@ def run_loop(
             driver.safe_stop()
         if sup.fault is not last_fault:
             last_fault = sup.fault
+            if sup.fault is Fault.HOMING_FAILED:
+                _note(notes, deadline, "homing", DriverError(driver.homing_problem() or "?"))
             _health(status, driver)  # the counters at the fault, before the recorder sees it
         # A tick's events go out before its row (the recorder relies on that order).
         for e in sup.events:

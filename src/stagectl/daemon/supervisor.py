@@ -51,7 +51,7 @@ from stagectl.daemon.motion import (
     MoveEnd,
     path,
 )
-from stagectl.hardware.interface import StageCommand, StageReading, fault_class
+from stagectl.hardware.interface import Homing, StageCommand, StageReading, fault_class
 
 _BACKEND_FAULTS = {
     "drive": Fault.DRIVE_FAULT,
@@ -77,6 +77,7 @@ class TickOutput(NamedTuple):
     command: StageCommand
     safe_stop: bool  # stop the axes by the driver's own means now
     reactivate: bool  # reset the driver's fault and enable it again, holding position
+    home: bool = False  # start the drives' homing (after this tick's write)
 
 
 class Supervisor:
@@ -113,6 +114,11 @@ class Supervisor:
         self._time_ns = 0
         self._reading: StageReading | None = None
         self._reactivate = False
+        self._reactivate_next = False  # a stopped homing: enable again one tick after the stop
+        self.homed = True  # the latest reading's word; the first reading sets it
+        self._home_request = False
+        self._stop_homing = False
+        self._homing_seen = False  # the driver has answered the Home request
         self.ctrl: ControllerState = initial_controller(self.params, first_settings(cfg))
         self.memory = ilc_memory(self.params.ilc)
 
@@ -120,7 +126,7 @@ class Supervisor:
     def situation(self) -> Situation:
         r = self._reading
         x, f = (math.nan, math.nan) if r is None else (r.feed_position_mm, r.force_n)
-        return Situation(self.state, self._shutdown, self._command_mm, x, f)
+        return Situation(self.state, self._shutdown, self._command_mm, x, f, self.homed)
 
     def reject_reason(self, cmd: Command) -> str | None:
         """Why ``cmd`` is invalid now, or None if it will be applied at the next tick."""
@@ -175,6 +181,9 @@ class Supervisor:
             self.table.force_desired_n[cmd.stage] = float(cmd.value)
         elif op in MOVE_OPS:
             self._operator_move(cmd, reading)
+        elif op is Op.HOME:
+            self._home_request, self._homing_seen = True, False
+            self._set_state(RunState.HOMING)
         elif op is Op.SHUTDOWN:
             if not self._shutdown:  # asked again (an orphan asks every check): same deadline
                 self._shutdown = True
@@ -229,6 +238,10 @@ class Supervisor:
         elif self.state is RunState.MOVING:
             self.move = None
             self._set_state(RunState.IDLE)
+        elif self.state is RunState.HOMING:
+            # the drives stop by their own means; enabled again a tick later, unhomed
+            self._stop_homing = True
+            self._set_state(RunState.IDLE)
 
     def _reset(self, reading: StageReading) -> None:
         """Clear the fault, enable the drives again, and lift the tool clear if it is below."""
@@ -236,7 +249,8 @@ class Supervisor:
         self._stop_in_place = False
         self._reactivate = True
         self._hold_mm = self._command_mm = reading.position_mm  # the drives hold where they are
-        if reading.position_mm > self.limits.safe_z_mm + ARRIVED_TOLERANCE_MM:
+        below = reading.position_mm > self.limits.safe_z_mm + ARRIVED_TOLERANCE_MM
+        if below and self.homed:  # an unhomed axis does not know where "clear" is
             self._set_state(RunState.MOVING)
             self._begin_move(self._lift_legs(), reading)
         else:
@@ -276,8 +290,8 @@ class Supervisor:
         in the event so the log says what the drive said, not only our name for it;
         for a move's faults it is the axis (1 + Axis).
         """
-        if fault in STOP_IN_PLACE or fault is Fault.STOP_TIMEOUT:
-            self._stop_in_place = True
+        if fault in STOP_IN_PLACE or fault is Fault.STOP_TIMEOUT or not self.homed:
+            self._stop_in_place = True  # unhomed, a retract's target means nothing
         if fault in self.faults_seen and self.state in (RunState.FAULT, RunState.ESTOP):
             return
         self.faults_seen.append(fault)
@@ -306,6 +320,8 @@ class Supervisor:
             return Fault.SENSOR_INVALID
         if r.force_n > sf.force_max_n:
             return Fault.FORCE_LIMIT
+        if not self.homed or self.state is RunState.HOMING:
+            return Fault.NONE  # the positions are not the stage's yet: nothing to judge them by
         if not sf.position_min_mm <= r.position_mm <= sf.position_max_mm:
             return Fault.POSITION_LIMIT
         if not sf.feed_position_min_mm <= r.feed_position_mm <= sf.feed_position_max_mm:
@@ -338,6 +354,7 @@ class Supervisor:
     def step(self, r: StageReading, overrun_streak: int = 0) -> TickOutput:
         self._time_ns = r.time_ns
         self._reading = r
+        self.homed = r.homing == Homing.HOMED
         out = self._step(r, overrun_streak)
         # one clock for states and events: the time since Start, ARMED and pauses included
         self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
@@ -347,6 +364,8 @@ class Supervisor:
         if self._hold_mm is None:
             self._hold_mm = r.position_mm
             self._command_mm = r.position_mm
+        if self._reactivate_next:
+            self._reactivate_next, self._reactivate = False, True
         for cmd in self.pending:
             self._apply(cmd, r)
         self.pending.clear()
@@ -376,6 +395,8 @@ class Supervisor:
             target = self._retract_run(r)
         elif s is RunState.MOVING:
             target, feed = self._moving(r)
+        elif s is RunState.HOMING:
+            target = self._homing(r)
         elif s is RunState.FAULT or (s is RunState.ESTOP and self.cfg.safety.estop == "lift"):
             target = self._retract()
         if self._stop_in_place or (s is RunState.ESTOP and self.cfg.safety.estop == "hold"):
@@ -387,7 +408,11 @@ class Supervisor:
         self._velocity, self._command_mm = v, target
         self._hold_mm = target
         self._finish_if_shutting_down()
-        return TickOutput(StageCommand(target, feed), False, reactivate)
+        home, self._home_request = self._home_request, False
+        if self._stop_homing:
+            self._stop_homing, self._reactivate_next = False, True
+            return TickOutput(StageCommand(target, feed), True, reactivate)
+        return TickOutput(StageCommand(target, feed), False, reactivate, home)
 
     def _take_reactivate(self) -> bool:
         reactivate, self._reactivate = self._reactivate, False
@@ -430,6 +455,18 @@ class Supervisor:
             self.move = None
             self._set_state(RunState.IDLE)
         return z, feed
+
+    def _homing(self, r: StageReading) -> float:
+        """HOMING: the drives move by themselves; the command follows the measured
+        position, so that CSP resumes where homing left the axis."""
+        self._command_mm = r.position_mm  # the new zero's frame, once the drive has it
+        if not self._homing_seen:  # this reading predates the request
+            self._homing_seen = True
+        elif r.homing == Homing.HOMED:
+            self._set_state(RunState.IDLE)
+        elif r.homing != Homing.HOMING:
+            self.raise_fault(Fault.HOMING_FAILED)
+        return r.position_mm
 
     def _retract_run(self, r: StageReading) -> float:
         """RETRACT: the run's end, a stop or a shutdown: up to the safe height, then DONE."""

@@ -116,6 +116,7 @@ class StatusBlock:
         "ticks",
         "lost_rows",
         "rejected",
+        "homed",  # 1: the axes' positions are the stage's (absolute, or homed)
     )
 
     HEALTH_SLOTS = MAX_HEALTH_FIELDS  # the driver's health values

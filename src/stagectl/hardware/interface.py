@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 from abc import ABC, abstractmethod
-from enum import Enum
+from enum import Enum, IntEnum
 from typing import Any, NamedTuple
 
 
@@ -31,6 +31,15 @@ class Lifecycle(Enum):
     CLOSED = "closed"
 
 
+class Homing(IntEnum):
+    """Whether the axes' positions mean anything yet (StageReading.homing)."""
+
+    HOMED = 0  # absolute, or homed since bring-up: positions are the stage's
+    UNHOMED = 1  # an incremental axis that has not been homed: its zero is unknown
+    HOMING = 2  # the drives are running their homing procedure
+    FAILED = 3  # the last homing did not finish; the reason is homing_problem()
+
+
 class StageReading(NamedTuple):
     """What the stage's sensors said at one tick. Units in the names."""
 
@@ -44,6 +53,7 @@ class StageReading(NamedTuple):
     force_true_n: float = math.nan
     stiffness_true_n_per_mm: float = math.nan
     location_true_mm: float = math.nan
+    homing: int = Homing.HOMED
 
 
 #: EMCY error codes (CiA 301) a backend reports as ``drive_fault`` when the
@@ -163,6 +173,20 @@ class Driver(ABC):
 
     def _reset_fault(self) -> None:  # noqa: B027 - optional hook
         pass
+
+    def home(self) -> None:
+        """Start homing the axes that need it; returns at once (StageReading.homing says
+        how it goes). The drives move by themselves until it ends: the loop keeps ticking
+        and the supervisor watches the force meanwhile."""
+        self._require(Lifecycle.ACTIVE)
+        self._home()
+
+    def _home(self) -> None:  # noqa: B027 - optional hook: absolute axes are always homed
+        pass
+
+    def homing_problem(self) -> str | None:
+        """Why the last homing failed, in one line (None if it did not)."""
+        return None
 
     def inject(self, kind: str, **params: float) -> None:
         """Fault injection, where a backend supports it (the simulator does)."""

@@ -11,6 +11,10 @@ dropout (the sample number stops advancing), sensor NaN, a force spike, a
 latched drive fault, a stiffness step, a loop stall (read blocks), and an
 axis stall (the Z drive stops following its target).
 Contact loss comes from the environment's plate edges.
+
+With ``sim.zero_unknown`` the axes read from an unknown zero until homed, as
+incremental encoders do; homing (``home``) runs the drives' own search
+(sim/homing.py), Z first so that X travels with the tool up.
 """
 
 from __future__ import annotations
@@ -26,9 +30,11 @@ from stagectl.config.schema import INJECTION_KINDS, FaultInjection, RunConfig
 from stagectl.hardware.interface import (
     Driver,
     DriverStatus,
+    Homing,
     StageCommand,
     StageReading,
 )
+from stagectl.sim.homing import HomingRun
 from stagectl.sim.rig import SimRig
 from stagectl.sim.stage import StageParams
 
@@ -76,6 +82,16 @@ class SimDriver(Driver):
         self._last_force = 0.0
         self._last_sample = -1
         self._z_stalled = False
+        # What each axis reads minus where it is: 0 once homed (or with absolute encoders).
+        self._zero_mm = [0.0, 0.0]
+        self._homing = Homing.HOMED
+        self._homing_runs: list[HomingRun] = []
+        self._homing_problem: str | None = None
+        if cfg.sim.zero_unknown:
+            rng = np.random.default_rng([cfg.run.seed, 0x40E])  # a zero of its own, repeatable
+            reach = cfg.sim.zero_offset_max_mm
+            self._zero_mm = [float(v) for v in rng.uniform(-reach, reach, 2)]
+            self._homing = Homing.UNHOMED
 
     # -- lifecycle -------------------------------------------------------
     def _configure(self) -> None:
@@ -99,6 +115,41 @@ class SimDriver(Driver):
         # The drive holds where it is; the feed stops. Physics keeps running.
         self._target_mm = float(self._rig.state.z.position_mm)
         self._feed_mm_per_s = 0.0
+        if self._homing is Homing.HOMING:
+            self._homing_runs = []
+            self._homing = Homing.FAILED
+            self._homing_problem = "homing was stopped before the axes reached their switches"
+
+    # -- homing ------------------------------------------------------------
+    def _home(self) -> None:
+        if not self._cfg.sim.zero_unknown:
+            return  # absolute: nothing to find
+        st, sim = self._rig.state, self._cfg.sim
+        self._homing_runs = [
+            HomingRun(float(st.z.position_mm), sim.home_z_mm, sim.homing_speed_mm_per_s),
+            HomingRun(float(st.feed_mm), sim.home_x_mm, sim.homing_speed_mm_per_s),
+        ]
+        self._homing, self._homing_problem = Homing.HOMING, None
+
+    def homing_problem(self) -> str | None:
+        return self._homing_problem
+
+    def _homing_step(self, periods: int) -> None:
+        """The drives' own motion for the coming periods: Z to its switch, then X."""
+        st, dt = self._rig.state, periods * self._period_ns / 1e9
+        z_run, x_run = self._homing_runs
+        if not z_run.done:
+            self._target_mm = z_run.step(dt, float(st.z.position_mm))
+            self._zero_mm[0] = 0.0 if z_run.done else self._zero_mm[0]
+            return
+        self._target_mm = z_run.target
+        before = x_run.target
+        x_run.step(dt, float(st.feed_mm))
+        self._feed_mm_per_s = 0.0 if x_run.done else (x_run.target - before) / dt
+        if x_run.done:
+            self._zero_mm[1] = 0.0
+            self._homing_runs = []
+            self._homing = Homing.HOMED
 
     # -- per tick --------------------------------------------------------
     def _run_time_s(self, time_ns: int) -> float:
@@ -132,6 +183,8 @@ class SimDriver(Driver):
         if stalled:
             self._target_mm = float(self._rig.state.z.position_mm)  # it holds where it is
         self._z_stalled = stalled
+        if self._homing_runs:
+            self._homing_step(max(1, round((time_ns - self._last_ns) / self._period_ns)))
         self._advance_to(time_ns)
         st = self._rig.state
         force, sample = self._rig.sense()
@@ -147,19 +200,20 @@ class SimDriver(Driver):
             time_ns,
             force,
             sample,
-            float(st.z.position_mm),
-            float(st.feed_mm),
+            float(st.z.position_mm) + self._zero_mm[0],
+            float(st.feed_mm) + self._zero_mm[1],
             self._drive_fault,
             float(st.contact_force_n),
             float(st.stiffness_n_per_mm),
             float(st.location_mm),
+            self._homing,
         )
 
     def _write(self, time_ns: int, command: StageCommand) -> None:
-        if self._drive_fault:
-            return
+        if self._drive_fault or self._homing_runs:
+            return  # a faulted drive holds; a homing one runs its own search
         if not self._z_stalled:
-            self._target_mm = float(command.z_target_mm)
+            self._target_mm = float(command.z_target_mm) - self._zero_mm[0]
         self._feed_mm_per_s = float(command.feed_velocity_mm_per_s)
 
     # -- status and injection ---------------------------------------------

@@ -231,6 +231,11 @@ def create_app(
         """The tool up to the safe height (safety.retract_position_mm); between runs only."""
         return run(bridge.lift, source=caller)
 
+    @app.post("/api/home")
+    def home(caller: Caller) -> Ok:
+        """Home the axes whose zero is unknown (the drives' own homing); between runs only."""
+        return run(bridge.home, source=caller)
+
     @app.post("/api/jog")
     def jog(body: JogBody, caller: Caller) -> Ok:
         """Move one axis by a step; X travels at the safe height, Z down is guarded."""

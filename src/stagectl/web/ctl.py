@@ -21,7 +21,7 @@ from stagectl.daemon.bridge import GENERATOR_CHOICES
 from stagectl.web import cli_credential
 
 DEFAULT_URL = "http://127.0.0.1:8081"
-SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset", "lift")
+SIMPLE = ("start", "pause", "resume", "stop", "estop", "reset", "home", "lift")
 
 
 class CtlError(Exception):
@@ -47,6 +47,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "stop": "stop the run: retract",
         "estop": "emergency stop",
         "reset": "reset a latched fault or e-stop (the tool lifts clear)",
+        "home": "home the axes whose zero is unknown (between runs)",
     }
     for name in SIMPLE[:-1]:
         actions.add_parser(name, help=helps[name])
@@ -138,7 +139,7 @@ def _detail(answer: dict[str, Any]) -> str:
 def summary(answer: dict[str, Any]) -> str:
     if "stages" not in answer:
         return json.dumps(answer)
-    keep = ("recipe", "backend", "state", "fault", "fault_help", "run_active")
+    keep = ("recipe", "backend", "state", "homed", "fault", "fault_help", "run_active")
     out = {k: answer.get(k) for k in keep}
     out["stage"] = int(answer.get("stage", 0)) + 1  # as the dashboard shows it: from 1
     out["stages"] = [

@@ -81,6 +81,8 @@ class Cia402Axis:
         self.emcy_code = 0  # the last EMCY with an error (not an error reset)
         self.controlword = p.CW_SHUTDOWN
         self.target_counts = 0
+        # An absolute axis is homed from power-on; a cia402 one once homing.py says so.
+        self.homed = section.homing.mode == "absolute"
         network.subscribe(self.tpdo_cob, self._on_tpdo)
         network.subscribe(p.HEARTBEAT_BASE + section.node_id, self._on_heartbeat)
         self.node.emcy.add_callback(self._on_emcy)
@@ -233,6 +235,9 @@ class Cia402Axis:
         self.write(p.TARGET_POSITION, None, actual)
         self.position_counts = self.target_counts = actual
         mode = self.read(p.MODES_DISPLAY)
+        if mode != p.MODE_CSP:  # a homing that was stopped leaves the drive in mode 6
+            self.write(p.MODES_OF_OPERATION, None, p.MODE_CSP, check=False)
+            mode = self.read(p.MODES_DISPLAY)
         if mode != p.MODE_CSP:
             raise DriverError(
                 f"drive {self.name}: 0x6061 reports mode {mode}, not {p.MODE_CSP} (CSP)"

@@ -30,12 +30,14 @@ from stagectl.hardware.can.bus import BUS_STATE_NAMES, BusMonitor, open_bus
 from stagectl.hardware.can.busload import BusLoad, Frame, bus_load
 from stagectl.hardware.can.cia402 import Cia402Axis
 from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
+from stagectl.hardware.can.homing import HomingJob, write_homing
 from stagectl.hardware.can.host_heartbeat import HostHeartbeat
 from stagectl.hardware.can.sensors import ForceSensor, load_dbc, make_sensor
 from stagectl.hardware.interface import (
     Driver,
     DriverError,
     DriverStatus,
+    Homing,
     StageCommand,
     StageReading,
 )
@@ -157,6 +159,7 @@ class CanDriver(Driver):
         self._feed_velocity = 0.0
         self._fault_code = 0
         self._heartbeat: HostHeartbeat | None = None
+        self._homing: HomingJob | None = None
 
     def startup_report(self) -> list[str]:
         c = self._can
@@ -204,6 +207,9 @@ class CanDriver(Driver):
         sf = self._cfg.safety
         self._z.configure((sf.position_min_mm, sf.position_max_mm))
         self._x.configure((sf.feed_position_min_mm, sf.feed_position_max_mm))
+        for axis in self._axes:
+            if axis.section.homing.mode == "cia402":
+                write_homing(axis)
         self._sensor.configure()
 
     def _blocking(self) -> contextlib.AbstractContextManager[None]:
@@ -228,7 +234,12 @@ class CanDriver(Driver):
                 axis.controlword = p.CW_DISABLE_VOLTAGE
                 axis.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
 
+    def _stop_homing(self) -> None:
+        if self._homing is not None:
+            self._homing.stop()
+
     def _close(self) -> None:
+        self._stop_homing()
         try:
             with self._blocking():
                 for axis in self._axes:
@@ -246,6 +257,7 @@ class CanDriver(Driver):
 
     def _safe_stop(self) -> None:
         """Quick stop on both drives now: controlword 0x02 in the RPDO, applied at a SYNC."""
+        self._stop_homing()  # before the quick stop: no homing step may follow it
         if self._network is None:
             return
         for axis in self._axes:
@@ -255,11 +267,35 @@ class CanDriver(Driver):
         self._network.sync.transmit()
 
     def _reset_fault(self) -> None:
+        if self._homing is not None:
+            self._homing.stop()
+            self._homing.join()  # its SDO, if one is in flight, ends before ours begin
         with self._blocking():
             for axis in self._axes:
                 if p.state_name(axis.read(p.STATUSWORD)) == "FAULT":
                     axis.reset_fault()
         self._fault_code = 0
+
+    # -- homing -----------------------------------------------------------------
+    def _home(self) -> None:
+        """The cia402 axes home, Z first (so X travels with the tool up), on a thread."""
+        if self._homing is not None and self._homing.running:
+            return
+        axes = [a for a in self._axes if a.section.homing.mode == "cia402"]
+        if axes:
+            self._homing = HomingJob(axes)
+            self._homing.start()
+
+    def _homing_state(self) -> Homing:
+        job = self._homing
+        if job is not None and job.running:
+            return Homing.HOMING
+        if job is not None and job.problem is not None:
+            return Homing.FAILED
+        return Homing.HOMED if all(a.homed for a in self._axes) else Homing.UNHOMED
+
+    def homing_problem(self) -> str | None:
+        return None if self._homing is None else self._homing.problem
 
     # -- per tick -------------------------------------------------------------
     def _read(self, time_ns: int) -> StageReading:
@@ -279,10 +315,14 @@ class CanDriver(Driver):
             self._z.position_mm,
             self._x.position_mm,
             self._fault_code,
+            homing=self._homing_state(),
         )
 
     def _write(self, time_ns: int, command: StageCommand) -> None:
         assert self._network is not None
+        if self._homing is not None and self._homing.running:
+            self._send_holding()
+            return
         self._z.target_counts = self._z.scale.to_counts(command.z_target_mm)
         dv = self._cfg.feed.acceleration_mm_per_s2 * self._period_s
         v = min(
@@ -293,6 +333,17 @@ class CanDriver(Driver):
         self._x.target_counts = self._x.scale.to_counts(self._feed_target_mm)
         self._z.send()
         self._x.send()
+        self._network.sync.transmit()
+        self._sensor.request()
+
+    def _send_holding(self) -> None:
+        """While the drives home: each target where its axis is (a homing drive ignores
+        it; the other holds), and the feed's integration restarts from there after."""
+        assert self._network is not None
+        for axis in self._axes:
+            axis.target_counts = axis.position_counts
+            axis.send()
+        self._feed_target_mm, self._feed_velocity = self._x.position_mm, 0.0
         self._network.sync.transmit()
         self._sensor.request()
 

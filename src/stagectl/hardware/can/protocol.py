@@ -50,6 +50,15 @@ ABORT_CONNECTION: Final = 0x6007  # what a drive does when it loses its master
 #: 0x6007 codes (CiA 402): what the config's abort_connection names.
 ABORT_CODES: Final = {"none": 0, "fault": 1, "disable_voltage": 2, "quick_stop": 3}
 MODE_CSP: Final = 8
+MODE_HOMING: Final = 6
+HOME_OFFSET: Final = 0x607C  # what the axis reads where homing ends
+HOMING_METHOD: Final = 0x6098
+HOMING_SPEEDS: Final = 0x6099  # sub1 toward the switch, sub2 back to its edge
+HOMING_ACCELERATION: Final = 0x609A
+CW_HOMING_START: Final = 1 << 4  # homing mode: the rising edge starts homing
+SW_TARGET_REACHED: Final = 1 << 10
+SW_HOMING_ATTAINED: Final = 1 << 12  # homing mode's meaning of bit 12
+SW_HOMING_ERROR: Final = 1 << 13  # and of bit 13
 AI_INPUT_PV: Final = 0x6130  # CiA 404: analogue input process value (a force sensor's)
 SUPPORTED_CSP_BIT: Final = 1 << 7
 

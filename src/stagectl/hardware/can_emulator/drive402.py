@@ -8,6 +8,10 @@ EMCY producer; the 402 behaviour is ours, in its read/write callbacks:
   SYNC; in any other state it holds the position it had when it stopped;
 - the following error (0x6065 window, 0x6066 time-out) latches a fault, and
   faults go out as EMCY with 0x603F and the error register set.
+- in mode 6 (homing) the rising edge of controlword bit 4 starts the method
+  0x6098 names; the rig moves the axis (it knows where the switch is) and
+  statusword bits 12 and 10 say when it is done. Until then an axis whose
+  config homes reads from an unknown zero (``zero_counts``).
 The PDO service is :class:`EmulatedNode`'s: the mapping is whatever the master
 wrote by SDO, so a wrong mapping shows up as wrong data.
 """
@@ -23,6 +27,9 @@ from stagectl.hardware.can import protocol as p
 from stagectl.hardware.can_emulator.node import EmulatedNode
 
 ERROR_REGISTER = 0x1001
+#: Homing methods this drive knows (0x6098): the limit switches, and "here".
+HOMING_METHODS = frozenset({17, 18, 35, 37})
+ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 
 
 class EmulatedDrive(EmulatedNode):
@@ -39,6 +46,10 @@ class EmulatedDrive(EmulatedNode):
         self.lost_producers: set[int] = set()  # heartbeats 0x1016 watches that stopped
         self.refuse_enable = False  # injected: enabling never completes
         self.sdo_abort_index: int | None = None  # injected: writes to this object abort
+        self.zero_counts = 0  # what the encoder reads minus the true position, in counts
+        self.homing_requested = False  # bit 4 rose in mode 6: the rig starts the method
+        self.homing_attained = False
+        self.homing_active = False
 
     def boot(self, position_counts: int = 0) -> None:
         self.actual_counts = self.hold_counts = self.target_counts = position_counts
@@ -63,6 +74,8 @@ class EmulatedDrive(EmulatedNode):
             raise canopen.SdoAbortedError(0x08000020)  # data cannot be stored
         if index == p.CONTROLWORD:
             self._controlword(struct.unpack("<H", data)[0])
+        elif index == p.HOMING_METHOD and struct.unpack("<b", data)[0] not in HOMING_METHODS:
+            raise canopen.SdoAbortedError(ABORT_VALUE_RANGE)
         elif index == p.MODES_OF_OPERATION:
             self.mode = struct.unpack("<b", data)[0]
         elif index == p.TARGET_POSITION:
@@ -79,6 +92,9 @@ class EmulatedDrive(EmulatedNode):
         sw = mask_value | (1 << 4 if self.state in _POWERED else 0) | (1 << 9)  # remote
         if self.state == "OPERATION ENABLED" and self.mode == p.MODE_CSP:
             sw |= p.SW_TARGET_FOLLOWED
+        if self.mode == p.MODE_HOMING:
+            sw |= p.SW_HOMING_ATTAINED if self.homing_attained else 0
+            sw |= 0 if self.homing_active else p.SW_TARGET_REACHED
         if self.fault_code == p.EMCY_FOLLOWING_ERROR:
             sw |= p.SW_FOLLOWING_ERROR
         return sw
@@ -86,6 +102,9 @@ class EmulatedDrive(EmulatedNode):
     def _controlword(self, cw: int) -> None:
         previous, self.controlword = self.controlword, cw
         s = self.state
+        start = cw & p.CW_HOMING_START and not previous & p.CW_HOMING_START
+        if start and s == "OPERATION ENABLED" and self.mode == p.MODE_HOMING:
+            self.homing_requested, self.homing_attained = True, False
         if s == "FAULT":
             if cw & p.CW_FAULT_RESET and not previous & p.CW_FAULT_RESET:
                 self.fault_code = 0
@@ -110,6 +129,7 @@ class EmulatedDrive(EmulatedNode):
     def _enter(self, state: str) -> None:
         if self.state == "OPERATION ENABLED" and state != self.state:
             self.hold_counts = self.actual_counts  # stop following: hold where it is
+            self.homing_requested = self.homing_active = False  # a stop ends a homing
         self.state = state
 
     def fault(self, code: int) -> None:
@@ -157,6 +177,7 @@ class EmulatedDrive(EmulatedNode):
             self.mode = 0
             self.hold_counts = self.target_counts = self.actual_counts
             self.state = "SWITCH ON DISABLED"
+            self.homing_attained = self.homing_requested = self.homing_active = False
 
     # -- per SYNC --------------------------------------------------------
     def on_sync(self, window_counts: int, timeout_ms: int, now_ns: int) -> int:

@@ -52,6 +52,10 @@ class EmulatedNode:
         """An object's value as the master would read it (unsigned, little-endian)."""
         return int.from_bytes(self.node.get_data(index, sub), "little")
 
+    def stored_signed(self, index: int, sub: int) -> int:
+        """A signed object's value (INTEGER8/16/32: 0x6098, 0x607C)."""
+        return int.from_bytes(self.node.get_data(index, sub), "little", signed=True)
+
     def stored_or_none(self, index: int, sub: int) -> int | None:
         try:
             return self.stored(index, sub)

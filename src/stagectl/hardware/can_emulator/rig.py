@@ -33,9 +33,12 @@ from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
 from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
 from stagectl.hardware.can_emulator.force404 import EmulatedForceNode
 from stagectl.hardware.can_emulator.node import EmulatedNode
+from stagectl.sim.homing import HomingRun
 from stagectl.sim.rig import SimRig
 
 BRINGUP_KINDS = frozenset({"refuse_enable", "sdo_abort"})
+HERE_METHODS = frozenset({35, 37})  # homing methods that take the present position as home
+ZERO_REACH_MM = 50.0  # an unhomed axis's unknown zero is up to this far from the true one
 WATCH_PERIOD_S = 0.005  # how often the drives' consumer heartbeats are checked
 
 
@@ -80,7 +83,15 @@ class EmulatedRig:
         self.faults: list[CanFaultInjection] = []
         self._fired: set[int] = set()
         self._t0_ns: int | None = None
-        self._x_last_counts = 0
+        self._x_last_counts = 0  # the feed's last goal, in true counts
+        self._homing_runs: dict[int, HomingRun] = {}  # by node-ID, while one runs
+        self._home_mm = (c.z.homing.position_mm, c.x.homing.position_mm)
+        # An axis whose config homes has an incremental encoder: it reads from a zero of
+        # its own until homed (repeatable: drawn from run.seed).
+        zero = random.Random(cfg.run.seed)
+        for drive, axis, scale in ((self.z, c.z, self.scale_z), (self.x, c.x, self.scale_x)):
+            if axis.homing.mode == "cia402":
+                drive.zero_counts = scale.to_counts(zero.uniform(-ZERO_REACH_MM, ZERO_REACH_MM))
         self._lock = threading.Lock()
         self.network.subscribe(p.SYNC_ID, self._on_sync)
         # Every node's heartbeat, as each drive's consumer heartbeat (0x1016) may watch
@@ -99,9 +110,9 @@ class EmulatedRig:
     def start(self) -> None:
         self.network.connect()
         st = self.physics.state
-        self.z.boot(self.scale_z.to_counts(float(st.z.position_mm)))
+        self.z.boot(self.scale_z.to_counts(float(st.z.position_mm)) + self.z.zero_counts)
         self._x_last_counts = self.scale_x.to_counts(float(st.feed_mm))
-        self.x.boot(self._x_last_counts)
+        self.x.boot(self._x_last_counts + self.x.zero_counts)
         if isinstance(self.sensor, EmulatedForceNode):
             self.sensor.boot()
         self.sensor.sample(self.physics.sense()[0])
@@ -133,6 +144,7 @@ class EmulatedRig:
     #: Objects whose stored values a snapshot reports, as "IIII:S".
     SNAPSHOT_OBJECTS = (
         (0x60C2, 1), (0x60C2, 2), (0x1006, 0), (0x1017, 0), (0x6065, 0), (0x6066, 0),
+        (0x6098, 0),
     )  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:
@@ -275,20 +287,58 @@ class EmulatedRig:
                 self._t0_ns = now_ns
             self._apply_faults(self.time_s)
             st = self.physics.state
-            self.z.actual_counts = self.scale_z.to_counts(float(st.z.position_mm))
-            self.x.actual_counts = self.scale_x.to_counts(float(st.feed_mm))
+            z_true, x_true = float(st.z.position_mm), float(st.feed_mm)
+            self.z.actual_counts = self.scale_z.to_counts(z_true) + self.z.zero_counts
+            self.x.actual_counts = self.scale_x.to_counts(x_true) + self.x.zero_counts
             z_goal = self.z.on_sync(*self._window(self.z), now_ns)
             x_goal = self.x.on_sync(*self._window(self.x), now_ns)
+            due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
+            steps = max(1, due)
+            z_goal = self._homing(self.z, self._home_mm[0], z_true, steps, z_goal)
+            x_goal = self._homing(self.x, self._home_mm[1], x_true, steps, x_goal)
             self.z.transmit()
             self.x.transmit()
             force, _sample = self.physics.sense()
             self.sensor.sample(force)
             if isinstance(self.sensor, EmulatedForceNode):
                 self.sensor.on_sync()
-            due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
-            steps = max(1, due)
+            x_goal -= self.x.zero_counts  # the physics' frame
             feed_mm_per_s = self.scale_x.to_mm(x_goal - self._x_last_counts) / (
                 steps * self.period_s
             )
             self._x_last_counts = x_goal
-            self.physics.step(self.scale_z.to_mm(z_goal), feed_mm_per_s, steps)
+            self.physics.step(self.scale_z.to_mm(z_goal - self.z.zero_counts), feed_mm_per_s, steps)
+
+    def _homing(
+        self, drive: EmulatedDrive, switch_mm: float, true_mm: float, steps: int, goal: int
+    ) -> int:
+        """A drive's homing method, advanced one SYNC: where it drives its axis (counts).
+
+        The home switch is where the config says the axis's home is: the rig is built
+        to its drawings. Methods 17/18 search toward the negative/positive limit switch
+        at 0x6099 sub1; 35/37 take the present position at once. Where homing ends the
+        axis reads 0x607C.
+        """
+        scale = self.scale_z if drive is self.z else self.scale_x
+        if drive.homing_requested:
+            drive.homing_requested, drive.homing_active = False, True
+            method = drive.stored_signed(p.HOMING_METHOD, 0)
+            speed_mm = drive.stored(p.HOMING_SPEEDS, 1) / abs(scale.counts_per_mm)
+            direction = None if method in HERE_METHODS else (-1.0 if method == 17 else 1.0)
+            start = true_mm if method in HERE_METHODS else switch_mm
+            new = HomingRun(true_mm, start, speed_mm, direction)
+            new.done = method in HERE_METHODS
+            self._homing_runs[drive.id] = new
+        run = self._homing_runs.get(drive.id)
+        if run is None or not drive.homing_active:
+            self._homing_runs.pop(drive.id, None)
+            return goal
+        target_mm = run.step(steps * self.period_s, true_mm)
+        if run.done:  # the switch: here the axis reads the home offset, and stops
+            home = drive.stored_signed(p.HOME_OFFSET, 0)
+            drive.zero_counts = home - scale.to_counts(true_mm)
+            drive.actual_counts = drive.hold_counts = home
+            drive.homing_active, drive.homing_attained = False, True
+            del self._homing_runs[drive.id]
+            return home
+        return scale.to_counts(target_mm) + drive.zero_counts

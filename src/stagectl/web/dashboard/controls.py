@@ -51,9 +51,10 @@ class Actions(Protocol):
     def set_force(self, stage: int, force_desired_n: float, source: Source = ...) -> None: ...
     def inject(self, kind: str, source: Source = ..., **params: float) -> None: ...
     def lift(self, source: Source = ...) -> None: ...
+    def home(self, source: Source = ...) -> None: ...
     def jog(self, axis: str, step_mm: float, source: Source = ...) -> None: ...
     def log(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None: ...
-    def allowed_by_state(self, state: str) -> frozenset[str]: ...
+    def allowed_by_state(self, state: str, homed: bool = ...) -> frozenset[str]: ...
 
 
 RUN_OPS: dict[str, Callable[[Actions], None]] = {
@@ -61,6 +62,7 @@ RUN_OPS: dict[str, Callable[[Actions], None]] = {
     "Pause": lambda a: a.pause(source=Source.DASHBOARD),
     "Resume": lambda a: a.resume(source=Source.DASHBOARD),
     "Stop": lambda a: a.stop(source=Source.DASHBOARD),
+    "Home": lambda a: a.home(source=Source.DASHBOARD),
 }
 
 
@@ -296,7 +298,7 @@ class ClientControls:
             self._shown(self.reset, "visible", faulted)
         if self.authorised and self.actions is not None:
             # what the state allows, enabled; the rest disabled (the server checks anyway)
-            allowed = self.actions.allowed_by_state(frame.state)
+            allowed = self.actions.allowed_by_state(frame.state, frame.homed)
             for command, buttons in self.by_command.items():
                 for button in buttons:
                     self._shown(button, "disabled", command not in allowed)

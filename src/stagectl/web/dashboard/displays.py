@@ -220,9 +220,10 @@ def status_line(frame: Frame) -> str:
     """State and stage; the run time in whole seconds (it changes once a second)."""
     t = frame.latest.get("t_s")
     name = frame.stages[frame.stage].name if frame.stages else "—"
+    homing = "" if frame.homed else " · **not homed**: Home before a run"
     return (
         f"**{frame.state}** · stage {frame.stage + 1}/{len(frame.stages)} `{name}`"
-        f" · t = {fmt(t, 0, ' s')}"
+        f" · t = {fmt(t, 0, ' s')}{homing}"
     )
 
 

@@ -41,6 +41,7 @@ class StageRow:
 @dataclass
 class Frame:
     state: str = "IDLE"
+    homed: bool = True  # the axes' positions mean something (absolute, or homed)
     fault: str | None = None
     stage: int = 0
     stages: list[StageRow] = field(default_factory=list)

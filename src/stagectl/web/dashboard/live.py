@@ -90,6 +90,7 @@ class LiveFeed:
         loop["rate_hz"] = self._rate(latest, status)
         return Frame(
             state=status["state"],
+            homed=status["homed"],
             fault=status["fault"],
             stage=status["stage"],
             stages=[
