@@ -5,6 +5,7 @@ context per test, `stagectl serve` as a user starts it, and page helpers.
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -60,10 +61,13 @@ class Served:
 
 
 @contextlib.contextmanager
-def serving(tmp_path: Path, data: dict[str, Any], wait_for_run: bool = True) -> Iterator[Served]:
+def serving(
+    tmp_path: Path, data: dict[str, Any], wait_for_run: bool = True, python: str = sys.executable
+) -> Iterator[Served]:
     """`stagectl serve` on ``data`` (with the test token), as a user starts it."""
     data["web"].update(token=TOKEN)
-    d = Daemon(tmp_path, "--config", str(write_toml(tmp_path / "serve.toml", data)))
+    config = str(write_toml(tmp_path / "serve.toml", data))
+    d = Daemon(tmp_path, "--config", config, python=python)
     try:
         dash = d.wait_for(r"dashboard: (http://127\.0\.0\.1:\d+/)").group(1)
         api = d.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)

@@ -15,11 +15,11 @@ from pathlib import Path
 
 
 class Daemon:
-    def __init__(self, cwd: Path, *args: str) -> None:
+    def __init__(self, cwd: Path, *args: str, python: str = sys.executable) -> None:
         self.log = cwd / "serve.log"
         self.fh = open(self.log, "w")  # noqa: SIM115
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "stagectl", "serve", *args],
+            [python, "-m", "stagectl", "serve", *args],
             cwd=cwd,
             stdout=self.fh,
             stderr=subprocess.STDOUT,

@@ -2,7 +2,9 @@
 
 viser has no API for it; its own client loads plotly.js through a
 ``RunJavascriptMessage`` queued on a client's connection, and this is the
-one place that reaches into viser for it. The scripts live in ``web/``.
+one place that reaches into viser for it. The scripts live in the repository's
+``web/`` folder; ``assets`` here links to it, so that they are package data
+and a wheel carries them.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 import viser
 from viser import _messages as viser_messages
 
-WEB = Path(__file__).resolve().parents[4] / "web"
+WEB = Path(__file__).parent / "assets"
 log = logging.getLogger("stagectl.dashboard")
 
 
