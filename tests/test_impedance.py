@@ -39,7 +39,7 @@ def test_step_response_matches_analytic_solution_at_every_sample(period_s: float
 
 
 def test_slow_pole_matches_notes() -> None:
-    """NOTES.md: with m = 50, b = 1500, k = 500 the slow pole is near 0.34 rad/s."""
+    """docs/paper-notes.md: with m = 50, b = 1500, k = 500 the slow pole is near 0.34 rad/s."""
     filt = design_impedance(50.0, 1500.0, 500.0, 1e-3)
     a = np.array([[filt.a11, filt.a12], [filt.a21, filt.a22]])
     slow = np.log(np.max(np.abs(np.linalg.eigvals(a)))) / 1e-3

@@ -5,7 +5,7 @@ x̂_e online and sets x_r = x̂_e + f_d/k̂_e (eq 7).
 
 Estimator form. With θ = [k_e, k_e·x_e] the contact model f = k_e(x − x_e) is
 linear in the parameters, f = rᵀθ with regressor r = [x, −1]. Eq 13 is the
-gradient law dθ̂/dt = −P·r·(f̂ − f) with P = [[λ1, −λ2], [−λ2, λ3]] (NOTES.md
+gradient law dθ̂/dt = −P·r·(f̂ − f) with P = [[λ1, −λ2], [−λ2, λ3]] (docs/paper-notes.md
 item 3: the matrix of eq 21 is the inverse Lyapunov weight). It is stable when
 P is positive definite, λ1·λ3 > λ2², which :func:`check_gain_matrix` enforces.
 
@@ -31,7 +31,7 @@ non-finite is not applied and the estimator freezes (``frozen``); the
 supervisor turns that into a fault. Clamping instead would hide a model that
 no longer fits the contact.
 
-First contact (NOTES.md item 7): before contact f = 0 and there is nothing to
+First contact (docs/paper-notes.md item 7): before contact f = 0 and there is nothing to
 learn, so the estimator idles. At the first sample above the contact
 threshold it sets k̂_e to its configured initial value and x̂_e = x − f/k̂_e, so
 that f̂ = f at once and x_r starts from where the tool actually is.

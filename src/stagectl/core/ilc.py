@@ -6,7 +6,7 @@ T = N·Ts) with a lead of L samples (t_f = L·Ts, 0 ≤ L ≤ N):
     m(n) = sat( Q[ m(n − N) + k0·Δf(n − N + L) ] )    learned memory
     u_f(n) = g(n) · m(n)                              applied correction
 
-With N = L = 1 (the paper never defines its cycle; NOTES.md item 5) the
+With N = L = 1 (the paper never defines its cycle; docs/paper-notes.md item 5) the
 memory is an integrator of the force error: it removes the steady force error
 that the servo's position tracking error leaves, which is what Fig. 6 shows.
 

@@ -19,7 +19,8 @@ import numpy as np
 
 from stagectl.config.schema import RunConfig, injection_kinds
 from stagectl.core.fault_help import FAULT_HELP, FaultHelp
-from stagectl.core.generators import GENERATOR_NAMES, GeneratorName
+from stagectl.core.generators import GENERATOR_NAMES as GENERATOR_NAMES  # noqa: PLC0414 - for web/
+from stagectl.core.generators import GeneratorName
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command, Situation, reject_reason
 from stagectl.daemon.events import Fault, Op, Source
@@ -27,8 +28,6 @@ from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
 
-#: What an operator may select per stage; the web layer takes it from here.
-GENERATOR_CHOICES = GENERATOR_NAMES
 GeneratorChoice = GeneratorName
 
 

@@ -17,7 +17,7 @@ import urllib.parse
 import urllib.request
 from typing import Any
 
-from stagectl.daemon.bridge import GENERATOR_CHOICES
+from stagectl.daemon.bridge import GENERATOR_NAMES
 from stagectl.web import cli_credential
 
 DEFAULT_URL = "http://127.0.0.1:8081"
@@ -56,7 +56,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     ilc.add_argument("value", choices=("on", "off"))
     gen = actions.add_parser("generator", help="choose a stage's reference generator")
     gen.add_argument("stage", type=int)
-    gen.add_argument("value", choices=GENERATOR_CHOICES)
+    gen.add_argument("value", choices=GENERATOR_NAMES)
     force = actions.add_parser("force", help="set a stage's desired force f_d in N")
     force.add_argument("stage", type=int)
     force.add_argument("value", type=float)

@@ -18,7 +18,7 @@ from typing import Any, Protocol
 import viser
 
 from stagectl.config.schema import INJECTION_VALUES
-from stagectl.daemon.bridge import GENERATOR_CHOICES, CommandRejected
+from stagectl.daemon.bridge import GENERATOR_NAMES, CommandRejected
 from stagectl.daemon.events import Source
 from stagectl.web.access import Throttle, retry_after_s
 from stagectl.web.dashboard.client_js import run_js, script
@@ -30,7 +30,6 @@ from stagectl.web.dashboard.displays import (
 )
 from stagectl.web.dashboard.frame import Frame
 
-GENERATORS = GENERATOR_CHOICES
 TOKEN_FIELD_JS = "token-field.js"  # in web/: masks the token as it is typed
 #: Every browser together may give this many wrong tokens before all of them wait.
 ALL_CLIENTS = "dashboard (all clients)"
@@ -74,7 +73,7 @@ class StageControls:
             self.ilc = gui.add_checkbox(f"ILC (stage {index + 1})", False, disabled=True)
             self.generator = gui.add_dropdown(
                 f"generator (stage {index + 1})",
-                GENERATORS,
+                GENERATOR_NAMES,
                 initial_value="fixed",
                 disabled=True,
             )

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from stagectl.daemon.bridge import GENERATOR_CHOICES
+from stagectl.daemon.bridge import GENERATOR_NAMES
 from stagectl.recording.index import RunIndex, run_state_name
 from stagectl.web.dashboard.frame import (
     CHART_COLUMNS,
@@ -220,7 +220,7 @@ def _stages_at(defs: list[StageRow], events: list[dict[str, Any]]) -> list[Stage
             continue
         if "ilc" in detail:
             rows[i].ilc = bool(detail["ilc"])
-        if detail.get("generator") in GENERATOR_CHOICES:
+        if detail.get("generator") in GENERATOR_NAMES:
             rows[i].generator = str(detail["generator"])
         if isinstance(detail.get("force_desired_n"), int | float):
             rows[i].force_desired_n = float(detail["force_desired_n"])
