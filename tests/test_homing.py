@@ -108,6 +108,21 @@ def test_a_stopped_homing_leaves_the_stage_unhomed_and_enabled() -> None:
     assert s.reading.homing == Homing.HOMED
 
 
+def test_an_estop_while_homing_stops_the_axes_where_they_are() -> None:
+    s = Stepper(sim_unhomed(homing_speed_mm_per_s=0.5, home_z_mm=-4.0))
+    s.command(Op.HOME)
+    s.tick(200)
+    here = s.true_z_mm
+    assert s.command(Op.ESTOP) is None
+    s.tick(300)
+    assert s.sup.state is RunState.ESTOP and s.driver.stopped
+    assert s.reading.homing == Homing.FAILED  # the search ended with the stop
+    assert abs(s.true_z_mm - here) < 0.01  # no lift, no more searching
+    s.command(Op.RESET)
+    s.tick(3)
+    assert s.sup.state is RunState.IDLE and not s.driver.stopped
+
+
 def test_force_is_watched_while_homing_and_an_unhomed_fault_stops_in_place() -> None:
     """A home switch placed below the plate: the search presses into it."""
     s = Stepper(sim_unhomed(home_z_mm=3.0))

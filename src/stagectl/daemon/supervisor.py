@@ -279,6 +279,8 @@ class Supervisor:
             self._emit(EventKind.RUN, RunEvent.END, float(self.fault))
 
     def _enter_estop(self) -> None:
+        if not self.homed:  # homing, or unhomed: no height is known to be safe; stop here
+            self._stop_in_place = True
         self.move = None
         self._set_state(RunState.ESTOP)
         self._end_run()
