@@ -91,21 +91,45 @@ def test_an_unhomed_stage_refuses_runs_and_moves_until_home_has_run() -> None:
     assert s.sup.state is RunState.IN_CONTACT  # the recipe runs on the homed axes
 
 
-def test_a_stopped_homing_leaves_the_stage_unhomed_and_enabled() -> None:
+def test_a_stopped_homing_is_a_fault_and_reset_enables_the_unhomed_stage() -> None:
     s = Stepper(sim_unhomed(homing_speed_mm_per_s=0.5, home_z_mm=-4.0))
     s.command(Op.HOME)
     s.tick(200)
     assert s.sup.state is RunState.HOMING
     assert s.command(Op.STOP) is None
     s.tick(3)
-    assert s.sup.state is RunState.IDLE and s.sup.fault is Fault.NONE
+    assert s.sup.fault is Fault.HOMING_FAILED and s.driver.stopped  # stopped where it is
     assert s.reading.homing == Homing.FAILED
     assert "stopped" in (s.driver.homing_problem() or "")
+    s.tick(100)
+    assert s.driver.stopped  # nothing is enabled again behind the operator's back
+    s.command(Op.RESET)
+    s.tick(3)
+    assert s.sup.state is RunState.IDLE and not s.driver.stopped
     assert "not homed" in (s.command(Op.START) or "")
-    assert not s.driver.stopped  # enabled again: Home can run once more
     s.command(Op.HOME)
     s.tick(20_000, until=RunState.IDLE)
     assert s.reading.homing == Homing.HOMED
+
+
+def test_a_home_request_dies_with_the_tick_that_refused_it() -> None:
+    """Home applied in the tick an E-stop also came: no homing starts, then or later."""
+    s = Stepper(sim_unhomed(homing_speed_mm_per_s=0.5, home_z_mm=-4.0))
+    s.sup.submit(Command(Op.HOME, Source.CLI))  # valid when applied: IDLE
+    s.sup.submit(Command(Op.ESTOP, Source.CLI))
+    s.tick(5)
+    assert s.sup.state is RunState.ESTOP and s.reading.homing == Homing.UNHOMED
+    s.command(Op.RESET)
+    s.tick(50)
+    assert s.sup.state is RunState.IDLE and s.reading.homing == Homing.UNHOMED
+
+
+def test_an_axis_already_on_its_switch_homes_at_once() -> None:
+    s = Stepper(sim_unhomed(home_z_mm=0.103))  # the demo starts Z exactly there
+    s.command(Op.HOME)
+    s.tick(20_000, until=RunState.IDLE)
+    assert s.reading.homing == Homing.HOMED
+    assert s.reading.position_mm == pytest.approx(s.true_z_mm, abs=1e-9)
 
 
 def test_an_estop_while_homing_stops_the_axes_where_they_are() -> None:

@@ -178,7 +178,8 @@ def run_loop(
         if sup.fault is not last_fault:
             last_fault = sup.fault
             if sup.fault is Fault.HOMING_FAILED:
-                _note(notes, deadline, "homing", DriverError(driver.homing_problem() or "?"))
+                why = driver.homing_problem() or "homing was stopped before it finished"
+                _note(notes, deadline, "homing", DriverError(why))
             _health(status, driver)  # the counters at the fault, before the recorder sees it
         # A tick's events go out before its row (the recorder relies on that order).
         for e in sup.events:

@@ -114,10 +114,8 @@ class Supervisor:
         self._time_ns = 0
         self._reading: StageReading | None = None
         self._reactivate = False
-        self._reactivate_next = False  # a stopped homing: enable again one tick after the stop
         self.homed = True  # the latest reading's word; the first reading sets it
-        self._home_request = False
-        self._stop_homing = False
+        self._home_request = False  # HOME applied this tick: the driver starts homing after it
         self._homing_seen = False  # the driver has answered the Home request
         self.ctrl: ControllerState = initial_controller(self.params, first_settings(cfg))
         self.memory = ilc_memory(self.params.ilc)
@@ -239,9 +237,9 @@ class Supervisor:
             self.move = None
             self._set_state(RunState.IDLE)
         elif self.state is RunState.HOMING:
-            # the drives stop by their own means; enabled again a tick later, unhomed
-            self._stop_homing = True
-            self._set_state(RunState.IDLE)
+            # the drives stop by their own means, unhomed; Reset enables them again, so
+            # nothing is re-enabled behind the operator's back
+            self.raise_fault(Fault.HOMING_FAILED)
 
     def _reset(self, reading: StageReading) -> None:
         """Clear the fault, enable the drives again, and lift the tool clear if it is below."""
@@ -322,6 +320,8 @@ class Supervisor:
             return Fault.SENSOR_INVALID
         if r.force_n > sf.force_max_n:
             return Fault.FORCE_LIMIT
+        if overrun_streak > sf.overrun_streak_max:
+            return Fault.OVERRUN
         if not self.homed or self.state is RunState.HOMING:
             return Fault.NONE  # the positions are not the stage's yet: nothing to judge them by
         if not sf.position_min_mm <= r.position_mm <= sf.position_max_mm:
@@ -335,8 +335,6 @@ class Supervisor:
         )
         if moving and abs(self._command_mm - r.position_mm) > sf.tracking_error_max_mm:
             return Fault.TRACKING_ERROR
-        if overrun_streak > sf.overrun_streak_max:
-            return Fault.OVERRUN
         return Fault.NONE
 
     def _limited(self, new_mm: float) -> Fault:
@@ -358,6 +356,7 @@ class Supervisor:
         self._reading = r
         self.homed = r.homing == Homing.HOMED
         out = self._step(r, overrun_streak)
+        self._home_request = False  # sent with this tick's output, or dropped with its state
         # one clock for states and events: the time since Start, ARMED and pauses included
         self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
         return out
@@ -366,11 +365,11 @@ class Supervisor:
         if self._hold_mm is None:
             self._hold_mm = r.position_mm
             self._command_mm = r.position_mm
-        if self._reactivate_next:
-            self._reactivate_next, self._reactivate = False, True
         for cmd in self.pending:
             self._apply(cmd, r)
         self.pending.clear()
+        if r.homing == Homing.HOMING and self.state is not RunState.HOMING:
+            self.raise_fault(Fault.HOMING_FAILED)  # drives homing unwatched: stop them
         if self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
             found = self._check(r, overrun_streak)
             if found in _BACKEND_FAULT_SET and self._reactivate:
@@ -410,10 +409,7 @@ class Supervisor:
         self._velocity, self._command_mm = v, target
         self._hold_mm = target
         self._finish_if_shutting_down()
-        home, self._home_request = self._home_request, False
-        if self._stop_homing:
-            self._stop_homing, self._reactivate_next = False, True
-            return TickOutput(StageCommand(target, feed), True, reactivate)
+        home = self._home_request and self.state is RunState.HOMING
         return TickOutput(StageCommand(target, feed), False, reactivate, home)
 
     def _take_reactivate(self) -> bool:

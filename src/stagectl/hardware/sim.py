@@ -140,8 +140,9 @@ class SimDriver(Driver):
         z_run, x_run = self._homing_runs
         if not z_run.done:
             self._target_mm = z_run.step(dt, float(st.z.position_mm))
-            self._zero_mm[0] = 0.0 if z_run.done else self._zero_mm[0]
-            return
+            if not z_run.done:
+                return
+        self._zero_mm[0] = 0.0  # at the switch (or on it from the start): Z reads the truth
         self._target_mm = z_run.target
         before = x_run.target
         x_run.step(dt, float(st.feed_mm))

@@ -230,6 +230,7 @@ class CanDriver(Driver):
     def _deactivate(self) -> None:
         """Disable voltage: from any state but FAULT, back to SWITCH ON DISABLED."""
         with self._blocking():
+            self._end_homing()
             for axis in self._axes:
                 axis.controlword = p.CW_DISABLE_VOLTAGE
                 axis.write(p.CONTROLWORD, None, p.CW_DISABLE_VOLTAGE, check=False)
@@ -238,10 +239,17 @@ class CanDriver(Driver):
         if self._homing is not None:
             self._homing.stop()
 
+    def _end_homing(self) -> None:
+        """Stop the homing thread and wait for it: its SDOs and ours must not interleave."""
+        if self._homing is not None:
+            self._homing.stop()
+            self._homing.join(2 * self._can.sdo_timeout_s + 0.1)
+
     def _close(self) -> None:
-        self._stop_homing()
         try:
             with self._blocking():
+                with contextlib.suppress(DriverError):
+                    self._end_homing()
                 for axis in self._axes:
                     # a drive that cannot be reached on the way down stays where it is
                     with contextlib.suppress(DriverError):
@@ -267,10 +275,8 @@ class CanDriver(Driver):
         self._network.sync.transmit()
 
     def _reset_fault(self) -> None:
-        if self._homing is not None:
-            self._homing.stop()
-            self._homing.join()  # its SDO, if one is in flight, ends before ours begin
         with self._blocking():
+            self._end_homing()
             for axis in self._axes:
                 if p.state_name(axis.read(p.STATUSWORD)) == "FAULT":
                     axis.reset_fault()
@@ -337,13 +343,17 @@ class CanDriver(Driver):
         self._sensor.request()
 
     def _send_holding(self) -> None:
-        """While the drives home: each target where its axis is (a homing drive ignores
-        it; the other holds), and the feed's integration restarts from there after."""
-        assert self._network is not None
+        """While the drives home: the homing axis's target follows it (the drive ignores it
+        in mode 6, and CSP resumes from it); the other keeps its last target and holds.
+        The feed's integration restarts from X's target afterwards."""
+        assert self._network is not None and self._homing is not None
+        homing = self._homing.current
         for axis in self._axes:
-            axis.target_counts = axis.position_counts
+            if axis is homing:
+                axis.target_counts = axis.position_counts
             axis.send()
-        self._feed_target_mm, self._feed_velocity = self._x.position_mm, 0.0
+        self._feed_target_mm = self._x.scale.to_mm(self._x.target_counts)
+        self._feed_velocity = 0.0
         self._network.sync.transmit()
         self._sensor.request()
 

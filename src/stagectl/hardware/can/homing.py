@@ -55,6 +55,7 @@ class HomingJob:
         self.lock = threading.Lock()  # a stop and a homing step never interleave
         self.stopped = False
         self.problem: str | None = None
+        self.current: Cia402Axis | None = None  # the axis homing now
         self.thread = threading.Thread(target=self._run, name="homing", daemon=True)
 
     @property
@@ -69,9 +70,12 @@ class HomingJob:
         with self.lock:
             self.stopped = True
 
-    def join(self) -> None:
+    def join(self, timeout_s: float) -> None:
+        """Wait for the thread (an SDO in flight ends within its timeout); an error if not."""
         if self.thread.ident is not None:
-            self.thread.join()
+            self.thread.join(timeout_s)
+            if self.thread.is_alive():
+                raise DriverError(f"homing did not stop within {timeout_s:g} s")
 
     def _step(self, action: str, axis: Cia402Axis, controlword: int | None = None) -> None:
         with self.lock:
@@ -107,6 +111,7 @@ class HomingJob:
     def _home(self, axis: Cia402Axis) -> None:
         h = axis.section.homing
         axis.homed = False
+        self.current = axis
         self._step("target", axis)
         self._mode(axis, p.MODE_HOMING)
         seen = axis.tpdos  # statuswords from before the start do not count
@@ -133,6 +138,7 @@ class HomingJob:
         self._mode(axis, p.MODE_CSP)
         self._step("target", axis)
         axis.homed = True
+        self.current = None
 
 
 class _StoppedError(Exception):

@@ -78,6 +78,7 @@ class EmulatedDrive(EmulatedNode):
             raise canopen.SdoAbortedError(ABORT_VALUE_RANGE)
         elif index == p.MODES_OF_OPERATION:
             self.mode = struct.unpack("<b", data)[0]
+            self.hold_counts = self.actual_counts  # a new mode starts from where it is
         elif index == p.TARGET_POSITION:
             self.target_counts = struct.unpack("<i", data)[0]
 

@@ -324,10 +324,15 @@ class EmulatedRig:
             drive.homing_requested, drive.homing_active = False, True
             method = drive.stored_signed(p.HOMING_METHOD, 0)
             speed_mm = drive.stored(p.HOMING_SPEEDS, 1) / abs(scale.counts_per_mm)
-            direction = None if method in HERE_METHODS else (-1.0 if method == 17 else 1.0)
+            # 17 searches toward negative counts, 18 toward positive: in mm that depends
+            # on the axis's direction (a drive counting down as Z moves down)
+            negative = -1.0 if scale.counts_per_mm > 0 else 1.0
+            direction: float | None = negative if method == 17 else -negative
+            if method in HERE_METHODS:
+                direction = None
             start = true_mm if method in HERE_METHODS else switch_mm
             new = HomingRun(true_mm, start, speed_mm, direction)
-            new.done = method in HERE_METHODS
+            new.done = new.done or method in HERE_METHODS  # on the switch already: found
             self._homing_runs[drive.id] = new
         run = self._homing_runs.get(drive.id)
         if run is None or not drive.homing_active:
