@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from stagectl.config import RunConfig, parse_config
+from stagectl.config.toml_write import dumps_config
 
 # The tests' daemons lock their ports in a folder of their own, so they run beside a
 # user's daemon (and a user's daemon never blocks them); subprocesses inherit it.
@@ -112,40 +113,7 @@ def run_cli(
 
 
 def write_toml(path: Path, data: dict[str, Any]) -> Path:
-    """Minimal TOML writer for the config shapes used in tests."""
-
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
-        return repr(v)
-
-    lines: list[str] = []
-
-    def table(prefix: str, d: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in d.items() if not (isinstance(v, dict) and k != "_inline")}
-        lines.append(f"[{prefix}]")
-        for k, v in scalars.items():
-            lines.append(f"{k} = {value(v)}")
-        for k, v in d.items():
-            if isinstance(v, dict) and k not in scalars:
-                table(f"{prefix}.{k}", v)
-
-    for key, val in data.items():
-        if key == "stages":
-            continue
-        if isinstance(val, dict):
-            table(key, val)
-        else:
-            lines.insert(0, f"{key} = {value(val)}")
-    for stage in data.get("stages", []):
-        lines.append("[[stages]]")
-        for k, v in stage.items():
-            lines.append(f"{k} = {value(v)}")
-    path.write_text("\n".join(lines) + "\n")
+    """``data`` as a TOML config file (the writer `stagectl tune` uses; NaN and inf
+    allowed, to test that the loader refuses them)."""
+    path.write_text(dumps_config(data, finite_only=False))
     return path

@@ -111,3 +111,18 @@ def test_cli_rejects_unparseable_files(tmp_path: Path, text: str) -> None:
 def test_cli_missing_file(tmp_path: Path) -> None:
     proc = run_cli("sim", str(tmp_path / "nope.toml"), "--quiet")
     assert proc.returncode == 2 and "cannot read" in proc.stderr
+
+
+def test_a_config_written_as_toml_reads_back_the_same() -> None:
+    import tomllib
+
+    from stagectl.config.toml_write import dumps_config
+
+    data = config_dict("paper-fig6")
+    data["run"]["name"] = 'odd "name"\twith\\ control\x01'
+    data["environment"]["steps"] = [{"t_s": 3.0, "stiffness_n_per_mm": 2400.0}]
+    data["extra key"] = {"a.b": [1, 2.5, True]}
+    assert tomllib.loads(dumps_config(data)) == data
+    data["run"]["seed"] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        dumps_config(data)

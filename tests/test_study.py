@@ -166,6 +166,25 @@ def test_tune_finds_the_stable_region_both_ways_and_writes_a_usable_snippet(tmp_
     assert cfg.ilc.gain_k0_mm_per_n == 7e-6
     assert Path(summary["heatmap"]).stat().st_size > 10_000
     assert "M/s" in proc.stdout and "stable region" in proc.stdout
+    # each Pareto setting's worst environment is a run config that `stagectl sim` repeats,
+    # and the numbers tune.json gives for it are that run's, as `stagectl report` reads it
+    for n, i in enumerate(
+        sorted(summary["pareto"], key=lambda i: rows[i]["screened"]["ss_error_n"]), 1
+    ):
+        row = rows[i]
+        case = tmp_path / "t" / f"worst-{n}.toml"
+        assert row["worst_case"]["config"] == case.name
+        assert (
+            tomllib.loads(case.read_text())["environment"]["stiffness_n_per_mm"]
+            == (row["worst_case"]["environment"]["stiffness_n_per_mm"])
+        )
+        run = tmp_path / f"worst-{n}.mcap"
+        assert run_cli("sim", str(case), "--out", str(run), "--quiet").returncode == 0
+        report = json.loads(run_cli("report", str(run), "--json").stdout)
+        ss = max(stage["ss_error_n"] for stage in report["stages"])
+        assert ss == pytest.approx(row["ss_error_n"], rel=1e-9)
+        assert report["contact_peak_n"] == pytest.approx(row["contact_peak_n"], rel=1e-9)
+        assert set(row["screened"]) >= {"ss_error_n", "overshoot_pct", "settling_s"}
 
 
 def test_tune_rejects_a_bad_sweep_spec_with_the_field(tmp_path: Path) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -117,6 +119,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from stagectl.study.sweep import load_sweep
     from stagectl.study.tune import OBJECTIVES, config_snippet, simulated_points, sweep
     from stagectl.study.tune_plots import write_heatmap, write_pareto_plot
+    from stagectl.study.worst import write_worst_cases
 
     cfg = load_config(args.config)
     spec = load_sweep(args.sweep)
@@ -127,6 +130,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
     result = sweep(cfg, spec, threads=args.threads)
     console = Console(width=max(Console().width, 160))
     rows = result.rows
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(args.config, "rb") as fh:
+        base = tomllib.load(fh)  # the user's own file, edited per worst case
+    started = time.perf_counter()
+    ordered = write_worst_cases(
+        base, rows, result.pareto, result.environments, spec, cfg.run.name, out, args.threads
+    )
     n_eq16 = sum(r["stable_eq16"] for r in rows)
     n_sim = sum(r["stable_sim"] for r in rows)
     both = sum(r["stable_eq16"] and r["stable_sim"] for r in rows)
@@ -139,7 +150,13 @@ def cmd_tune(args: argparse.Namespace) -> int:
         f"stable region: {n_eq16} by eq 16, {n_sim} by simulation, {both} by both"
         f" (of {len(rows)}; {sum(not r['gamma_positive_definite'] for r in rows)} fail eq 21)"
     )
-    table = Table(title="Pareto-best settings (worst case over the environments)")
+    console.print(
+        f"worst cases: {len(ordered)} Pareto settings × {len(result.environments)} environments"
+        f" run in full in {time.perf_counter() - started:.1f} s: {out}/worst-<n>.toml"
+    )
+    table = Table(
+        title="Pareto-best settings: the worst environment of each, as `stagectl sim` runs it"
+    )
     cols = [
         ("λ1", "lambda1"),
         ("λ2", "lambda2"),
@@ -154,17 +171,17 @@ def cmd_tune(args: argparse.Namespace) -> int:
         ("settle s", "settling_s"),
         ("eq16", "stable_eq16"),
     ]
+    table.add_column("file", justify="left")
     for title, _ in cols:
         table.add_column(title, justify="right")
-    ordered = sorted(result.pareto, key=lambda i: rows[i]["ss_error_n"])
-    for i in ordered[: args.show]:
+    for n, i in enumerate(ordered[: args.show], start=1):
         mark = " *" if i == result.best else ""
         table.add_row(
-            *(fmt(rows[i][key]) for _, key in cols[:-1]), f"{rows[i]['stable_eq16']}{mark}"
+            f"worst-{n}",
+            *(fmt(rows[i][key]) for _, key in cols[:-1]),
+            f"{rows[i]['stable_eq16']}{mark}",
         )
     console.print(table)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {
         "config": str(args.config),
         "objectives": list(OBJECTIVES),
