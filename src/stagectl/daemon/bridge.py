@@ -24,6 +24,7 @@ from stagectl.core.generators import GeneratorName
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command, Situation, reject_reason
 from stagectl.daemon.events import Fault, Op, Source
+from stagectl.daemon.messages import Inject, RaiseFault
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
@@ -174,7 +175,7 @@ class StageBridge:
         if kind not in kinds:
             raise CommandRejected(f"unknown fault {kind!r}; known: {list(kinds)}")
         with self._lock:
-            self._commands.send(("inject", kind, params, int(source)))
+            self._commands.send(Inject(kind, dict(params), source))
 
     def shutdown(self, source: Source = Source.API) -> None:
         """Retract if a run is in progress, then let the control process exit."""
@@ -192,7 +193,7 @@ class StageBridge:
     def report_fault(self, fault: Fault) -> None:
         """A fault found outside the control process (the recorder's)."""
         with self._lock:
-            self._commands.send(("fault", int(fault)))
+            self._commands.send(RaiseFault(fault))
 
     def applied(self, timeout_s: float = 0.5) -> None:
         """Wait until the control process has run two more ticks: a command sent before

@@ -27,6 +27,7 @@ from stagectl.config import parse_config
 from stagectl.config.schema import RunConfig
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Fault, Op, Source
+from stagectl.daemon.messages import Failed, Finished, FromControl, Inject, RaiseFault, Ready
 from stagectl.daemon.supervisor import Supervisor, TickOutput
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns, make_realtime, realtime_helpers, wait_until
@@ -101,18 +102,19 @@ def _health(status: StatusBlock, driver: Driver) -> None:
 
 
 def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
-    """A message from the parent: a Command, or ("inject", kind, params) / ("fault", code)."""
-    if isinstance(msg, Command):
-        sup.submit(msg)
-    elif isinstance(msg, tuple) and msg and msg[0] == "inject":
-        _, kind, params, source = msg
-        try:
-            driver.inject(kind, **params)
-            sup.submit(Command(Op.INJECT, Source(source), -1, 0.0))
-        except Exception:  # noqa: BLE001 - a bad injection request is not a crash
-            sup.submit(Command(Op.INJECT, Source(source), -2, 0.0))
-    elif isinstance(msg, tuple) and msg and msg[0] == "fault":
-        sup.raise_fault(Fault(int(msg[1])))
+    """One message from the parent (messages.ToControl); anything else is ignored."""
+    match msg:
+        case Command():
+            sup.submit(msg)
+        case Inject(kind=kind, params=params, source=source):
+            try:
+                driver.inject(kind, **params)
+            except Exception:  # noqa: BLE001 - a bad injection request is not a crash
+                sup.refuse(Command(Op.INJECT, source))  # on record as refused
+            else:
+                sup.submit(Command(Op.INJECT, source))
+        case RaiseFault(fault=fault):
+            sup.raise_fault(fault)
 
 
 def _note(notes: Connection | None, time_ns: int, step: str, exc: Exception) -> None:
@@ -124,7 +126,7 @@ def _note(notes: Connection | None, time_ns: int, step: str, exc: Exception) -> 
         notes.send((time_ns, f"driver {step}: {type(exc).__name__}: {exc}"))
 
 
-def _reply(replies: Connection, message: dict[str, Any]) -> None:
+def _reply(replies: Connection, message: FromControl) -> None:
     """Tell the parent; if it is gone (killed), there is no one to tell: carry on down."""
     with contextlib.suppress(OSError, ValueError):
         replies.send(message)
@@ -248,6 +250,7 @@ def control_main(
     events = Ring(event_name, event_capacity, len(EVENT_FIELDS), create=False)
     status = StatusBlock(status_name, len(cfg.stages), create=False)
     driver: Driver | None = None
+    sup: Supervisor | None = None
     shutdown: Shutdown | None = None
     try:
         driver = create_driver(cfg)
@@ -265,27 +268,18 @@ def control_main(
         # Shorter (0.2 ms) made the GIL change hands so often at 1 kHz over CAN that
         # the receive threads fell behind (benchmarks/can_path.py).
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        _reply(
-            replies,
-            {
-                "ok": True,
-                "warnings": rt.warnings,
-                "fifo": rt.fifo_priority,
-                "cpu": rt.cpu,
-                "health_fields": list(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS]),
-                "notes": driver.startup_report(),
-            },
-        )
+        fields = tuple(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS])
+        notes_at_start = driver.startup_report()
+        _reply(replies, Ready(rt.warnings, rt.fifo_priority, rt.cpu, fields, notes_at_start))
         run_loop(cfg, driver, sup, ring, events, status, commands, parent, notes=notes)
-        _reply(replies, {"ok": True, "faults": [f.label for f in sup.faults_seen]})
     except Exception as exc:  # noqa: BLE001 - report, then the shutdown path
-        _reply(
-            replies,
-            {"ok": False, "error": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc()},
-        )
+        _reply(replies, Failed(f"{type(exc).__name__}: {exc}", traceback.format_exc()))
     finally:
         if shutdown is not None:
             shutdown()
+        # after the way down, so that its errors go with it
+        seen = [] if sup is None else [f.label for f in sup.faults_seen]
+        _reply(replies, Finished(seen, [] if shutdown is None else shutdown.errors))
         ring.close()
         events.close()
         status.close()

@@ -59,8 +59,6 @@ def _operator_detail(op: Op, stage: int, value: float) -> dict[str, Any]:
         return {"generator": GENERATOR_NAMES[index] if known else value}
     if op is Op.SET_FORCE:
         return {"force_desired_n": value}
-    if op is Op.INJECT:
-        return {"accepted": stage != -2}
     if op in (Op.JOG_Z, Op.JOG_X):
         return {"axis": MOVE_OPS[op].label, "step_mm": value}
     if op in (Op.MOVE_Z, Op.MOVE_X):

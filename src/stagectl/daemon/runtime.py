@@ -14,13 +14,13 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import Any
 
 from stagectl.config.schema import RunConfig
 from stagectl.config.secrets import public_config
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
 from stagectl.daemon.loop import control_main
+from stagectl.daemon.messages import Failed, Finished, Ready
 from stagectl.daemon.recorder import Recorder
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
 
@@ -73,7 +73,8 @@ class DaemonRuntime:
         self.bridge = StageBridge(
             cfg, cmd_send, self.ring, self.status, self.recorder, events=self.events
         )
-        self.final: dict[str, Any] = {}
+        self.failure: Failed | None = None  # why the control process failed, if it did
+        self.finished: Finished | None = None  # what it said on its way out
         self._stopped = False
         #: how long a shutdown may take before the control process is killed
         self.stop_timeout_s = cfg.daemon.stop_timeout_s + EXIT_GRACE_S
@@ -86,18 +87,21 @@ class DaemonRuntime:
         self.say(f"error: {message}; stopping the stage")
         self.bridge.report_fault(Fault.RECORDING)
 
-    def start(self) -> dict[str, Any]:
+    def start(self) -> Ready:
         """Spawn the control process and wait until its loop runs; start recording."""
         self.process.start()
         if not self._replies.poll(START_TIMEOUT_S):
             raise RuntimeError("the control process did not start")
-        hello: dict[str, Any] = self._replies.recv()
-        if not hello.get("ok"):
-            raise RuntimeError(f"the control process failed to start: {hello.get('error')}")
-        self._keep_off(hello.get("cpu"))
-        self.bridge.health_fields = tuple(hello.get("health_fields", ()))
-        self.recorder.start()
-        return hello
+        match self._replies.recv():
+            case Ready() as hello:
+                self._keep_off(hello.cpu)
+                self.bridge.health_fields = hello.health_fields
+                self.recorder.start()
+                return hello
+            case Failed(error=error):
+                raise RuntimeError(f"the control process failed to start: {error}")
+            case other:
+                raise RuntimeError(f"the control process said {other!r} instead of starting")
 
     def _keep_off(self, control_cpu: int | None) -> None:
         """Keep this process (recorder, web server) off the control process's CPU."""
@@ -130,7 +134,7 @@ class DaemonRuntime:
             self.process.join(2.0)
         with contextlib.suppress(EOFError, OSError):
             while self._replies.poll(0.2):
-                self.final = self._replies.recv()
+                self._last_words(self._replies.recv())
         self.recorder.stop()
         if self.recorder.is_alive():
             self.recorder.join(10.0)
@@ -143,6 +147,20 @@ class DaemonRuntime:
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(0, self._affinity_before)
             self._affinity_before = None
+
+    def _last_words(self, message: object) -> None:
+        match message:
+            case Failed():
+                self.failure = message
+            case Finished(shutdown_errors=errors):
+                self.finished = message
+                for error in errors:  # the stage's way down went wrong somewhere: say where
+                    self.say(f"error: shutdown: {error}")
+
+    @property
+    def faults(self) -> list[str]:
+        """The faults the control process saw (empty if it said nothing on its way out)."""
+        return [] if self.finished is None else self.finished.faults
 
     def __enter__(self) -> DaemonRuntime:
         self.start()

@@ -115,9 +115,9 @@ def serve(
 
     try:
         hello = runtime.start()
-        for note in hello.get("notes", []):
+        for note in hello.notes:
             say(note)
-        for warning in hello.get("warnings", []):
+        for warning in hello.warnings:
             say(f"warning: {warning}")
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
@@ -140,7 +140,7 @@ def serve(
         if detach is not None:
             detach()
         runtime.stop()
-        faults = runtime.final.get("faults", [])
+        faults = runtime.faults
         for path in runtime.recorder.paths:
             say(f"recorded {path}")
         for note in runtime.recorder.notes:
@@ -148,8 +148,8 @@ def serve(
         if runtime.recorder.error:
             say(f"error: {runtime.recorder.error}")
             exit_code = exit_code or 1
-        if runtime.final.get("ok") is False:
-            say(f"error: control process: {runtime.final.get('error')}")
+        if runtime.failure is not None:
+            say(f"error: control process: {runtime.failure.error}")
             exit_code = exit_code or 1
         if Fault.STOP_TIMEOUT.label in faults:
             say(

@@ -133,6 +133,10 @@ class Supervisor:
     def submit(self, cmd: Command) -> None:
         self.pending.append(cmd)
 
+    def refuse(self, cmd: Command) -> None:
+        """Record ``cmd`` as refused (the driver could not do it): a rejected event."""
+        self._emit(EventKind.REJECTED, cmd.op, cmd.value, cmd.source)
+
     def _emit(
         self, kind: EventKind, code: int, value: float = 0.0, source: Source = Source.RUN
     ) -> None:

@@ -1,0 +1,58 @@
+"""What crosses the pipes between the main process and the control process.
+
+Every message is a named record of its own type, so each end dispatches with
+``match`` and a field is read by name, never by position or with ``.get``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from stagectl.daemon.commands import Command
+from stagectl.daemon.events import Fault, Source
+
+
+# -- to the control process (the command pipe) ---------------------------------
+class Inject(NamedTuple):
+    """Fault injection, where the backend supports it (the simulated or emulated rig)."""
+
+    kind: str
+    params: dict[str, float]
+    source: Source
+
+
+class RaiseFault(NamedTuple):
+    """A fault found outside the control process (the recorder's)."""
+
+    fault: Fault
+
+
+ToControl = Command | Inject | RaiseFault
+
+
+# -- from the control process (the reply pipe) -----------------------------------
+class Ready(NamedTuple):
+    """The loop is about to run."""
+
+    warnings: list[str]  # realtime set-up that fell back
+    fifo_priority: int | None
+    cpu: int | None  # the CPU the loop is pinned to, if any
+    health_fields: tuple[str, ...]  # names of the backend's health values, in order
+    notes: list[str]  # the backend's start-up lines (bus load, say)
+
+
+class Failed(NamedTuple):
+    """The control process could not start or its loop raised."""
+
+    error: str
+    trace: str
+
+
+class Finished(NamedTuple):
+    """The loop ended; what it saw and what went wrong on the way down."""
+
+    faults: list[str]
+    shutdown_errors: list[str]
+
+
+FromControl = Ready | Failed | Finished
