@@ -98,7 +98,8 @@ def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
         sup = Supervisor(cfg)
         sup.submit(Command(Op.START, Source.CLI))
         run_loop(cfg, driver, sup, ring, events, status, recv, None, max_ticks=ticks)
-        health = dict(zip(driver.HEALTH_FIELDS, driver.health_values(), strict=True))
+        health = driver.health()
+        assert tuple(health) == driver.HEALTH_FIELDS  # one value per named field, in order
         rig = getattr(driver, "_companion", None)
         snap = rig.snapshot() if rig is not None else None
         states = {"z": snap["z"]["state"], "x": snap["x"]["state"]} if snap else {}

@@ -16,9 +16,9 @@ import numpy as np
 from conftest import config_dict, short
 from stagectl.config import RunConfig, parse_config
 from stagectl.daemon.commands import Command
-from stagectl.daemon.events import Op, Source
+from stagectl.daemon.events import Event, Op, Source
 from stagectl.daemon.loop import apply_output
-from stagectl.daemon.supervisor import Event, Supervisor
+from stagectl.daemon.supervisor import Supervisor
 from stagectl.hardware.sim import SimDriver
 
 PERIOD_NS = 1_000_000

@@ -17,9 +17,9 @@ from stage_support import demo
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command
-from stagectl.daemon.events import EventKind, Fault, Op, Source
+from stagectl.daemon.events import Event, EventKind, Fault, Op, Source
 from stagectl.daemon.loop import apply_output
-from stagectl.daemon.supervisor import Event, Supervisor
+from stagectl.daemon.supervisor import Supervisor
 from stagectl.hardware.sim import SimDriver
 
 MS = 1_000_000

@@ -7,6 +7,7 @@ the timed path); everything else turns them back into these names.
 from __future__ import annotations
 
 from enum import IntEnum
+from typing import NamedTuple
 
 
 class _Labelled(IntEnum):
@@ -113,3 +114,14 @@ class Source(_Labelled):
     DASHBOARD = 3
     SIGNAL = 4
     DAEMON = 5
+
+
+class Event(NamedTuple):
+    """One event as the supervisor emits it and the event ring carries it (numbers only)."""
+
+    time_ns: int
+    kind: EventKind
+    code: int  # RunEvent, Fault, Op or RunState, by kind
+    stage: int
+    value: float
+    source: Source

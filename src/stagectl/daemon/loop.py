@@ -29,7 +29,7 @@ from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.messages import Failed, Finished, FromControl, Inject, RaiseFault, Ready
 from stagectl.daemon.supervisor import Supervisor, TickOutput
-from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock, TickRow
 from stagectl.daemon.timing import Overruns, make_realtime, realtime_helpers, wait_until
 from stagectl.hardware.interface import Driver, DriverError, StageReading
 from stagectl.hardware.registry import create_driver
@@ -72,33 +72,27 @@ def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> None:
 
 
 def _status(status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int) -> None:
-    v = status.values
-    v[0] = sup.state
-    v[1] = sup.fault
-    v[2] = sup.stage
-    v[3] = 1.0 if sup.run_active else 0.0
-    v[4] = overruns.total
-    v[5] = overruns.longest
-    v[6] = 1.0 if sup.finished else 0.0
-    v[7] = ticks
-    v[StatusBlock.FIELDS.index("homed")] = 1.0 if sup.homed else 0.0
-    base = len(StatusBlock.FIELDS)
-    n = status.stages
+    status.put(
+        run_state=sup.state,
+        fault=sup.fault,
+        stage=sup.stage,
+        run_active=1.0 if sup.run_active else 0.0,
+        overruns=overruns.total,
+        overrun_streak_max=overruns.longest,
+        finished=1.0 if sup.finished else 0.0,
+        ticks=ticks,
+        homed=1.0 if sup.homed else 0.0,
+    )
     t = sup.table
-    v[base : base + n] = t.force_desired_n
-    v[base + n : base + 2 * n] = t.generator
-    v[base + 2 * n : base + 3 * n] = t.ilc
-    v[base + 3 * n : base + 4 * n] = t.feed_velocity_mm_per_s
+    status.put_stage_table((t.force_desired_n, t.generator, t.ilc, t.feed_velocity_mm_per_s))
 
 
 def _health(status: StatusBlock, driver: Driver) -> None:
     """Copy the driver's health counters into shared memory (numbers only, no encoding)."""
     try:
-        values = driver.health_values()[: StatusBlock.HEALTH_SLOTS]
+        status.put_health(driver.HEALTH_FIELDS, driver.health())
     except Exception:  # noqa: BLE001 - health is informative; never a reason to stop
         return
-    start = status.health_offset
-    status.values[start : start + len(values)] = values
 
 
 def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
@@ -185,37 +179,37 @@ def run_loop(
             _health(status, driver)  # the counters at the fault, before the recorder sees it
         # A tick's events go out before its row (the recorder relies on that order).
         for e in sup.events:
-            events.push((e.time_ns, e.kind, e.code, e.stage, e.value, e.source))
+            events.push(e)  # an Event is a row of EVENT_FIELDS
         sup.events.clear()
         c = sup.ctrl
         ring.push(
-            (
-                sup.run_time_s,
-                reading.force_n,
-                c.force_desired_n,
-                reading.position_mm,
-                out.command.z_target_mm,
-                c.reference_mm,
-                c.impedance.offset_mm,
-                c.estimator.stiffness_n_per_mm,
-                c.estimator.location_mm if c.estimator.ready else nan,
-                c.ilc.correction_mm,
-                sup.stage,
-                1.0 if c.in_contact else 0.0,
-                reading.force_true_n,
-                reading.feed_position_mm,
-                reading.stiffness_true_n_per_mm,
-                reading.location_true_mm,
-                int(sup.state),
-                c.ilc.cycles,
-                deadline,
-                lateness,
-                overruns.total,
-                overruns.streak,
-                int(sup.fault),
-                reading.force_sample,
-                sup.run_id,
-                1.0 if sup.run_active else 0.0,
+            TickRow(
+                t_s=sup.run_time_s,
+                force_n=reading.force_n,
+                force_desired_n=c.force_desired_n,
+                position_mm=reading.position_mm,
+                position_command_mm=out.command.z_target_mm,
+                position_reference_mm=c.reference_mm,
+                impedance_offset_mm=c.impedance.offset_mm,
+                stiffness_estimate_n_per_mm=c.estimator.stiffness_n_per_mm,
+                location_estimate_mm=c.estimator.location_mm if c.estimator.ready else nan,
+                ilc_correction_mm=c.ilc.correction_mm,
+                stage_index=sup.stage,
+                in_contact=1.0 if c.in_contact else 0.0,
+                force_true_n=reading.force_true_n,
+                feed_position_mm=reading.feed_position_mm,
+                stiffness_true_n_per_mm=reading.stiffness_true_n_per_mm,
+                location_true_mm=reading.location_true_mm,
+                run_state=int(sup.state),
+                ilc_cycles=c.ilc.cycles,
+                time_ns=deadline,
+                lateness_ns=lateness,
+                overruns=overruns.total,
+                overrun_streak=overruns.streak,
+                fault=int(sup.fault),
+                force_sample=reading.force_sample,
+                run_id=sup.run_id,
+                run_active=1.0 if sup.run_active else 0.0,
             )
         )
         ticks += 1

@@ -36,6 +36,7 @@ from stagectl.daemon.events import (
     MOVE_OPS,
     STOP_IN_PLACE,
     Axis,
+    Event,
     EventKind,
     Fault,
     Op,
@@ -62,15 +63,6 @@ _BACKEND_FAULTS = {
 _BACKEND_FAULT_SET = frozenset(_BACKEND_FAULTS.values())
 
 AT_START_MM = 1e-4  # a run begins where the tool is if its command is this close to the start
-
-
-class Event(NamedTuple):
-    time_ns: int
-    kind: EventKind
-    code: int
-    stage: int
-    value: float
-    source: Source
 
 
 class TickOutput(NamedTuple):

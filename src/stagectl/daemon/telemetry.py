@@ -11,11 +11,13 @@ never reads a torn one.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 from multiprocessing import shared_memory
 from typing import NamedTuple
 
 import numpy as np
 
+from stagectl.daemon.events import Event
 from stagectl.hardware.interface import MAX_HEALTH_FIELDS
 from stagectl.recording.schema import STATE_NAMES
 
@@ -32,7 +34,46 @@ LOOP_FIELDS = (
 )
 ROW_FIELDS = STATE_NAMES + LOOP_FIELDS
 ROW = {name: i for i, name in enumerate(ROW_FIELDS)}
-EVENT_FIELDS = ("time_ns", "kind", "code", "stage", "value", "source")
+
+
+class TickRow(NamedTuple):
+    """One tick as the control process publishes it, built by keyword. Its fields are
+    ROW_FIELDS (the recorded State fields of recording/schema.py, then the loop's own):
+    checked below, so a field added there and not here fails at import, not in a log."""
+
+    t_s: float
+    force_n: float
+    force_desired_n: float
+    position_mm: float
+    position_command_mm: float
+    position_reference_mm: float
+    impedance_offset_mm: float
+    stiffness_estimate_n_per_mm: float
+    location_estimate_mm: float
+    ilc_correction_mm: float
+    stage_index: float
+    in_contact: float
+    force_true_n: float
+    feed_position_mm: float
+    stiffness_true_n_per_mm: float
+    location_true_mm: float
+    run_state: float
+    ilc_cycles: float
+    time_ns: float
+    lateness_ns: float
+    overruns: float
+    overrun_streak: float
+    fault: float
+    force_sample: float
+    run_id: float
+    run_active: float
+
+
+if TickRow._fields != ROW_FIELDS:
+    raise RuntimeError(f"TickRow's fields differ from ROW_FIELDS: {TickRow._fields}")
+
+#: Columns of an event row: the supervisor's Event record, field for field.
+EVENT_FIELDS = Event._fields
 _HEADER = 8  # int64 slots: [0] rows written
 
 
@@ -123,6 +164,7 @@ class StatusBlock:
 
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
+        self._index = {name: i for i, name in enumerate(self.FIELDS)}
         self.n = len(self.FIELDS) + 4 * stages + self.HEALTH_SLOTS
         self.shm = shared_memory.SharedMemory(
             name=name, create=create, size=8 * self.n if create else 0
@@ -137,6 +179,21 @@ class StatusBlock:
 
     def field(self, name: str) -> float:
         return float(self.values[self.FIELDS.index(name)])
+
+    def put(self, **values: float) -> None:
+        """Set fields by name (a misspelt name is an error, not a silent slot)."""
+        for name, value in values.items():
+            self.values[self._index[name]] = value
+
+    def put_stage_table(self, table: Sequence[np.ndarray]) -> None:
+        """(4, stages): f_d, generator, ilc, feed velocity (stage_table's layout)."""
+        start = len(self.FIELDS)
+        self.values[start : start + 4 * self.stages] = np.asarray(table, dtype=float).ravel()
+
+    def put_health(self, names: Sequence[str], health: dict[str, float]) -> None:
+        """The backend's health values, in the order of its HEALTH_FIELDS."""
+        values = [health[name] for name in names[: self.HEALTH_SLOTS]]
+        self.values[self.health_offset : self.health_offset + len(values)] = values
 
     def stage_table(self) -> np.ndarray:
         """(4, stages): f_d, generator, ilc, feed velocity."""

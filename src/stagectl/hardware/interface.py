@@ -152,16 +152,15 @@ class Driver(ABC):
     @abstractmethod
     def status(self) -> DriverStatus: ...
 
-    #: Names of the numbers :meth:`health_values` returns; fixed per backend, at most
+    #: Names of the numbers :meth:`health` gives; fixed per backend, at most
     #: MAX_HEALTH_FIELDS, so the control process can publish them without encoding.
     HEALTH_FIELDS: tuple[str, ...] = ()
 
-    def health_values(self) -> tuple[float, ...]:
-        """The backend's health counters in HEALTH_FIELDS order (for the dashboard).
-
-        Called from the timed loop a few times a second: keep it to reading counters.
-        """
-        return ()
+    def health(self) -> dict[str, float]:
+        """The backend's health counters by name, one per HEALTH_FIELDS (for the
+        dashboard). Called from the timed loop a few times a second: reading counters
+        only."""
+        return {}
 
     def startup_report(self) -> list[str]:
         """Lines for the daemon to print once the backend is up (bus load, say)."""

@@ -241,14 +241,17 @@ class SimDriver(Driver):
         *(f"active_{kind}" for kind in INJECTION_KINDS),
     )
 
-    def health_values(self) -> tuple[float, ...]:
+    def health(self) -> dict[str, float]:
         now_s = self._sim_time_s()
-        return (
-            now_s,
-            float(self._drive_fault),
-            float(len(self._faults)),
-            *(0.0 if self._active(kind, now_s) is None else 1.0 for kind in INJECTION_KINDS),
-        )
+        return {
+            "sim_time_s": now_s,
+            "drive_fault_code": float(self._drive_fault),
+            "injections": float(len(self._faults)),
+            **{
+                f"active_{kind}": 0.0 if self._active(kind, now_s) is None else 1.0
+                for kind in INJECTION_KINDS
+            },
+        }
 
     def inject(self, kind: str, **params: float) -> None:
         now_s = self._sim_time_s()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from stagectl.core.controller import ControllerParams, ControllerState, controller_step
+from stagectl.core.run_state import RunState
 from stagectl.core.schedule import Schedule, stage_at, stage_settings
 from stagectl.jit import compile_loop
 from stagectl.recording.schema import STATE_NAMES
@@ -20,6 +21,30 @@ from stagectl.sim.stage import StageParams, StageState, stage_read, stage_step
 #: recorded State message's fields (recording/schema.py documents each).
 SIGNALS: tuple[str, ...] = STATE_NAMES
 COLUMN = {name: i for i, name in enumerate(SIGNALS)}
+# The kernel writes each column by its name's index: module constants, which numba
+# compiles in as numbers (a missing name is a KeyError at import).
+T_S = COLUMN["t_s"]
+FORCE_N = COLUMN["force_n"]
+FORCE_DESIRED_N = COLUMN["force_desired_n"]
+POSITION_MM = COLUMN["position_mm"]
+POSITION_COMMAND_MM = COLUMN["position_command_mm"]
+POSITION_REFERENCE_MM = COLUMN["position_reference_mm"]
+IMPEDANCE_OFFSET_MM = COLUMN["impedance_offset_mm"]
+STIFFNESS_ESTIMATE = COLUMN["stiffness_estimate_n_per_mm"]
+LOCATION_ESTIMATE = COLUMN["location_estimate_mm"]
+ILC_CORRECTION_MM = COLUMN["ilc_correction_mm"]
+STAGE_INDEX = COLUMN["stage_index"]
+IN_CONTACT = COLUMN["in_contact"]
+FORCE_TRUE_N = COLUMN["force_true_n"]
+FEED_POSITION_MM = COLUMN["feed_position_mm"]
+STIFFNESS_TRUE = COLUMN["stiffness_true_n_per_mm"]
+LOCATION_TRUE = COLUMN["location_true_mm"]
+RUN_STATE = COLUMN["run_state"]
+ILC_CYCLES = COLUMN["ilc_cycles"]
+if len(COLUMN) != 18:
+    raise RuntimeError("the State fields changed: write every one in _run_ticks")
+STATE_APPROACH = float(RunState.APPROACH)  # a headless run is controlling throughout
+STATE_IN_CONTACT = float(RunState.IN_CONTACT)
 
 
 def _run_ticks(
@@ -45,24 +70,25 @@ def _run_ticks(
         force, position = stage_read(sp, ss, ring, noise)
         cs = controller_step(cp, cs, ilc_memory, settings, force, position)
         row = out[i]
-        row[0] = t
-        row[1] = force
-        row[2] = cs.force_desired_n
-        row[3] = position
-        row[4] = cs.command_mm
-        row[5] = cs.reference_mm
-        row[6] = cs.impedance.offset_mm
-        row[7] = cs.estimator.stiffness_n_per_mm
-        row[8] = cs.estimator.location_mm if cs.estimator.ready else np.nan  # none before contact
-        row[9] = cs.ilc.correction_mm
-        row[10] = stage
-        row[11] = 1.0 if cs.in_contact else 0.0
-        row[12] = ss.contact_force_n
-        row[13] = ss.feed_mm
-        row[14] = ss.stiffness_n_per_mm
-        row[15] = ss.location_mm
-        row[16] = 3.0 if cs.in_contact else 2.0
-        row[17] = cs.ilc.cycles
+        row[T_S] = t
+        row[FORCE_N] = force
+        row[FORCE_DESIRED_N] = cs.force_desired_n
+        row[POSITION_MM] = position
+        row[POSITION_COMMAND_MM] = cs.command_mm
+        row[POSITION_REFERENCE_MM] = cs.reference_mm
+        row[IMPEDANCE_OFFSET_MM] = cs.impedance.offset_mm
+        row[STIFFNESS_ESTIMATE] = cs.estimator.stiffness_n_per_mm
+        # x̂_e does not exist before first contact
+        row[LOCATION_ESTIMATE] = cs.estimator.location_mm if cs.estimator.ready else np.nan
+        row[ILC_CORRECTION_MM] = cs.ilc.correction_mm
+        row[STAGE_INDEX] = stage
+        row[IN_CONTACT] = 1.0 if cs.in_contact else 0.0
+        row[FORCE_TRUE_N] = ss.contact_force_n
+        row[FEED_POSITION_MM] = ss.feed_mm
+        row[STIFFNESS_TRUE] = ss.stiffness_n_per_mm
+        row[LOCATION_TRUE] = ss.location_mm
+        row[RUN_STATE] = STATE_IN_CONTACT if cs.in_contact else STATE_APPROACH
+        row[ILC_CYCLES] = cs.ilc.cycles
         ss = stage_step(
             sp, ss, ring, cs.command_mm, sched.feed_velocity_mm_per_s[stage], t + period
         )

@@ -377,29 +377,29 @@ class CanDriver(Driver):
         fault = f"0x{self._fault_code:04X}" if self._fault_code else None
         return DriverStatus(self.backend, self.lifecycle.value, fault, health)
 
-    def health_values(self) -> tuple[float, ...]:
+    def health(self) -> dict[str, float]:
         if self._network is None:
-            return ()
+            return {}
         m, s, now = self._monitor, self._sensor, time.monotonic_ns()
         last_hb = min(a.heartbeat_ns for a in self._axes)
-        return (
-            100.0 * self.load.fraction,
-            float(m.state),
-            float(m.tx_errors),
-            float(m.rx_errors),
-            float(m.error_frames),
-            float(m.unknown_frames),
-            float(s.missing),
-            float(self._z.statusword),
-            float(self._x.statusword),
-            float(sum(a.emcy_count for a in self._axes)),
-            float(max(a.emcy_code for a in self._axes)),
-            (now - last_hb) / 1e6 if last_hb else -1.0,
-            float(s.samples),
-            float(s.stale),
-            float(s.malformed),
-            float(sum(a.malformed for a in self._axes)),
-        )
+        return {
+            "bus_load_pct": 100.0 * self.load.fraction,
+            "bus_state": float(m.state),
+            "tx_errors": float(m.tx_errors),
+            "rx_errors": float(m.rx_errors),
+            "error_frames": float(m.error_frames),
+            "unknown_frames": float(m.unknown_frames),
+            "sensor_missing": float(s.missing),
+            "z_statusword": float(self._z.statusword),
+            "x_statusword": float(self._x.statusword),
+            "emcy_count": float(sum(a.emcy_count for a in self._axes)),
+            "last_emcy_code": float(max(a.emcy_code for a in self._axes)),
+            "heartbeat_age_ms": (now - last_hb) / 1e6 if last_hb else -1.0,
+            "sensor_samples": float(s.samples),
+            "sensor_stale": float(s.stale),
+            "sensor_malformed": float(s.malformed),
+            "pdo_malformed": float(sum(a.malformed for a in self._axes)),
+        }
 
     def inject(self, kind: str, **params: float) -> None:
         if self._companion is None:
