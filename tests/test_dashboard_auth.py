@@ -22,6 +22,7 @@ from browser_support import launch_chromium
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.web.dashboard.viser_compat import update_callbacks
 from stagectl.web.server import live_dashboard
 
 TOKEN = "auth-test-token-0123456789"
@@ -29,8 +30,8 @@ TOKEN = "auth-test-token-0123456789"
 
 def _click(handle: Any, client: Any) -> None:
     """What viser runs when a client says it clicked (or ticked) ``handle``."""
-    for cb in handle._impl.update_cb:
-        cb(GuiEvent(client=client, client_id=client.client_id, target=handle))
+    for cb in update_callbacks(handle):
+        cb(GuiEvent(client=client, client_id=client.client_id, target=handle))  # type: ignore[operator]
 
 
 def _state(rt: DaemonRuntime, want: str, timeout_s: float = 10.0) -> str:

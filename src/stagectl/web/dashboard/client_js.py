@@ -1,8 +1,7 @@
 """Scripts the dashboard runs in a browser, and the one way it sends them.
 
-viser has no API for it; its own client loads plotly.js through a
-``RunJavascriptMessage`` queued on a client's connection, and this is the
-one place that reaches into viser for it. The scripts live in the repository's
+viser has no API for it; its own client loads plotly.js through a message
+queued on a client's connection, which viser_compat.py borrows. The scripts live in the repository's
 ``web/`` folder; ``assets`` here links to it, so that they are package data
 and a wheel carries them.
 """
@@ -14,7 +13,8 @@ import logging
 from pathlib import Path
 
 import viser
-from viser import _messages as viser_messages
+
+from stagectl.web.dashboard.viser_compat import run_javascript
 
 WEB = Path(__file__).parent / "assets"
 log = logging.getLogger("stagectl.dashboard")
@@ -33,4 +33,4 @@ def script(name: str) -> str | None:
 
 def run_js(client: viser.ClientHandle, source: str) -> None:
     """Run ``source`` in this client's browser, the way viser itself sends plotly.js."""
-    client.gui._websock_interface.queue_message(viser_messages.RunJavascriptMessage(source=source))
+    run_javascript(client, source)

@@ -32,6 +32,7 @@ from stagectl.web.dashboard.drawing import HEIGHT_PX, WIDTH_PX
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
 from stagectl.web.dashboard.scene import StageScene
+from stagectl.web.dashboard.viser_compat import TESTPOINTS, wire_id
 
 VIEW_3D: Final = "3D (WebGL)"
 VIEW_DRAWING: Final = "drawing"
@@ -57,7 +58,7 @@ _PANEL_CHROME_PX = 64  # the panel's title bar and the drawing's caption
 #: changes it), reached through the store viser's client exposes for its tests.
 SOFTWARE_DPR = 0.5
 _SET_DPR_JS = (
-    "const t = window.__viserTestpoints;"
+    f"const t = {TESTPOINTS};"
     " if (t && t.devSettings && t.devSettings.set) t.devSettings.set({fixedDpr: %s});"
 )
 
@@ -105,8 +106,7 @@ class ClientView:
         self._report.on_update(self._on_report)
         source = script(PROBE)
         if source is not None:
-            uuid = self._report._impl.uuid  # viser's wire id of the hidden input
-            run_js(client, source.replace(_UUID_SLOT, uuid))
+            run_js(client, source.replace(_UUID_SLOT, wire_id(self._report)))
         for name in (SOFTWARE_NOTICE, CHART_GUARD):
             source = script(name)
             if source is not None:
