@@ -113,3 +113,15 @@ def test_a_drive_that_cannot_watch_the_host_is_refused_unless_the_config_says_so
         driver.configure()  # brought up: the drive simply does not watch
     finally:
         driver.close()
+
+
+def test_every_backend_is_described_once_and_its_parts_load() -> None:
+    """config/backends.py names each backend's driver and preflight by import path."""
+    import importlib
+
+    from stagectl.config.backends import BACKENDS
+
+    for backend in BACKENDS.values():
+        for where in filter(None, (backend.driver, backend.preflight)):
+            module, _, name = where.partition(":")
+            assert callable(getattr(importlib.import_module(module), name)), where

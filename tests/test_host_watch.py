@@ -20,6 +20,7 @@ import httpx
 from can_support import DRIVERS, can_demo
 from conftest import write_toml
 from daemon_process import Daemon
+from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
 
 EMCY_Z = p.EMCY_BASE + 1
@@ -67,7 +68,7 @@ def test_killing_the_host_quick_stops_the_drive_within_its_consumer_time(
             d.proc.kill()
         watching.clear()
         listener.join(2)
-    lost = [(t, m) for t, m in emcys if int.from_bytes(m[:2], "little") == p.EMCY_HEARTBEAT]
+    lost = [(t, m) for t, m in emcys if int.from_bytes(m[:2], "little") == fc.EMCY_HEARTBEAT]
     assert lost, f"no heartbeat EMCY from the drive; EMCYs seen: {emcys}"
     after_ms = (lost[0][0] - killed) * 1000
     assert after_ms <= consumer_ms + 100, after_ms  # within its consumer time (+ transport)

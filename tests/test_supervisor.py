@@ -172,8 +172,7 @@ def test_pause_freezes_the_stage_clock_and_the_feed() -> None:
     paused = trace.state == RunState.PAUSED
     assert paused.sum() == 1000
     assert np.all(trace.stage[paused] == 2)
-    x = trace.driver.status()  # still alive
-    assert x.lifecycle == "active"
+    assert trace.driver.lifecycle.value == "active"  # still up
     assert abs(np.mean(trace.force_n[paused][200:]) - 20.0) < 0.5  # force held while paused
 
 

@@ -15,13 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from stagectl.config.backends import software_stage
 from stagectl.config.build import FieldError, plate_stiffness_n_per_mm
 from stagectl.config.schema import EnvironmentSection, RunConfig
-
-
-def simulated_plate(cfg: RunConfig) -> bool:
-    """The plate is the simulator's: the sim backend or the emulated CAN rig."""
-    return cfg.driver.backend == "sim" or (cfg.can is not None and cfg.can.emulator.enabled)
 
 
 def force_reason(force_desired_n: float, cfg: RunConfig) -> str | None:
@@ -102,7 +98,7 @@ def check_rules(cfg: RunConfig) -> None:
             "contact.approach_velocity_mm_per_s", "must not exceed safety.velocity_max_mm_per_s"
         )
     _check_estimator(cfg)
-    if simulated_plate(cfg):
+    if software_stage(cfg):  # the plate is the simulator's
         _check_simulated_rig(cfg)
 
 

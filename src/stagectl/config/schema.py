@@ -7,7 +7,7 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import Field, model_validator
 
-from stagectl.config.can_schema import CAN_INJECTION_KINDS, CanSection
+from stagectl.config.can_schema import CanSection
 from stagectl.config.strict import (
     NonNegative,
     NonNegativeSeconds,
@@ -372,8 +372,9 @@ class RunConfig(Strict):
 
     @model_validator(mode="after")
     def _hardware_never_autostarts(self) -> RunConfig:
-        emulated = self.can is not None and self.can.emulator.enabled
-        if self.daemon.autostart and self.driver.backend != "sim" and not emulated:
+        from stagectl.config.backends import software_stage
+
+        if self.daemon.autostart and not software_stage(self):
             raise ValueError(
                 "daemon.autostart: only allowed on the simulator or the emulated CAN rig:"
                 " a hardware config never starts motion without an operator command"
@@ -381,9 +382,15 @@ class RunConfig(Strict):
         return self
 
     @model_validator(mode="after")
-    def _can_needs_its_section(self) -> RunConfig:
-        if self.driver.backend == "can" and self.can is None:
-            raise ValueError('can: missing: driver.backend = "can" needs a [can] section')
+    def _backend_needs_its_section(self) -> RunConfig:
+        from stagectl.config.backends import backend_of
+
+        section = backend_of(self).section
+        if getattr(self, section, None) is None:
+            raise ValueError(
+                f"{section}: missing: driver.backend = {self.driver.backend!r} needs a"
+                f" [{section}] section"
+            )
         return self
 
     @property
@@ -391,10 +398,10 @@ class RunConfig(Strict):
         return sum(s.duration_s for s in self.stages)
 
 
-def injection_kinds(cfg: RunConfig) -> tuple[str, ...]:
-    """Faults the configured backend can inject: the simulator's, the emulated rig's, or none."""
-    if cfg.driver.backend == "sim":
-        return INJECTION_KINDS
-    if cfg.driver.backend == "can" and cfg.can is not None and cfg.can.emulator.enabled:
-        return CAN_INJECTION_KINDS
-    return ()
+def _check_backend_names() -> None:
+    from stagectl.config.backends import check_names
+
+    check_names(DriverSection.model_fields["backend"].annotation)
+
+
+_check_backend_names()

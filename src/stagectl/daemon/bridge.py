@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from stagectl.config.schema import RunConfig, injection_kinds
+from stagectl.config.backends import injection_kinds
+from stagectl.config.schema import RunConfig
 from stagectl.core.fault_help import FAULT_HELP, FaultHelp
 from stagectl.core.generators import GENERATOR_NAMES as GENERATOR_NAMES  # noqa: PLC0414 - for web/
 from stagectl.core.generators import GeneratorName

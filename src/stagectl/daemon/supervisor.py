@@ -52,7 +52,8 @@ from stagectl.daemon.motion import (
     MoveEnd,
     path,
 )
-from stagectl.hardware.interface import Homing, StageCommand, StageReading, fault_class
+from stagectl.hardware.fault_codes import fault_class
+from stagectl.hardware.interface import Homing, StageCommand, StageReading
 
 _BACKEND_FAULTS = {
     "drive": Fault.DRIVE_FAULT,

@@ -16,7 +16,7 @@ import contextlib
 import math
 from abc import ABC, abstractmethod
 from enum import Enum, IntEnum
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 
 class DriverError(Exception):
@@ -48,29 +48,12 @@ class StageReading(NamedTuple):
     force_sample: int  # sequence number of the sensor sample; must advance
     position_mm: float  # Z, measured
     feed_position_mm: float  # X, measured
-    drive_fault: int  # 0 = healthy; otherwise the backend's fault code (see status())
+    drive_fault: int  # 0 = healthy; otherwise a CiA 301 EMCY code (hardware/fault_codes.py)
     # Truth the simulator knows and hardware does not (NaN on hardware).
     force_true_n: float = math.nan
     stiffness_true_n_per_mm: float = math.nan
     location_true_mm: float = math.nan
     homing: int = Homing.HOMED
-
-
-#: EMCY error codes (CiA 301) a backend reports as ``drive_fault`` when the
-#: fault is the link's, not the drive's; every other non-zero code is the drive's.
-FAULT_CLASSES = {
-    0x8130: "heartbeat",  # life guard / heartbeat error
-    0x8250: "silent",  # PDO time-out: the drive sends nothing
-    0x8100: "bus",  # communication
-    0x8110: "bus",  # CAN overrun
-    0x8120: "bus",  # error passive
-    0x8140: "bus",  # bus-off
-}
-
-
-def fault_class(code: int) -> str:
-    """'heartbeat', 'silent', 'bus' or 'drive': which named fault a drive_fault code raises."""
-    return FAULT_CLASSES.get(code, "drive")
 
 
 class StageCommand(NamedTuple):
@@ -79,13 +62,6 @@ class StageCommand(NamedTuple):
 
 
 MAX_HEALTH_FIELDS = 16
-
-
-class DriverStatus(NamedTuple):
-    backend: str
-    lifecycle: str
-    fault: str | None  # the drive's own fault description, if any
-    health: dict[str, Any]  # backend-specific counters for the dashboard
 
 
 class Driver(ABC):
@@ -148,9 +124,6 @@ class Driver(ABC):
     @property
     def stopped(self) -> bool:
         return self._stopped
-
-    @abstractmethod
-    def status(self) -> DriverStatus: ...
 
     #: Names of the numbers :meth:`health` gives; fixed per backend, at most
     #: MAX_HEALTH_FIELDS, so the control process can publish them without encoding.

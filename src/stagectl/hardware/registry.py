@@ -1,23 +1,29 @@
 """Backends by name, imported only when chosen (as python-can's BACKENDS).
 
-A missing vendor library then fails only for the backend that needs it.
+What a backend is (its section, where its driver and preflight live, whether
+its stage is software, its injections) is config/backends.py's; this imports
+the one chosen, so a missing vendor library fails only for the backend that
+needs it.
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
+from stagectl.config.backends import BACKENDS
 from stagectl.hardware.interface import Driver, DriverError
 
 if TYPE_CHECKING:
     from stagectl.config.schema import RunConfig
     from stagectl.hardware.can.driver import Companion
 
-BACKENDS: dict[str, tuple[str, str]] = {
-    "sim": ("stagectl.hardware.sim", "SimDriver"),
-    "can": ("stagectl.hardware.registry", "create_can_driver"),
-}
+
+def _load(where: str) -> Callable[..., Any]:
+    module_name, _, name = where.partition(":")
+    found: Callable[..., Any] = getattr(importlib.import_module(module_name), name)
+    return found
 
 
 def preflight(cfg: RunConfig) -> None:
@@ -26,10 +32,9 @@ def preflight(cfg: RunConfig) -> None:
     For CAN: each EDS parses and holds what the backend needs, the DBC loads,
     the bus load fits. Run before anything starts, so bad input is one line.
     """
-    if cfg.driver.backend == "can":
-        from stagectl.hardware.can.driver import preflight as can_preflight
-
-        can_preflight(cfg)
+    where = BACKENDS[cfg.driver.backend].preflight
+    if where is not None:
+        _load(where)(cfg)
 
 
 def can_companion(cfg: RunConfig) -> Companion | None:
@@ -52,10 +57,8 @@ def create_can_driver(cfg: RunConfig) -> Driver:
 def create_driver(cfg: RunConfig) -> Driver:
     name = cfg.driver.backend
     try:
-        module_name, class_name = BACKENDS[name]
+        backend = BACKENDS[name]
     except KeyError:
         raise DriverError(f"unknown driver backend {name!r}; known: {sorted(BACKENDS)}") from None
-    module = importlib.import_module(module_name)
-    cls = getattr(module, class_name)
-    driver: Driver = cls(cfg)
+    driver: Driver = _load(backend.driver)(cfg)
     return driver

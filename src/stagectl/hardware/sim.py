@@ -21,15 +21,14 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
 
 import numpy as np
 
 from stagectl.config.build import sensor_noise, stage_params
 from stagectl.config.schema import INJECTION_KINDS, FaultInjection, RunConfig
+from stagectl.hardware.fault_codes import EMCY_POSITION_FEEDBACK
 from stagectl.hardware.interface import (
     Driver,
-    DriverStatus,
     Homing,
     StageCommand,
     StageReading,
@@ -38,7 +37,7 @@ from stagectl.sim.homing import HomingRun
 from stagectl.sim.rig import SimRig
 from stagectl.sim.stage import StageParams
 
-DRIVE_FAULT_INJECTED = 0x7300  # CiA 402 style: "sensor/position feedback" class
+DRIVE_FAULT_INJECTED = EMCY_POSITION_FEEDBACK  # as a drive would report its encoder
 
 
 def _with_stiffness_steps(p: StageParams, faults: list[FaultInjection]) -> StageParams:
@@ -221,18 +220,6 @@ class SimDriver(Driver):
     def _sim_time_s(self) -> float:
         """Run time the physics has reached (0 before the first read)."""
         return (self._last_ns - self._t0_ns) / 1e9 if self._t0_ns is not None else 0.0
-
-    def status(self) -> DriverStatus:
-        now_s = self._sim_time_s()
-        active = sorted({f.kind for f in self._faults if self._active(f.kind, now_s)})
-        health: dict[str, Any] = {
-            "sim_time_s": now_s,
-            "injected": [f.model_dump() for f in self._faults],
-            "active_faults": active,
-            "contact_force_n": float(self._rig.state.contact_force_n),
-        }
-        fault = f"injected drive fault 0x{self._drive_fault:04X}" if self._drive_fault else None
-        return DriverStatus(self.backend, self.lifecycle.value, fault, health)
 
     HEALTH_FIELDS = (
         "sim_time_s",

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import uvicorn
 
-from stagectl.config.schema import injection_kinds
+from stagectl.config.backends import injection_kinds
 from stagectl.config.secrets import configured_token, public_config
 from stagectl.config.web_schema import WILDCARD_HOSTS, is_loopback
 from stagectl.daemon.bridge import StageBridge

@@ -16,6 +16,7 @@ from collections.abc import Container
 import can
 
 from stagectl.config.can_schema import CanSection
+from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
 from stagectl.hardware.interface import DriverError
 
@@ -81,7 +82,7 @@ class BusMonitor(can.Listener):
     def fault_code(self) -> int:
         """An EMCY-style code for the supervisor, 0 while the bus is usable."""
         if self.state == BUS_OFF:
-            return p.EMCY_BUS_OFF
+            return fc.EMCY_BUS_OFF
         if self.state == BUS_PASSIVE:
-            return p.EMCY_ERROR_PASSIVE
+            return fc.EMCY_ERROR_PASSIVE
         return 0

@@ -26,6 +26,7 @@ import canopen
 from canopen.emcy import EmcyError
 
 from stagectl.config.can_schema import CanAxisSection
+from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
 from stagectl.hardware.can.pdo import map_pdos
 from stagectl.hardware.can.scaling import AxisScale
@@ -282,11 +283,11 @@ class Cia402Axis:
         self._silent_ticks = self._silent_ticks + 1 if self.tpdos == self._tpdos_seen else 0
         self._tpdos_seen = self.tpdos
         if self._silent_ticks >= self.pdo_timeout_ticks:
-            return p.EMCY_PDO_TIMEOUT
+            return fc.EMCY_PDO_TIMEOUT
         if self.heartbeat_ns and now_ns - self.heartbeat_ns > self.heartbeat_lost_ns:
-            return p.EMCY_HEARTBEAT
+            return fc.EMCY_HEARTBEAT
         if self.statusword & p.SW_FAULT or self.emcy_code:
-            return self.emcy_code or p.EMCY_DEVICE_GENERIC
+            return self.emcy_code or fc.EMCY_DEVICE_GENERIC
         return 0
 
     @property

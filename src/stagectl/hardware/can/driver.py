@@ -20,13 +20,13 @@ from __future__ import annotations
 import contextlib
 import time
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import canopen
 
 from stagectl.config.schema import RunConfig
 from stagectl.hardware.can import protocol as p
-from stagectl.hardware.can.bus import BUS_STATE_NAMES, BusMonitor, open_bus
+from stagectl.hardware.can.bus import BusMonitor, open_bus
 from stagectl.hardware.can.busload import BusLoad, Frame, bus_load
 from stagectl.hardware.can.cia402 import Cia402Axis
 from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
@@ -36,7 +36,6 @@ from stagectl.hardware.can.sensors import ForceSensor, load_dbc, make_sensor
 from stagectl.hardware.interface import (
     Driver,
     DriverError,
-    DriverStatus,
     Homing,
     StageCommand,
     StageReading,
@@ -358,25 +357,6 @@ class CanDriver(Driver):
         self._sensor.request()
 
     # -- status -----------------------------------------------------------------
-    def status(self) -> DriverStatus:
-        m = self._monitor if self._network is not None else None
-        health: dict[str, Any] = {
-            "bus_load": self.load.describe(),
-            "bus_state": BUS_STATE_NAMES[m.state] if m else "closed",
-            "drives": {
-                a.name: {
-                    "node_id": a.node.id,
-                    "state": p.state_name(a.statusword),
-                    "statusword": a.statusword,
-                    "emcy_count": a.emcy_count,
-                    "last_emcy_code": a.emcy_code,
-                }
-                for a in self._axes
-            },
-        }
-        fault = f"0x{self._fault_code:04X}" if self._fault_code else None
-        return DriverStatus(self.backend, self.lifecycle.value, fault, health)
-
     def health(self) -> dict[str, float]:
         if self._network is None:
             return {}

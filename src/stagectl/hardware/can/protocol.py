@@ -21,15 +21,7 @@ HEARTBEAT_BASE: Final = 0x700
 NMT_PRE_OPERATIONAL: Final = 127
 NMT_OPERATIONAL: Final = 5
 
-# EMCY error codes the host uses as the drive_fault code of a StageReading, so
-# the supervisor can name the fault (see stagectl.hardware.interface.fault_class).
-EMCY_HEARTBEAT: Final = 0x8130  # life guard or heartbeat error
-EMCY_BUS_OFF: Final = 0x8140  # (recovered from) bus off
-EMCY_ERROR_PASSIVE: Final = 0x8120  # CAN in error passive mode
-EMCY_PDO_TIMEOUT: Final = 0x8250  # (R)PDO timeout: here, no TPDO from the drive
-EMCY_DEVICE_GENERIC: Final = 0x1000
-EMCY_POSITION_FEEDBACK: Final = 0x7300
-EMCY_FOLLOWING_ERROR: Final = 0x8611
+# EMCY error codes are every backend's drive_fault codes: hardware/fault_codes.py.
 
 # -- CiA 402 ---------------------------------------------------------------
 CONTROLWORD: Final = 0x6040

@@ -23,6 +23,7 @@ from typing import Any
 
 import canopen
 
+from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
 from stagectl.hardware.can_emulator.node import EmulatedNode
 
@@ -96,7 +97,7 @@ class EmulatedDrive(EmulatedNode):
         if self.mode == p.MODE_HOMING:
             sw |= p.SW_HOMING_ATTAINED if self.homing_attained else 0
             sw |= 0 if self.homing_active else p.SW_TARGET_REACHED
-        if self.fault_code == p.EMCY_FOLLOWING_ERROR:
+        if self.fault_code == fc.EMCY_FOLLOWING_ERROR:
             sw |= p.SW_FOLLOWING_ERROR
         return sw
 
@@ -161,9 +162,9 @@ class EmulatedDrive(EmulatedNode):
         code = self.stored_or_none(p.ABORT_CONNECTION, 0) or 0
         code = code - (1 << 16) if code >= 1 << 15 else code  # INTEGER16
         if code == p.ABORT_CODES["fault"]:
-            self.fault(p.EMCY_HEARTBEAT)
+            self.fault(fc.EMCY_HEARTBEAT)
             return
-        self.node.emcy.send(p.EMCY_HEARTBEAT, 0x11)  # communication error (bit 4) + generic
+        self.node.emcy.send(fc.EMCY_HEARTBEAT, 0x11)  # communication error (bit 4) + generic
         if self.state not in _POWERED:
             return
         if code == p.ABORT_CODES["quick_stop"]:
@@ -197,7 +198,7 @@ class EmulatedDrive(EmulatedNode):
                 self.following_since_ns = now_ns
             elif now_ns - self.following_since_ns >= timeout_ms * 1_000_000:
                 self.following_since_ns = None
-                self.fault(p.EMCY_FOLLOWING_ERROR)
+                self.fault(fc.EMCY_FOLLOWING_ERROR)
                 return self.hold_counts
         else:
             self.following_since_ns = None

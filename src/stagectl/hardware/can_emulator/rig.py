@@ -27,6 +27,7 @@ import canopen
 from stagectl.config.build import sensor_noise, stage_params
 from stagectl.config.can_schema import FORCE_AXES, CanAxisSection, CanFaultInjection
 from stagectl.config.schema import RunConfig
+from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
 from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
@@ -207,7 +208,7 @@ class EmulatedRig:
                 drive.stop_heartbeat()
                 drive.silent = True
             elif f.kind == "drive_fault" and first:
-                drive.fault(int(f.value) or p.EMCY_POSITION_FEEDBACK)
+                drive.fault(int(f.value) or fc.EMCY_POSITION_FEEDBACK)
             elif f.kind in ("bus_off", "bus_error_passive") and first:
                 self._error_frame(f.kind == "bus_off")
             elif active and f.kind == "sensor_silent":
