@@ -140,7 +140,7 @@ def test_random_frames_on_the_bus_are_counted_and_change_nothing() -> None:
     run = run_can(can_demo(2.0, [{"kind": "random_frames", "at_s": 0.2, "value": 8}]), RATE_HZ)
     assert run.sup.fault is Fault.NONE, run.fault_events()
     assert run.health["unknown_frames"] > 100
-    assert run.health["pdo_malformed"] > 50  # wrong-size TPDOs and heartbeats: dropped
+    assert run.health["pdo_malformed"] > 50  # wrong-size TPDOs: dropped
     assert run.sup.state is RunState.IN_CONTACT
 
 

@@ -85,7 +85,8 @@ class Cia402Axis:
         # An absolute axis is homed from power-on; a cia402 one once homing.py says so.
         self.homed = section.homing.mode == "absolute"
         network.subscribe(self.tpdo_cob, self._on_tpdo)
-        network.subscribe(p.HEARTBEAT_BASE + section.node_id, self._on_heartbeat)
+        # canopen's RemoteNode already listens to the heartbeat: we take its callback
+        self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
         self.node.emcy.add_callback(self._on_emcy)
 
     # -- receive (notifier thread) ------------------------------------------
@@ -96,13 +97,10 @@ class Cia402Axis:
         self.statusword, self.position_counts = p.TPDO_LAYOUT.unpack(data)
         self.tpdos += 1
 
-    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if len(data) != 1:
-            self.malformed += 1
-            return
-        self.heartbeat_ns = time.monotonic_ns()
+    def _on_heartbeat(self, state: int) -> None:
+        self.heartbeat_ns = time.monotonic_ns()  # our clock, not the frame's timestamp
         self.heartbeats += 1
-        self.nmt_state = data[0] & 0x7F
+        self.nmt_state = state
 
     def _on_emcy(self, error: EmcyError) -> None:
         self.emcy_count += 1
@@ -198,15 +196,14 @@ class Cia402Axis:
             self.write(p.HEARTBEAT_CONSUMER, 1, 0, check=False)
 
     def _wait_heartbeat(self) -> None:
-        seen = self.heartbeats
-        deadline = time.monotonic() + max(self.bringup_timeout_s, 3 * self.heartbeat_lost_ns / 1e9)
-        while self.heartbeats == seen:
-            if time.monotonic() > deadline:
-                raise DriverError(
-                    f"drive {self.name} (node {self.node.id}): no heartbeat after setting 0x1017"
-                    f" to {self.section.heartbeat_ms} ms"
-                )
-            time.sleep(POLL_S)
+        timeout_s = max(self.bringup_timeout_s, 3 * self.heartbeat_lost_ns / 1e9)
+        try:
+            self.node.nmt.wait_for_heartbeat(timeout_s)
+        except canopen.nmt.NmtError:
+            raise DriverError(
+                f"drive {self.name} (node {self.node.id}): no heartbeat after setting 0x1017"
+                f" to {self.section.heartbeat_ms} ms"
+            ) from None
 
     def _wait_state(self, want: str, step: str) -> None:
         deadline = time.monotonic() + self.bringup_timeout_s
