@@ -201,3 +201,22 @@ def test_home_from_the_api_and_the_shell_before_a_run(unhomed) -> None:  # type:
     seen = {(e["kind"], e["name"]) for e in journal}
     assert ("operator", "home") in seen and ("state", "HOMING") in seen, seen
     assert ("rejected", "start") in seen  # the refusal before homing, on record
+
+
+def test_a_stage_switches_to_a_baseline_from_the_shell_and_the_api(api) -> None:  # type: ignore[no-untyped-def]
+    client, rt, base = api
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    r = run_cli("ctl", "--url", base, "generator", "2", "jung")
+    assert r.returncode == 0, r.stderr
+    # the API's path counts stages from 0, as its JSON's "index" does: this is stage 3
+    r = client.post("/api/stages/2/generator", headers=auth, json={"generator": "integral"})
+    assert r.status_code == 200
+    r = client.post("/api/stages/1/generator", headers=auth, json={"generator": "pid"})
+    assert r.status_code == 422  # not a generator: refused before the control process sees it
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        stages = client.get("/api/status").json()["stages"]
+        if [s["generator"] for s in stages[1:3]] == ["jung", "integral"]:
+            break
+        time.sleep(0.05)
+    assert [s["generator"] for s in stages[1:3]] == ["jung", "integral"]
