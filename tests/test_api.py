@@ -204,7 +204,7 @@ def test_home_from_the_api_and_the_shell_before_a_run(unhomed) -> None:  # type:
 
 
 def test_a_stage_switches_to_a_baseline_from_the_shell_and_the_api(api) -> None:  # type: ignore[no-untyped-def]
-    client, rt, base = api
+    client, _rt, base = api
     auth = {"Authorization": f"Bearer {TOKEN}"}
     r = run_cli("ctl", "--url", base, "generator", "2", "jung")
     assert r.returncode == 0, r.stderr
