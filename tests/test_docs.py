@@ -45,3 +45,30 @@ def test_the_report_keys_the_readme_names_are_the_reports(tmp_path: Path) -> Non
 def test_the_docs_the_readme_links_exist() -> None:
     for link in re.findall(r"\]\((docs/[a-z]+\.md)\)", README):
         assert (ROOT / link).is_file(), link
+
+
+def _layout_paths() -> set[str]:
+    """The .py files the README's Layout section lists, as paths under src/stagectl."""
+    section = README[README.index("## Layout") :]
+    block = section[section.index("```\n") + 4 : section.index("\n```", section.index("```\n") + 4)]
+    paths, stack = set(), []
+    for line in block.splitlines():
+        if not line.startswith("  ") or not line.strip():
+            continue  # the top line and the folders beside src/stagectl
+        depth = (len(line) - len(line.lstrip(" "))) // 2 - 1
+        name = line.split()[0]
+        stack[depth:] = [name]
+        if name.endswith(".py"):
+            paths.add("".join(stack))
+    return paths
+
+
+def test_the_readme_layout_lists_every_module_and_no_other() -> None:
+    src = ROOT / "src" / "stagectl"
+    actual = {
+        str(p.relative_to(src))
+        for p in src.rglob("*.py")
+        if p.name != "__init__.py" and "assets" not in p.parts
+    }
+    listed = _layout_paths()
+    assert sorted(actual - listed) == [] and sorted(listed - actual) == []
