@@ -1,0 +1,17 @@
+"""The simulated plate's tables: looked up by scalar code that gives numpy's numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from stagectl.sim.environment import interp
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@given(st.lists(st.tuples(finite, finite), min_size=1, max_size=8, unique_by=lambda p: p[0]), finite)
+def test_interp_is_numpys_for_one_point(points: list[tuple[float, float]], x: float) -> None:
+    xp, fp = (np.array(v) for v in zip(*sorted(points), strict=True))
+    assert interp(x, xp, fp) == np.interp(x, xp, fp)
