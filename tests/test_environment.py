@@ -11,7 +11,10 @@ from stagectl.sim.environment import interp
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 
 
-@given(st.lists(st.tuples(finite, finite), min_size=1, max_size=8, unique_by=lambda p: p[0]), finite)
+tables = st.lists(st.tuples(finite, finite), min_size=1, max_size=8, unique_by=lambda p: p[0])
+
+
+@given(tables, finite)
 def test_interp_is_numpys_for_one_point(points: list[tuple[float, float]], x: float) -> None:
     xp, fp = (np.array(v) for v in zip(*sorted(points), strict=True))
     assert interp(x, xp, fp) == np.interp(x, xp, fp)
