@@ -44,6 +44,19 @@ def jitable(func: F) -> F:
     return result
 
 
+def jitable_inline(func: F) -> F:
+    """:func:`jitable`, and inlined into its compiled callers (numba's IR inlining).
+
+    For the per-tick functions that take NamedTuples of arrays: at a call boundary
+    every array in the arguments is reference-counted up and down, atomically, and
+    a tick's calls cost it more that way than its arithmetic (see sim/stage.py).
+    """
+    if not HAVE_NUMBA:
+        return func
+    result: F = _register_jitable(inline="always")(func)
+    return result
+
+
 def compile_loop(func: F) -> F:
     """Compile a tick loop with numba, or return it unchanged when disabled.
 

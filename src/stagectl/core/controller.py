@@ -62,7 +62,7 @@ from stagectl.core.generators import (
 )
 from stagectl.core.ilc import IlcParams, IlcState, ilc_step, initial_ilc
 from stagectl.core.impedance import ImpedanceFilter, ImpedanceState, impedance_step
-from stagectl.jit import jitable
+from stagectl.jit import jitable, jitable_inline
 
 CONTACT_PAPER = 0
 CONTACT_GATED = 1
@@ -160,7 +160,7 @@ def ramp(value: float, target: float, step: float) -> float:
     return target
 
 
-@jitable
+@jitable_inline
 def controller_step(
     params: ControllerParams,
     state: ControllerState,

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from stagectl.jit import jitable
+from stagectl.jit import jitable, jitable_inline
 
 
 class Environment(NamedTuple):
@@ -48,7 +48,7 @@ def interp(x: float, xp: np.ndarray, fp: np.ndarray) -> float:
     return float(slope * (x - xp[j]) + fp[j])
 
 
-@jitable
+@jitable_inline
 def environment_at(env: Environment, time_s: float, feed_mm: float) -> tuple[float, float]:
     """(k_e, x_e) under the tool at ``time_s`` with the plate at feed position X."""
     if feed_mm < env.plate_x_min_mm or feed_mm > env.plate_x_max_mm:

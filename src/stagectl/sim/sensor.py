@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from stagectl.jit import jitable
+from stagectl.jit import jitable_inline
 
 
 class SensorParams(NamedTuple):
@@ -30,7 +30,7 @@ def force_ring(params: SensorParams) -> np.ndarray:
     return np.zeros(params.latency_substeps + params.period_substeps + 2)
 
 
-@jitable
+@jitable_inline
 def sensor_read(
     p: SensorParams, ring: np.ndarray, substep: int, noise: np.ndarray
 ) -> tuple[float, int]:
