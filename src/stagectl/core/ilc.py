@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from stagectl.jit import jitable
+from stagectl.jit import jitable_inline
 
 
 class IlcParams(NamedTuple):
@@ -102,7 +102,7 @@ def ilc_reset(memory: np.ndarray, state: IlcState) -> IlcState:
     return IlcState(state.tick, 0.0, state.fade_gain, 0.0, 0)
 
 
-@jitable
+@jitable_inline
 def ilc_step(
     params: IlcParams,
     state: IlcState,

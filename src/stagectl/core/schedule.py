@@ -7,7 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 from stagectl.core.controller import StageSettings
-from stagectl.jit import jitable
+from stagectl.jit import jitable_inline
 
 
 class Schedule(NamedTuple):
@@ -18,7 +18,7 @@ class Schedule(NamedTuple):
     feed_velocity_mm_per_s: np.ndarray
 
 
-@jitable
+@jitable_inline
 def stage_at(sched: Schedule, stage: int, tick: int) -> int:
     """Advance ``stage`` while ``tick`` is past its end; the last stage holds."""
     last = sched.end_tick.shape[0] - 1
@@ -27,6 +27,6 @@ def stage_at(sched: Schedule, stage: int, tick: int) -> int:
     return stage
 
 
-@jitable
+@jitable_inline
 def stage_settings(sched: Schedule, stage: int) -> StageSettings:
     return StageSettings(sched.force_desired_n[stage], sched.generator[stage], sched.ilc[stage])

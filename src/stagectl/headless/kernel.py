@@ -13,7 +13,7 @@ import numpy as np
 from stagectl.core.controller import ControllerParams, ControllerState, controller_step
 from stagectl.core.run_state import RunState
 from stagectl.core.schedule import Schedule, stage_at, stage_settings
-from stagectl.jit import compile_loop
+from stagectl.jit import compile_loop, jitable_inline
 from stagectl.recording.schema import STATE_NAMES
 from stagectl.sim.stage import StageParams, StageState, stage_read, stage_step
 
@@ -47,6 +47,33 @@ STATE_APPROACH = float(RunState.APPROACH)  # a headless run is controlling throu
 STATE_IN_CONTACT = float(RunState.IN_CONTACT)
 
 
+@jitable_inline
+def tick(
+    cp: ControllerParams,
+    cs: ControllerState,
+    ilc_memory: np.ndarray,
+    sp: StageParams,
+    ss: StageState,
+    ring: np.ndarray,
+    noise: np.ndarray,
+    sched: Schedule,
+    stage: int,
+    n: int,
+) -> tuple[ControllerState, StageState, int, float, float]:
+    """Control tick ``n`` of the closed loop, what a rig does between two SYNCs: the
+    stage of the schedule, the sensors read, the controller's update, and the stage
+    advanced one period with the new command. Returns the new states, the stage, and
+    what the controller saw (force, position). `stagectl sim` runs it tick by tick,
+    `stagectl tune` over many scenarios at once (scenarios.py): the same function."""
+    stage = stage_at(sched, stage, n)
+    settings = stage_settings(sched, stage)
+    force, position = stage_read(sp, ss, ring, noise)
+    cs = controller_step(cp, cs, ilc_memory, settings, force, position)
+    feed = sched.feed_velocity_mm_per_s[stage]
+    ss = stage_step(sp, ss, ring, cs.command_mm, feed, (n + 1) * sp.period_s)
+    return cs, ss, stage, force, position
+
+
 def _run_ticks(
     cp: ControllerParams,
     cs: ControllerState,
@@ -63,12 +90,10 @@ def _run_ticks(
 ) -> tuple[ControllerState, StageState, int]:
     period = sp.period_s
     for i in range(n):
-        tick = tick0 + i
-        stage = stage_at(sched, stage, tick)
-        settings = stage_settings(sched, stage)
-        t = tick * period
-        force, position = stage_read(sp, ss, ring, noise)
-        cs = controller_step(cp, cs, ilc_memory, settings, force, position)
+        t = (tick0 + i) * period
+        cs, ss, stage, force, position = tick(
+            cp, cs, ilc_memory, sp, ss, ring, noise, sched, stage, tick0 + i
+        )
         row = out[i]
         row[T_S] = t
         row[FORCE_N] = force
@@ -89,9 +114,6 @@ def _run_ticks(
         row[LOCATION_TRUE] = ss.location_mm
         row[RUN_STATE] = STATE_IN_CONTACT if cs.in_contact else STATE_APPROACH
         row[ILC_CYCLES] = cs.ilc.cycles
-        ss = stage_step(
-            sp, ss, ring, cs.command_mm, sched.feed_velocity_mm_per_s[stage], t + period
-        )
     return cs, ss, stage
 
 
