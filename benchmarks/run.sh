@@ -14,7 +14,7 @@ echo "== dashboard: sample-to-browser latency, loop lateness with 0/1/3 browsers
 "$py" benchmarks/dashboard_latency.py
 echo "== CAN path (ATI and CiA 404 sensors) vs sim path at 1 kHz and 500 Hz; frames through the stack"
 "$py" benchmarks/can_path.py --seconds "${CAN_SECONDS:-40}" --rounds "${CAN_ROUNDS:-3}"
-echo "== tune: vectorised sweep vs the single-scenario simulator, scenario-steps/s"
+echo "== tune: the sweep on the shared tick vs the old numpy sweep, scenario-steps/s"
 "$py" benchmarks/tune_sweep.py --rounds "${TUNE_ROUNDS:-3}"
 echo "== recording: size per hour and encoding cost against the previous format"
 "$py" benchmarks/recording_size.py --rounds "${RECORDING_ROUNDS:-5}"

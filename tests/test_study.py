@@ -1,4 +1,4 @@
-"""`stagectl compare` and `stagectl tune`, and the vectorised simulator under tune."""
+"""`stagectl compare` and `stagectl tune`, and the scenarios tune runs on the shared tick."""
 
 from __future__ import annotations
 
@@ -11,75 +11,85 @@ import pytest
 
 from conftest import CONFIGS, config_dict, run_cli, write_toml
 from stagectl.config import parse_config
-from stagectl.config.build import controller_params, servo_params
-from stagectl.headless.kernel import COLUMN
 from stagectl.headless.run import simulate
-from stagectl.study.batch import Common, Scenarios, run_batch
+from stagectl.headless.scenarios import run_scenarios, scenarios_of
+from stagectl.recording.reader import read_run
+from stagectl.report.metrics import run_metrics
 from stagectl.study.compare import METHOD_NAMES
 from stagectl.study.tune import pareto_front
 
 FIG6 = str(CONFIGS / "paper-fig6.toml")
 
 
-def _fig6_step() -> dict[str, object]:
+def _variant(**changes: object) -> dict[str, object]:
+    """paper-fig6 cut to two stages (3 s + 2 s) with a stiffness step between them."""
     data = config_dict("paper-fig6")
     data["environment"]["steps"] = [{"t_s": 3.0, "stiffness_n_per_mm": 2500}]
-    data["stages"] = [dict(data["stages"][0], duration_s=6.0)]
+    first = data["stages"][0]
+    data["stages"] = [dict(first, name="a", duration_s=3.0), dict(first, name="b", duration_s=2.0)]
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        if field:
+            data.setdefault(section, {})[field] = value
+        else:
+            data[section] = value
     return data
 
 
-def _scenarios(cfg_data: dict[str, object], ke: list[float], k0: list[float]) -> Scenarios:
-    cp = controller_params(parse_config(cfg_data))
-    n = len(ke)
-    imp = tuple(
-        np.full(n, getattr(cp.impedance, k)) for k in ("a11", "a12", "a21", "a22", "b1", "b2")
-    )
-    ad = cp.adaptive
-    full = lambda v: np.full(n, float(v))  # noqa: E731
-    return Scenarios(
-        np.array(ke),
-        full(0.1),
-        np.array(ke) * 2500 / 1500,
-        full(0.0),
-        full(ad.lambda1),
-        full(ad.lambda2),
-        full(ad.lambda3),
-        np.array(k0),
-        full(cp.ilc.q_alpha),
-        imp,  # type: ignore[arg-type]
-    )
+_FIRST = config_dict("paper-fig6")["stages"][0]
+
+#: One scenario per way the loop can go: every generator, every contact strategy,
+#: a saturated drive, sensor noise, a stiffness step (all of them), an unstable ILC.
+GRID = {
+    "adaptive+ilc": _variant(),
+    **{
+        name: _variant(stages=[dict(_FIRST, duration_s=5.0, generator=name, ilc=False)])
+        for name in ("fixed", "seraji", "jung", "integral")
+    },
+    "contact paper": _variant(contact={"strategy": "paper"}),
+    "contact gated": _variant(contact={"strategy": "gated"}),
+    "saturated drive": _variant(servo__force_limit_n=22.0),  # pushed past it at the step
+    "noise": _variant(sensor__noise_std_n=0.5),
+    "unstable ilc": _variant(ilc__gain_k0_mm_per_n=1e-3, ilc__allow_nonconvergent=True),
+}
 
 
-def _common(cfg_data: dict[str, object]) -> Common:
-    cfg = parse_config(cfg_data)
-    return Common(controller_params(cfg), servo_params(cfg), 0.001, 20.0, 0.09, 3.0, 6.0)
+@pytest.mark.parametrize("name", sorted(GRID))
+def test_a_scenario_gives_the_numbers_of_its_run(name: str, tmp_path: Path) -> None:
+    """tune's scenarios and `stagectl sim` + `stagectl report` are one tick and one set
+    of definitions: the same numbers, through the recording and without it."""
+    cfg = parse_config(GRID[name])
+    out = run_scenarios(scenarios_of([cfg], [cfg]), np.zeros(2, int), np.zeros(2, int))
+    simulate(cfg, tmp_path / "run.mcap")
+    report = run_metrics(read_run(tmp_path / "run.mcap"))
+    for k in (0, 1):  # two scenarios of one batch: the same (nothing shared between them)
+        assert out.ss_error_n[k] == max(s["ss_error_n"] for s in report["stages"])
+        assert out.contact_peak_n[k] == (report["contact_peak_n"] or np.nan) or (
+            report["contact_peak_n"] is None and np.isnan(out.contact_peak_n[k])
+        )
+        settling = report["stages"][-1]["settling_time_s"]
+        if settling is None:
+            assert out.settling_s[k] == np.inf
+        else:  # the recording's clock is on a 2^-20 s grid
+            assert out.settling_s[k] == pytest.approx(settling, abs=2e-6)
+        assert out.peak_force_n[k] == max(s["max_force_n"] for s in report["stages"])
+        assert out.contact_time_s[k] == pytest.approx(report["contact_time_s"], abs=2e-6)
 
 
-def test_the_vectorised_loop_matches_the_single_scenario_simulator() -> None:
-    data = _fig6_step()
-    s = simulate(parse_config(data), None, keep=True).signals
-    assert s is not None
-    f = s[:, COLUMN["force_true_n"]]
-    contact = int(np.nonzero(s[:, COLUMN["in_contact"]] > 0.5)[0][0])
-    out = run_batch(_scenarios(data, [1500.0], [7e-6]), _common(data))
-    assert out.contact_time_s[0] == pytest.approx(contact * 0.001, abs=1e-9)
-    assert out.contact_peak_n[0] == pytest.approx(float(f[contact:2999].max()), rel=1e-6)
-    assert out.peak_force_n[0] == pytest.approx(float(f.max()), rel=1e-6)
-    assert out.ss_error_n[0] == pytest.approx(float(np.mean(np.abs(20 - f[4800:]))), rel=0.01)
-    assert bool(out.finite[0]) and not bool(out.frozen[0])
-
-
-def test_scenarios_in_one_batch_do_not_interact() -> None:
-    data = _fig6_step()
-    ke, k0 = [1500.0, 4000.0, 2500.0], [7e-6, 2e-5, 1e-3]
-    together = run_batch(_scenarios(data, ke, k0), _common(data))
-    for i in range(3):
-        alone = run_batch(_scenarios(data, [ke[i]], [k0[i]]), _common(data))
-        assert together.ss_error_n[i] == alone.ss_error_n[0]
-        assert together.peak_force_n[i] == alone.peak_force_n[0]
-    # k0 = 1e-3 is past the ILC's limit: it oscillates where the others settle
-    assert together.ss_error_n[2] > 1.0
-    assert max(together.ss_error_n[:2]) < 0.05
+def test_the_grid_covers_what_it_says() -> None:
+    """The grid's scenarios really differ where their names say (a saturated drive
+    saturates, the unstable ILC oscillates, noise is seen)."""
+    results = {}
+    for name, data in GRID.items():
+        cfg = parse_config(data)
+        results[name] = run_scenarios(
+            scenarios_of([cfg], [cfg]), np.zeros(1, int), np.zeros(1, int)
+        )
+    assert results["unstable ilc"].ss_error_n[0] > 1.0 > results["adaptive+ilc"].ss_error_n[0]
+    assert results["noise"].ss_error_n[0] > 10 * results["adaptive+ilc"].ss_error_n[0]
+    saturated, free = results["saturated drive"], results["adaptive+ilc"]
+    assert saturated.settling_s[0] < free.settling_s[0]  # clipped: it cannot overshoot as far
+    assert saturated.peak_force_n[0] < free.peak_force_n[0]
 
 
 def test_pareto_front_by_hand() -> None:
@@ -167,10 +177,9 @@ def test_tune_finds_the_stable_region_both_ways_and_writes_a_usable_snippet(tmp_
     assert Path(summary["heatmap"]).stat().st_size > 10_000
     assert "M/s" in proc.stdout and "stable region" in proc.stdout
     # each Pareto setting's worst environment is a run config that `stagectl sim` repeats,
-    # and the numbers tune.json gives for it are that run's, as `stagectl report` reads it
-    for n, i in enumerate(
-        sorted(summary["pareto"], key=lambda i: rows[i]["screened"]["ss_error_n"]), 1
-    ):
+    # and the ss error tune.json gives for it is that run's, as `stagectl report` reads it
+    pareto = sorted(summary["pareto"], key=lambda i: rows[i]["ss_error_n"])
+    for n, i in enumerate(pareto, 1):
         row = rows[i]
         case = tmp_path / "t" / f"worst-{n}.toml"
         assert row["worst_case"]["config"] == case.name
@@ -182,9 +191,8 @@ def test_tune_finds_the_stable_region_both_ways_and_writes_a_usable_snippet(tmp_
         assert run_cli("sim", str(case), "--out", str(run), "--quiet").returncode == 0
         report = json.loads(run_cli("report", str(run), "--json").stdout)
         ss = max(stage["ss_error_n"] for stage in report["stages"])
-        assert ss == pytest.approx(row["ss_error_n"], rel=1e-9)
-        assert report["contact_peak_n"] == pytest.approx(row["contact_peak_n"], rel=1e-9)
-        assert set(row["screened"]) >= {"ss_error_n", "overshoot_pct", "settling_s"}
+        assert ss == row["ss_error_n"] == row["worst_case"]["run_ss_error_n"]
+    assert "the same ss error as the sweep" in proc.stdout
 
 
 def test_tune_rejects_a_bad_sweep_spec_with_the_field(tmp_path: Path) -> None:

@@ -57,6 +57,11 @@ class IlcState(NamedTuple):
     cycles: int  # completed learning cycles
 
 
+def q_filter_alpha(q_cutoff_hz: float, period_s: float) -> float:
+    """The Q-filter's pole for a cut-off: exp(−2π f_c T); 0 (no filter) at or below 0 Hz."""
+    return 0.0 if q_cutoff_hz <= 0 else math.exp(-2.0 * math.pi * q_cutoff_hz * period_s)
+
+
 def design_ilc(
     gain_mm_per_n: float,
     cycle_period_s: float,
@@ -74,7 +79,7 @@ def design_ilc(
         raise ValueError("ILC cycle period must be at least one sample")
     if not 0 <= lead <= n:
         raise ValueError("ILC lead must be between 0 and one cycle")
-    alpha = 0.0 if q_cutoff_hz <= 0 else math.exp(-2.0 * math.pi * q_cutoff_hz * period_s)
+    alpha = q_filter_alpha(q_cutoff_hz, period_s)
     fade = 1.0 if fade_s <= 0 else min(1.0, period_s / fade_s)
     return IlcParams(
         float(gain_mm_per_n),

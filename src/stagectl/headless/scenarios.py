@@ -25,18 +25,29 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
 
-from stagectl.core.controller import ControllerParams, ControllerState
+from stagectl.config.build import (
+    controller_params,
+    first_settings,
+    schedule,
+    sensor_noise,
+    stage_params,
+)
+from stagectl.config.schema import RunConfig
+from stagectl.core.controller import ControllerParams, ControllerState, initial_controller
 from stagectl.core.schedule import Schedule
 from stagectl.headless.kernel import tick
 from stagectl.jit import compile_loop
 from stagectl.recording.schema import N_GRID
 from stagectl.report.metrics import SETTLING_BAND, STEADY_FRACTION
-from stagectl.sim.stage import StageParams, StageState
+from stagectl.sim.stage import StageParams, StageState, stage_at_rest
+
+PER_N_GRID = 1.0 / N_GRID
 
 #: Columns of the per-scenario results the compiled loop fills.
 RESULT_FIELDS = (
@@ -63,6 +74,7 @@ class Outcome(NamedTuple):
     contact_time_s: np.ndarray
     finite: np.ndarray  # bool
     frozen: np.ndarray  # bool: the estimator left its bounds
+    wall_s: float  # how long the scenarios ran (the compile before it not counted)
 
 
 def _run_one(
@@ -73,6 +85,7 @@ def _run_one(
     sched: Schedule,
     noise: np.ndarray,
     row: np.ndarray,
+    ticks: int = -1,
 ) -> None:
     """One scenario to the schedule's end; its results into ``row`` (RESULT_FIELDS).
 
@@ -82,7 +95,7 @@ def _run_one(
     """
     ends = sched.end_tick
     stages = ends.shape[0]
-    total = int(ends[stages - 1])
+    total = int(ends[stages - 1]) if ticks < 0 else min(ticks, int(ends[stages - 1]))
     period = sp.period_s
     ring = np.zeros(sp.sensor.latency_substeps + sp.sensor.period_substeps + 2)
     memory = np.zeros((2, cp.ilc.cycle_samples))
@@ -95,19 +108,18 @@ def _run_one(
     peak_max = 0.0
     begin = 0  # the current stage's settling count starts here
     last_outside = -1
-    finite = True
     # the stage's figures, set again where a stage begins (not computed every tick)
     start, end = 0, int(ends[0])
     tail_from = start + math.floor((end - start) * (1.0 - STEADY_FRACTION))
     f_d = sched.force_desired_n[0]
     for n in range(total):
         before = stage
-        cs, ss, stage, measured, position = tick(
+        cs, ss, stage, measured, _position = tick(
             cp, cs, memory, sp, ss, ring, noise, sched, stage, n
         )
         # judged as the recording holds it (on its grid), so that these numbers are
         # the report's numbers of the same run, to the last bit of the mean
-        force = np.round(measured / N_GRID) * N_GRID
+        force = np.round(measured * PER_N_GRID) * N_GRID  # a power of 2: exact either way
         if stage != before:  # a stage ended at the previous tick
             ss_worst = max(ss_worst, tail_sum / (end - tail_from))
             tail_sum, begin, last_outside = 0.0, n, -1
@@ -125,7 +137,6 @@ def _run_one(
         if error > SETTLING_BAND * f_d:
             last_outside = n
         peak_max = max(peak_max, force)
-        finite = finite and math.isfinite(force) and math.isfinite(position)
     tail = end - tail_from
     row[_SS] = max(ss_worst, tail_sum / tail)
     row[_PEAK] = peak
@@ -138,28 +149,54 @@ def _run_one(
         row[_SETTLE] = (last_outside + 1 - begin) * period
     row[_MAX_F] = peak_max
     row[_CONTACT_T] = contact * period if contact >= 0 else math.nan
-    row[_FINITE] = 1.0 if finite and math.isfinite(cs.command_mm) else 0.0
+    # a non-finite number stays in the states that carry it, to the end
+    finite = math.isfinite(ss.z.position_mm) and math.isfinite(ss.contact_force_n)
+    finite = finite and math.isfinite(cs.command_mm) and math.isfinite(peak_max)
+    row[_FINITE] = 1.0 if finite else 0.0
     row[_FROZEN] = 1.0 if cs.estimator.frozen else 0.0
 
 
 run_one = compile_loop(_run_one)
 
 
+class Scenarios(NamedTuple):
+    """Controllers (one per setting) and stages (one per environment), each from a
+    run config exactly as `stagectl sim` builds them, and what they share."""
+
+    controllers: list[ControllerParams]
+    controller_starts: list[ControllerState]
+    stages: list[StageParams]
+    stage_starts: list[StageState]
+    schedule: Schedule
+    noise: np.ndarray
+
+
+def scenarios_of(settings: list[RunConfig], environments: list[RunConfig]) -> Scenarios:
+    """The controller of each config in ``settings`` (their gains), the stage of each
+    in ``environments`` (their plate and sensor); the schedule, start and noise seed
+    are the first setting's, which all of them share."""
+    controllers = [controller_params(c) for c in settings]
+    pairs = zip(controllers, settings, strict=True)
+    starts = [initial_controller(cp, first_settings(c)) for cp, c in pairs]
+    stages = [stage_params(c) for c in environments]
+    base = settings[0]
+    at_rest = [stage_at_rest(sp, base.run.start_position_mm) for sp in stages]
+    return Scenarios(controllers, starts, stages, at_rest, schedule(base), sensor_noise(base))
+
+
 def run_scenarios(
-    controllers: list[ControllerParams],
-    controller_starts: list[ControllerState],
-    stages: list[StageParams],
-    stage_starts: list[StageState],
-    setting_of: np.ndarray,
-    environment_of: np.ndarray,
-    sched: Schedule,
-    noise: np.ndarray,
-    threads: int = 1,
+    sc: Scenarios, setting_of: np.ndarray, environment_of: np.ndarray, threads: int = 1
 ) -> Outcome:
     """Scenario k is controller ``setting_of[k]`` on stage ``environment_of[k]``; all
     share the schedule and the noise stream (the base config's seed)."""
+    controllers, controller_starts = sc.controllers, sc.controller_starts
+    stages, stage_starts, sched, noise = sc.stages, sc.stage_starts, sc.schedule, sc.noise
     n = setting_of.shape[0]
     out = np.full((n, len(RESULT_FIELDS)), np.nan)
+    if n:  # compiled (or loaded from the cache) here, by one tick, not inside the clock
+        first = (controllers[0], controller_starts[0], stages[0], stage_starts[0])
+        run_one(*first, sched, noise, np.empty(len(RESULT_FIELDS)), 1)
+    started = time.perf_counter()
 
     def run(first: int, last: int) -> None:
         for k in range(first, last):  # a call costs microseconds; a scenario, milliseconds
@@ -190,4 +227,5 @@ def run_scenarios(
         out[:, _CONTACT_T],
         out[:, _FINITE] > 0.5,
         out[:, _FROZEN] > 0.5,
+        time.perf_counter() - started,
     )

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from stagectl.jit import jitable_inline
-from stagectl.sim.environment import Environment, environment_at
+from stagectl.sim.environment import Environment, contact_force_n, environment_at
 from stagectl.sim.sensor import SensorParams, sensor_read
 from stagectl.sim.servo import AxisState, ServoParams, axis_at_rest, servo_substep
 
@@ -74,9 +74,10 @@ def stage_step(
     substep = st.substep
     size = ring.shape[0]
     slot = substep % size  # then counted along: one division a period, not one a substep
+    force = contact_force_n(stiffness, location, z.position_mm)  # the plate of this period
     for j in range(n):
         goal = start + (target_mm - start) * (j + 1) / n
-        z, force = servo_substep(p.servo, z, goal, stiffness, location)
+        z, force = servo_substep(p.servo, z, goal, stiffness, location, force)
         substep += 1
         slot = slot + 1 if slot + 1 < size else 0
         ring[slot] = force

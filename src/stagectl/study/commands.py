@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -132,12 +131,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     rows = result.rows
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(args.config, "rb") as fh:
-        base = tomllib.load(fh)  # the user's own file, edited per worst case
     started = time.perf_counter()
-    ordered = write_worst_cases(
-        base, rows, result.pareto, result.environments, spec, cfg.run.name, out, args.threads
-    )
+    ordered = write_worst_cases(cfg, spec, result, out)
     n_eq16 = sum(r["stable_eq16"] for r in rows)
     n_sim = sum(r["stable_sim"] for r in rows)
     both = sum(r["stable_eq16"] and r["stable_sim"] for r in rows)
@@ -150,9 +145,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         f"stable region: {n_eq16} by eq 16, {n_sim} by simulation, {both} by both"
         f" (of {len(rows)}; {sum(not r['gamma_positive_definite'] for r in rows)} fail eq 21)"
     )
+    agree = all(rows[i]["worst_case"]["run_ss_error_n"] == rows[i]["ss_error_n"] for i in ordered)
     console.print(
-        f"worst cases: {len(ordered)} Pareto settings × {len(result.environments)} environments"
-        f" run in full in {time.perf_counter() - started:.1f} s: {out}/worst-<n>.toml"
+        f"worst cases: {out}/worst-<n>.toml for the {len(ordered)} Pareto settings, each run"
+        f" once as `stagectl sim` runs it ({time.perf_counter() - started:.1f} s):"
+        f" {'the same ss error as the sweep' if agree else 'WARNING: not the sweep ss error'}"
     )
     table = Table(
         title="Pareto-best settings: the worst environment of each, as `stagectl sim` runs it"

@@ -19,18 +19,17 @@ objective to [0, 1] over the Pareto set.
 
 from __future__ import annotations
 
-import math
-import time
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from stagectl.config import RunConfig
-from stagectl.config.build import controller_params, servo_model, servo_params
+from stagectl.config.build import servo_model
+from stagectl.config.schema import StiffnessStep
 from stagectl.core.convergence import ilc_margin
 from stagectl.core.generators import check_gain_matrix
-from stagectl.core.impedance import design_impedance
-from stagectl.study.batch import Common, Outcome, Scenarios, run_batch
+from stagectl.core.ilc import q_filter_alpha
+from stagectl.headless.scenarios import Outcome, Scenarios, run_scenarios, scenarios_of
 from stagectl.study.sweep import Environment, Setting, SweepSpec, environments, settings
 
 OBJECTIVES = ("ss_error_n", "overshoot_pct", "settling_s")
@@ -48,10 +47,6 @@ class SweepResult(NamedTuple):
     scenario_stable: np.ndarray  # bool [simulated setting, environment]
 
 
-def _q_alpha(cutoff_hz: float, period_s: float) -> float:
-    return 0.0 if cutoff_hz <= 0 else math.exp(-2.0 * math.pi * cutoff_hz * period_s)
-
-
 def _gamma_ok(s: Setting) -> bool:
     try:
         check_gain_matrix(s.lambda1, s.lambda2, s.lambda3)
@@ -60,59 +55,106 @@ def _gamma_ok(s: Setting) -> bool:
     return True
 
 
-def build_scenarios(
-    cfg: RunConfig, spec: SweepSpec, runnable: list[Setting], envs: list[Environment]
-) -> Scenarios:
-    """All (setting, environment) pairs as arrays, setting-major."""
-    period = 1.0 / cfg.run.rate_hz
-    ne = len(envs)
-
-    def rep(values: list[float]) -> np.ndarray:  # one value per setting, for each environment
-        return np.repeat(np.asarray(values, dtype=float), ne)
-
-    def tile(values: list[float]) -> np.ndarray:  # the environments, for each setting
-        return np.tile(np.asarray(values, dtype=float), len(runnable))
-
-    filters = {}
-    for s in runnable:
-        key = (s.mass_n_s2_per_mm, s.damping_n_s_per_mm, s.stiffness_n_per_mm)
-        if key not in filters:
-            filters[key] = design_impedance(*key, period)
-    coeffs = np.array(
-        [
-            filters[(s.mass_n_s2_per_mm, s.damping_n_s_per_mm, s.stiffness_n_per_mm)]
-            for s in runnable
-        ]
-    )
-    imp = tuple(np.repeat(coeffs[:, i], ne) for i in range(6))
-    ke = tile([e.stiffness_n_per_mm for e in envs])
-    return Scenarios(
-        ke,
-        tile([e.location_mm for e in envs]),
-        ke * spec.environments.step_factor,
-        tile([e.noise_std_n for e in envs]),
-        rep([s.lambda1 for s in runnable]),
-        rep([s.lambda2 for s in runnable]),
-        rep([s.lambda3 for s in runnable]),
-        rep([s.k0_mm_per_n for s in runnable]),
-        rep([_q_alpha(s.q_cutoff_hz, period) for s in runnable]),
-        imp,  # type: ignore[arg-type]
-    )
-
-
-def common_for(cfg: RunConfig, spec: SweepSpec) -> Common:
-    if cfg.servo.ideal:
-        raise ValueError("tune models the drive loop: servo.ideal must be false")
+def scenario_config(cfg: RunConfig, spec: SweepSpec) -> RunConfig:
+    """The base config as the sweep runs it: the sweep's duration, split at the
+    stiffness step into two stages of the base's first stage (so the report's per
+    stage metrics are the objectives: the steady state before and after the step,
+    the contact peak before it, the settling after it)."""
     e = spec.environments
-    return Common(
-        controller_params(cfg),
-        servo_params(cfg),
-        1.0 / cfg.run.rate_hz,
-        cfg.stages[0].force_desired_n,
-        cfg.run.start_position_mm,
-        e.step_time_s if e.step_factor != 1.0 else math.inf,
-        e.duration_s,
+    first = cfg.stages[0]
+    stepped = e.step_factor != 1.0 and 0.0 < e.step_time_s < e.duration_s
+    lengths = [e.step_time_s, e.duration_s - e.step_time_s] if stepped else [e.duration_s]
+    names = ["before-step", "after-step"] if stepped else ["worst-case"]
+    stages = [
+        first.model_copy(update={"name": name, "duration_s": length})
+        for name, length in zip(names, lengths, strict=True)
+    ]
+    return cfg.model_copy(update={"stages": stages})
+
+
+def setting_config(base: RunConfig, s: Setting) -> RunConfig:
+    """``base`` with one setting's gains (what worst.case_data writes into a file)."""
+    return base.model_copy(
+        update={
+            "impedance": base.impedance.model_copy(
+                update={
+                    "mass_n_s2_per_mm": s.mass_n_s2_per_mm,
+                    "damping_n_s_per_mm": s.damping_n_s_per_mm,
+                    "stiffness_n_per_mm": s.stiffness_n_per_mm,
+                }
+            ),
+            "generator": base.generator.model_copy(
+                update={
+                    "adaptive": base.generator.adaptive.model_copy(
+                        update={"lambda1": s.lambda1, "lambda2": s.lambda2, "lambda3": s.lambda3}
+                    )
+                }
+            ),
+            "ilc": base.ilc.model_copy(
+                update={"gain_k0_mm_per_n": s.k0_mm_per_n, "q_cutoff_hz": s.q_cutoff_hz}
+            ),
+        }
     )
+
+
+def environment_config(base: RunConfig, spec: SweepSpec, env: Environment) -> RunConfig:
+    """``base`` on one environment: its plate, its stiffness step, its sensor noise."""
+    e = spec.environments
+    steps = (
+        [
+            StiffnessStep(
+                t_s=e.step_time_s, stiffness_n_per_mm=env.stiffness_n_per_mm * e.step_factor
+            )
+        ]
+        if e.step_factor != 1.0
+        else []
+    )
+    plate = base.environment.model_copy(
+        update={
+            "stiffness_n_per_mm": env.stiffness_n_per_mm,
+            "location_mm": env.location_mm,
+            "steps": steps,
+        }
+    )
+    sensor = base.sensor.model_copy(update={"noise_std_n": env.noise_std_n})
+    return base.model_copy(update={"environment": plate, "sensor": sensor})
+
+
+class Prepared(NamedTuple):
+    """A sweep's scenarios, ready for run_scenarios (the benchmark runs them too)."""
+
+    grid: list[Setting]
+    runnable: list[Setting]  # the grid without the settings eq 21 rejects
+    environments: list[Environment]
+    base: RunConfig  # the scenario every setting and environment varies
+    scenarios: Scenarios
+    setting_of: np.ndarray  # scenario k: runnable setting setting_of[k] ...
+    environment_of: np.ndarray  # ... on environment environment_of[k] (setting-major)
+
+
+def prepare(cfg: RunConfig, spec: SweepSpec) -> Prepared:
+    grid = settings(spec, cfg)
+    envs = environments(spec, cfg)
+    runnable = [s for s in grid if _gamma_ok(s)]
+    base = scenario_config(cfg, spec)
+    sc = scenarios_of(
+        [setting_config(base, s) for s in runnable],
+        [environment_config(base, spec, env) for env in envs],
+    )
+    ne = len(envs)
+    return Prepared(
+        grid,
+        runnable,
+        envs,
+        base,
+        sc,
+        np.repeat(np.arange(len(runnable)), ne),
+        np.tile(np.arange(ne), len(runnable)),
+    )
+
+
+def run_prepared(p: Prepared, threads: int = 1) -> Outcome:
+    return run_scenarios(p.scenarios, p.setting_of, p.environment_of, threads)
 
 
 def pareto_front(points: np.ndarray) -> list[int]:
@@ -126,8 +168,11 @@ def pareto_front(points: np.ndarray) -> list[int]:
 
 
 def _worst(out: Outcome, index: slice, f_d: float) -> dict[str, float]:
+    """The worst of a setting's environments, objective by objective; and which
+    environment had the largest ss error (the one worst-<n>.toml runs)."""
     peak = out.contact_peak_n[index]
     return {
+        "worst_environment": int(np.argmax(out.ss_error_n[index])),
         "ss_error_n": float(np.max(out.ss_error_n[index])),
         "overshoot_pct": float(max(0.0, (np.max(peak) - f_d) / f_d * 100.0)),
         "contact_peak_n": float(np.max(peak)),
@@ -136,33 +181,14 @@ def _worst(out: Outcome, index: slice, f_d: float) -> dict[str, float]:
     }
 
 
-class Prepared(NamedTuple):
-    """A sweep's scenarios, ready for run_batch (the benchmark runs them too)."""
-
-    grid: list[Setting]
-    runnable: list[Setting]  # the grid without the settings eq 21 rejects
-    environments: list[Environment]
-    scenarios: Scenarios
-    common: Common
-
-
-def prepare(cfg: RunConfig, spec: SweepSpec) -> Prepared:
-    grid = settings(spec, cfg)
-    envs = environments(spec, cfg)
-    runnable = [s for s in grid if _gamma_ok(s)]
-    return Prepared(
-        grid, runnable, envs, build_scenarios(cfg, spec, runnable, envs), common_for(cfg, spec)
-    )
-
-
 def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
-    grid, runnable, envs, sc, common = prepare(cfg, spec)
-    started = time.perf_counter()
-    out = run_batch(sc, common, seed=cfg.run.seed, threads=threads)
-    wall = time.perf_counter() - started
-    steps = sc.stiffness_n_per_mm.shape[0] * round(common.duration_s / common.period_s)
-    f_d = common.force_desired_n
-    period = common.period_s
+    prepared = prepare(cfg, spec)
+    grid, runnable, envs = prepared.grid, prepared.runnable, prepared.environments
+    out = run_prepared(prepared, threads)
+    wall = out.wall_s
+    steps = prepared.setting_of.shape[0] * int(prepared.scenarios.schedule.end_tick[-1])
+    f_d = prepared.base.stages[0].force_desired_n
+    period = 1.0 / cfg.run.rate_hz
     k_range = (min(e.stiffness_n_per_mm for e in envs), max(e.stiffness_n_per_mm for e in envs))
     k_range = (k_range[0], k_range[1] * max(1.0, spec.environments.step_factor))
     stable_each = (
@@ -192,7 +218,7 @@ def sweep(cfg: RunConfig, spec: SweepSpec, threads: int = 1) -> SweepResult:
                 s.k0_mm_per_n,
                 1,
                 cfg.ilc.lead_s,
-                _q_alpha(s.q_cutoff_hz, period),
+                q_filter_alpha(s.q_cutoff_hz, period),
                 period,
                 cfg.sensor.latency_s,
                 k_range,

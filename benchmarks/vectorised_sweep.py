@@ -1,4 +1,11 @@
-"""The paper's closed loop (adaptive x_r + ILC) vectorised over many scenarios at once.
+"""The benchmark's baseline: the closed loop vectorised over scenarios in numpy.
+
+This is what `stagectl tune` ran before it ran the very tick `stagectl sim`
+runs (headless/scenarios.py); it is kept here, outside the package, only so
+that benchmarks/tune_sweep.py measures the one against the other in the same
+run. It is a second implementation of the physics, which is why it is not in
+src/ any more (it had drifted: it clipped the drive force before subtracting
+the damping, the core after). As it was:
 
 ``stagectl tune`` needs thousands of runs; the single-scenario kernel
 (headless/kernel.py) runs one. This module advances N scenarios together:
@@ -31,8 +38,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stagectl.config import RunConfig
+from stagectl.config.build import controller_params, servo_params
 from stagectl.core.controller import CONTACT_APPROACH, CONTACT_PAPER, ControllerParams
+from stagectl.core.impedance import design_impedance
 from stagectl.sim.servo import ServoParams
+from stagectl.study.sweep import Environment, Setting, SweepSpec
 
 Array = np.ndarray
 
@@ -337,3 +348,65 @@ def run_batch(
                 )
             )
     return Outcome(*(np.concatenate(col) for col in zip(*outs, strict=True)))
+
+
+# -- how tune built its scenarios for this loop (from stagectl/study/tune.py) --
+
+
+def _q_alpha(cutoff_hz: float, period_s: float) -> float:
+    return 0.0 if cutoff_hz <= 0 else math.exp(-2.0 * math.pi * cutoff_hz * period_s)
+
+
+def build_scenarios(
+    cfg: RunConfig, spec: SweepSpec, runnable: list[Setting], envs: list[Environment]
+) -> Scenarios:
+    """All (setting, environment) pairs as arrays, setting-major."""
+    period = 1.0 / cfg.run.rate_hz
+    ne = len(envs)
+
+    def rep(values: list[float]) -> np.ndarray:  # one value per setting, for each environment
+        return np.repeat(np.asarray(values, dtype=float), ne)
+
+    def tile(values: list[float]) -> np.ndarray:  # the environments, for each setting
+        return np.tile(np.asarray(values, dtype=float), len(runnable))
+
+    filters = {}
+    for s in runnable:
+        key = (s.mass_n_s2_per_mm, s.damping_n_s_per_mm, s.stiffness_n_per_mm)
+        if key not in filters:
+            filters[key] = design_impedance(*key, period)
+    coeffs = np.array(
+        [
+            filters[(s.mass_n_s2_per_mm, s.damping_n_s_per_mm, s.stiffness_n_per_mm)]
+            for s in runnable
+        ]
+    )
+    imp = tuple(np.repeat(coeffs[:, i], ne) for i in range(6))
+    ke = tile([e.stiffness_n_per_mm for e in envs])
+    return Scenarios(
+        ke,
+        tile([e.location_mm for e in envs]),
+        ke * spec.environments.step_factor,
+        tile([e.noise_std_n for e in envs]),
+        rep([s.lambda1 for s in runnable]),
+        rep([s.lambda2 for s in runnable]),
+        rep([s.lambda3 for s in runnable]),
+        rep([s.k0_mm_per_n for s in runnable]),
+        rep([_q_alpha(s.q_cutoff_hz, period) for s in runnable]),
+        imp,  # type: ignore[arg-type]
+    )
+
+
+def common_for(cfg: RunConfig, spec: SweepSpec) -> Common:
+    if cfg.servo.ideal:
+        raise ValueError("tune models the drive loop: servo.ideal must be false")
+    e = spec.environments
+    return Common(
+        controller_params(cfg),
+        servo_params(cfg),
+        1.0 / cfg.run.rate_hz,
+        cfg.stages[0].force_desired_n,
+        cfg.run.start_position_mm,
+        e.step_time_s if e.step_factor != 1.0 else math.inf,
+        e.duration_s,
+    )
