@@ -7,6 +7,7 @@ import multiprocessing as mp
 import numpy as np
 import pytest
 
+from conftest import config_dict
 from stage_support import demo
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
@@ -152,3 +153,14 @@ def test_realtime_setup_warns_instead_of_failing() -> None:
         gc.enable()
         ctypes.CDLL(None).munlockall()  # this is the test process, not a control process
     assert setup.cpu is None and any("cpu 999" in w for w in setup.warnings)
+
+
+def test_each_backends_health_names_every_value_it_gives() -> None:
+    """A backend's health is a dict by name; its HEALTH_FIELDS are its keys, in order."""
+    from stagectl.hardware.sim import SimDriver
+
+    driver = SimDriver(parse_config(config_dict("sim")))
+    driver.configure()
+    driver.activate()
+    assert tuple(driver.health()) == SimDriver.HEALTH_FIELDS
+    driver.close()

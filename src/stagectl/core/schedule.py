@@ -13,7 +13,7 @@ from stagectl.jit import jitable_inline
 class Schedule(NamedTuple):
     end_tick: np.ndarray  # int64, exclusive end of each stage
     force_desired_n: np.ndarray
-    generator: np.ndarray  # int64: GENERATOR_FIXED | GENERATOR_ADAPTIVE
+    generator: np.ndarray  # int64: an index into GENERATOR_NAMES (fixed, adaptive, the baselines)
     ilc: np.ndarray  # bool
     feed_velocity_mm_per_s: np.ndarray
 

@@ -90,7 +90,7 @@ ATI_ACTIVE_CALIBRATION: Final = 0x6
 ATI_COUNTS: Final = 0x7  # counts per force (u32), counts per torque (u32)
 ATI_UNITS: Final = 0x8
 ATI_FIRMWARE: Final = 0xF
-ATI_DBC_BASE: Final = 0x20  # the base id drivers/ati-canoem.dbc is written for
+ATI_DBC_BASE: Final = 0x20  # the base id drivers/sensors/ati-canoem.dbc is written for
 ATI_STATUS_ANY_ERROR: Final = 1 << 15
 
 

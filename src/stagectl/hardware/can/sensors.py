@@ -11,7 +11,7 @@ advances only with a fresh, complete, well-formed sample younger than
 leaves the number where it was, so the supervisor's watchdog sees a missing
 sample, counts it and stops the stage if it lasts.
 
-ATI Net CANOEM (drivers/ati-canoem.dbc, decoded with cantools): each tick the
+ATI Net CANOEM (drivers/sensors/ati-canoem.dbc, decoded with cantools): each tick the
 host requests the gauges (opcode 0x0) right after SYNC; the reply is two
 frames. At start-up it reads the calibration matrix (0x2, row by row) and the
 counts per force/torque (0x7) unless the config gives them, and tares by

@@ -4,7 +4,7 @@ It answers the host's requests as the real interface board does (ATI
 9610-05-1030): opcode 0x0 gets two frames with the six strain gauges, 0x2
 the calibration matrix row by row, 0x7 the counts per force and torque, 0xF
 the firmware version. Replies are big-endian and built here with ``struct``;
-the host decodes them with cantools from drivers/ati-canoem.dbc, so a
+the host decodes them with cantools from drivers/sensors/ati-canoem.dbc, so a
 disagreement between the DBC and the protocol shows up as wrong forces.
 
 The gauges come from the physics: the force vector has the contact force on
