@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: at least 1")
+    return value
+
+
 def add_parsers(sub: Any) -> None:
     from stagectl.study.compare import METHOD_NAMES
 
@@ -105,7 +113,12 @@ def add_parsers(sub: Any) -> None:
         "--sweep", help="sweep spec (TOML, see study/sweep.py); default: around the config"
     )
     tune.add_argument("--out", default="tune", help="folder for tune.json, tuned.toml and the PNGs")
-    tune.add_argument("--threads", type=int, default=1, help="chunks run at once (default 1)")
+    tune.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=os.cpu_count() or 1,
+        help="scenarios run at once (default: one per core)",
+    )
     tune.add_argument("--show", type=int, default=15, help="Pareto rows to print")
     tune.set_defaults(func=cmd_tune)
 
