@@ -121,7 +121,8 @@ def _run_one(
         # the report's numbers of the same run, to the last bit of the mean
         force = np.round(measured * PER_N_GRID) * N_GRID  # a power of 2: exact either way
         if stage != before:  # a stage ended at the previous tick
-            ss_worst = max(ss_worst, tail_sum / (end - tail_from))
+            if end > tail_from:  # a stage too short for one tick has no steady state
+                ss_worst = max(ss_worst, tail_sum / (end - tail_from))
             tail_sum, begin, last_outside = 0.0, n, -1
             start, end = int(ends[stage - 1]), int(ends[stage])
             tail_from = start + math.floor((end - start) * (1.0 - STEADY_FRACTION))
@@ -137,8 +138,7 @@ def _run_one(
         if error > SETTLING_BAND * f_d:
             last_outside = n
         peak_max = max(peak_max, force)
-    tail = end - tail_from
-    row[_SS] = max(ss_worst, tail_sum / tail)
+    row[_SS] = max(ss_worst, tail_sum / (end - tail_from)) if end > tail_from else ss_worst
     row[_PEAK] = peak
     row[_PEAK_STAGE] = contact_stage
     if last_outside == total - 1:
