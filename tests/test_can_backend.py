@@ -87,7 +87,12 @@ def test_a_recipe_runs_through_the_can_path() -> None:
 
 
 def _faulted(kind: str, expect: Fault, **fault: float | str) -> CanRun:
-    run = run_can(can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}]), int(1.4 * RATE_HZ))
+    data = can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}])
+    if not kind.startswith("sensor"):
+        # A link fault is the subject: on a loaded machine the emulator's loopback can
+        # hold a sensor sample back past the 50 ms default and fault first (seen in CI)
+        data["safety"]["sensor_timeout_ticks"] = 100
+    run = run_can(data, int(1.4 * RATE_HZ))
     assert run.sup.fault is expect, (run.sup.fault, run.fault_events())
     assert run.sup.state is RunState.FAULT
     assert run.fault_events()[0] is expect  # the event the recorder writes
@@ -186,8 +191,11 @@ def test_the_recipe_gives_the_sim_backends_forces_over_can() -> None:
     can_means, sim_means = _stage_means(over_can, 4), _stage_means(on_sim, 4)
     print("per-stage mean force, CAN / sim:", can_means, sim_means)
     # Stage 1 is still approaching f_d after 2 s; the bus's one cycle of delay shows
-    # there as ~1 %. The full-length run agrees to 0.01 N (see the note).
-    np.testing.assert_allclose(can_means, sim_means, rtol=0.015)
+    # there as ~1 %, and up to 1.8 % when a loaded machine delays the loopback's
+    # samples (seen in CI). The stages in contact agree to 1.5 %; the full-length run
+    # to 0.01 N.
+    np.testing.assert_allclose(can_means[:1], sim_means[:1], rtol=0.03)
+    np.testing.assert_allclose(can_means[1:], sim_means[1:], rtol=0.015)
 
 
 def test_a_silent_drive_stops_the_stage_within_the_pdo_timeout() -> None:
