@@ -22,6 +22,7 @@ import pytest
 
 from conftest import ROOT, config_dict, short, write_toml
 from stagectl.config import parse_config
+from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
 from stagectl.daemon.loop import Shutdown, run_loop
@@ -83,30 +84,57 @@ class CanRun(NamedTuple):
         return [Fault(int(e[2])) for e in self.events if int(e[1]) == EventKind.FAULT]
 
 
-def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
-    """Bring the rig up, run the recipe for ``ticks``, and go down the shutdown path."""
-    cfg = parse_config(data)
-    ring = Ring(None, ticks + 16, len(ROW_FIELDS), create=True)
-    events = Ring(None, 4096, len(EVENT_FIELDS), create=True)
-    status = StatusBlock(None, len(cfg.stages), create=True)
-    driver = create_driver(cfg)
-    shutdown = Shutdown(driver)
-    recv, _send = mp.Pipe(duplex=False)
-    try:
-        driver.configure()
-        driver.activate()
-        sup = Supervisor(cfg)
-        sup.submit(Command(Op.START, Source.CLI))
-        run_loop(cfg, driver, sup, ring, events, status, recv, None, max_ticks=ticks)
-        health = driver.health()
-        assert tuple(health) == driver.HEALTH_FIELDS  # one value per named field, in order
-        rig = getattr(driver, "_companion", None)
-        snap = rig.snapshot() if rig is not None else None
-        states = {"z": snap["z"]["state"], "x": snap["x"]["state"]} if snap else {}
-        rows, ev = ring.read(0).rows, events.read(0).rows
-    finally:
-        shutdown()
-        for shm in (ring, events, status):
+class LoopRig:
+    """The real timed loop on the rig in ``data``, run in chunks of ticks with commands
+    between them; close() goes down the shutdown path and frees the shared memory."""
+
+    def __init__(self, data: dict[str, Any], capacity: int = 64) -> None:
+        self.cfg = cfg = parse_config(data)
+        self.ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
+        self.events = Ring(None, 4096, len(EVENT_FIELDS), create=True)
+        self.status = StatusBlock(None, len(cfg.stages), create=True)
+        self.driver: Driver = create_driver(cfg)
+        self.shutdown = Shutdown(self.driver)
+        self.recv, self._send = mp.Pipe(duplex=False)
+        try:
+            self.driver.configure()
+            self.driver.activate()
+        except BaseException:
+            self.close()
+            raise
+        self.sup = Supervisor(cfg)
+
+    def run(self, ticks: int) -> None:
+        args = (self.ring, self.events, self.status, self.recv, None)
+        run_loop(self.cfg, self.driver, self.sup, *args, max_ticks=ticks)
+
+    def until(self, state: RunState, seconds: float) -> None:
+        """Tenths of a second of loop until the supervisor is in ``state``."""
+        for _ in range(round(seconds * 10)):
+            self.run(round(self.cfg.run.rate_hz / 10))
+            if self.sup.state is state:
+                return
+
+    def close(self) -> None:
+        self.shutdown()
+        for shm in (self.ring, self.events, self.status):
             shm.close()
             shm.unlink()
-    return CanRun(sup, driver, rows, ev, health, states)
+
+
+def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
+    """Bring the rig up, run the recipe for ``ticks``, and go down the shutdown path."""
+    rig = LoopRig(data, capacity=ticks + 16)
+    try:
+        rig.sup.submit(Command(Op.START, Source.CLI))
+        rig.run(ticks)
+        driver = rig.driver
+        health = driver.health()
+        assert tuple(health) == driver.HEALTH_FIELDS  # one value per named field, in order
+        companion = getattr(driver, "_companion", None)
+        snap = companion.snapshot() if companion is not None else None
+        states = {"z": snap["z"]["state"], "x": snap["x"]["state"]} if snap else {}
+        rows, ev = rig.ring.read(0).rows, rig.events.read(0).rows
+    finally:
+        rig.close()
+    return CanRun(rig.sup, driver, rows, ev, health, states)

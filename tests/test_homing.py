@@ -7,23 +7,21 @@ the real loop, canopen and the emulated drives in their own process.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
-from can_support import can_demo
+from can_support import LoopRig, can_demo
 from conftest import config_dict, short
 from stagectl.config import parse_config
 from stagectl.config.schema import RunConfig
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
-from stagectl.daemon.loop import Shutdown, apply_output, run_loop
+from stagectl.daemon.loop import apply_output
 from stagectl.daemon.supervisor import Supervisor
-from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
-from stagectl.hardware.interface import Driver, DriverError, Homing, StageReading
+from stagectl.hardware.interface import DriverError, Homing, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.hardware.sim import SimDriver
 
@@ -182,39 +180,6 @@ def can_homing(**z_homing: Any) -> dict[str, Any]:
     }
     data["can"]["x"]["homing"] = {"mode": "cia402", "method": 35, "position_mm": 0.0}
     return data
-
-
-class LoopRig:
-    """The real timed loop in chunks of ticks, commands between them."""
-
-    def __init__(self, data: dict[str, Any]) -> None:
-        self.cfg = cfg = parse_config(data)
-        self.ring = Ring(None, 64, len(ROW_FIELDS), create=True)
-        self.events = Ring(None, 4096, len(EVENT_FIELDS), create=True)
-        self.status = StatusBlock(None, len(cfg.stages), create=True)
-        self.driver: Driver = create_driver(cfg)
-        self.shutdown = Shutdown(self.driver)
-        self.recv, self.send = mp.Pipe(duplex=False)
-        self.driver.configure()
-        self.driver.activate()
-        self.sup = Supervisor(cfg)
-
-    def run(self, ticks: int) -> None:
-        cfg = self.cfg
-        args = (self.ring, self.events, self.status, self.recv, None)
-        run_loop(cfg, self.driver, self.sup, *args, max_ticks=ticks)
-
-    def until(self, state: RunState, seconds: float) -> None:
-        for _ in range(round(seconds * 10)):
-            self.run(round(self.cfg.run.rate_hz / 10))
-            if self.sup.state is state:
-                return
-
-    def close(self) -> None:
-        self.shutdown()
-        for shm in (self.ring, self.events, self.status):
-            shm.close()
-            shm.unlink()
 
 
 @pytest.fixture

@@ -64,9 +64,8 @@ def test_a_scenario_gives_the_numbers_of_its_run(name: str, tmp_path: Path) -> N
     report = run_metrics(read_run(tmp_path / "run.mcap"))
     for k in (0, 1):  # two scenarios of one batch: the same (nothing shared between them)
         assert out.ss_error_n[k] == max(s["ss_error_n"] for s in report["stages"])
-        assert out.contact_peak_n[k] == (report["contact_peak_n"] or np.nan) or (
-            report["contact_peak_n"] is None and np.isnan(out.contact_peak_n[k])
-        )
+        assert report["contact_peak_n"] is not None  # every grid scenario touches the plate
+        assert out.contact_peak_n[k] == report["contact_peak_n"]
         settling = report["stages"][-1]["settling_time_s"]
         if settling is None:
             assert out.settling_s[k] == np.inf

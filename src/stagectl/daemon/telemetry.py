@@ -187,8 +187,9 @@ class StatusBlock:
 
     def put_stage_table(self, table: Sequence[np.ndarray]) -> None:
         """(4, stages): f_d, generator, ilc, feed velocity (stage_table's layout)."""
-        start = len(self.FIELDS)
-        self.values[start : start + 4 * self.stages] = np.asarray(table, dtype=float).ravel()
+        start, n = len(self.FIELDS), self.stages
+        for row, values in enumerate(table):  # row by row: nothing allocated per tick
+            self.values[start + row * n : start + (row + 1) * n] = values
 
     def put_health(self, names: Sequence[str], health: dict[str, float]) -> None:
         """The backend's health values, in the order of its HEALTH_FIELDS."""
