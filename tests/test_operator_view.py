@@ -29,7 +29,7 @@ from browser_fixtures import (
     shot,
 )
 from browser_support import choose_view
-from stage_support import live_demo
+from stage_support import live_demo, on_the_plate
 from stagectl.web.dashboard.app import WORK_PANEL_PX
 
 FORCE_BLUE = (0x1F, 0x77, 0xB4)  # f's colour in the force chart
@@ -99,7 +99,19 @@ def _burn() -> None:
         pass
 
 
-def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, served: Served) -> None:
+@pytest.fixture
+def long_run(tmp_path: Path) -> Iterator[Served]:
+    """A run that outlasts three page loads on a machine with both CPUs busy (each
+    load can take 40 s there): a chart that stops because the run ended proves nothing."""
+    data = on_the_plate(live_demo(tmp_path / "runs", 150.0, autostart=True))
+    with serving(tmp_path, data) as s:
+        yield s
+
+
+def test_charts_draw_on_fresh_pages_with_both_cpus_busy(
+    chromium: Browser, long_run: Served
+) -> None:
+    served = long_run
     burners = [mp.get_context("fork").Process(target=_burn, daemon=True) for _ in range(2)]
     for b in burners:
         b.start()
@@ -113,6 +125,7 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, serve
             time.sleep(2.0)
             after = chart.screenshot()
             shot(page, f"charts-under-load-{load + 1}")
+            assert served.status()["run_active"], f"load {load + 1}: the run ended first"
             assert before != after, f"load {load + 1}: the force chart stood still"
             assert drawn_pixels(after, FORCE_BLUE) > 200, f"load {load + 1}: no force line"
             page.context.close()
