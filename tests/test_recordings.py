@@ -97,7 +97,8 @@ def test_recover_keeps_every_intact_chunk_past_the_damage(recorded: Path, tmp_pa
     proc = run_cli("recover", str(bad), "--out", str(fixed))
     assert proc.returncode == 0, proc.stderr
     assert len(proc.stdout.strip().splitlines()) == 1
-    assert "3 damaged chunk(s) skipped" in proc.stdout
+    assert "3 damaged chunk(s) skipped; missing: t = " in proc.stdout  # what it dropped
+    assert proc.stdout.count("(damaged chunk at byte ") == 3
     with open(recorded, "rb") as f:
         truth = {m.log_time: m.data for _, _, m in make_reader(f).iter_messages([STATE_TOPIC])}
     kept = 0
@@ -109,7 +110,9 @@ def test_recover_keeps_every_intact_chunk_past_the_damage(recorded: Path, tmp_pa
     assert kept >= len(truth) - 3 * 1000 - 10  # only the three damaged chunks are gone
     again = read_run(fixed)  # a valid file that still says what it lost
     assert not again.complete and not again.missing
-    assert again.problem == "recovered from bad.mcap, which had: 3 damaged chunk(s) skipped"
+    assert again.problem is not None
+    assert again.problem.startswith("recovered from bad.mcap, which had: 3 damaged chunk(s)")
+    assert again.problem.count("damaged chunk at byte") == 3  # the stretches stay on record
 
 
 def test_a_damaged_length_field_does_not_lose_the_rest(recorded: Path, tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ from typing import NamedTuple
 from stagectl import __version__
 from stagectl.recording.mcap_records import Channel, Schema
 from stagectl.recording.mcap_writer import McapWriter
+from stagectl.recording.reader import missing_stretches
 from stagectl.recording.scan import ChunkMessages, RecordingError, Verdict, scan
 from stagectl.recording.schema import STATE_TOPIC
 
@@ -25,11 +26,7 @@ class Recovered(NamedTuple):
     state_messages: int
     last_time_s: float  # log time of the last message, relative to the first
     verdict: Verdict
-
-    @property
-    def dropped(self) -> str | None:
-        """What the input lacked or lost, in one line (None: it was intact)."""
-        return self.verdict.problem()
+    dropped: str | None  # what the input lacked or lost, in one line (None: it was intact)
 
 
 class _Copy:
@@ -41,6 +38,7 @@ class _Copy:
         self.states = 0
         self.first: int | None = None
         self.last = 0
+        self.spans: list[tuple[int, int, int]] = []  # file offset, first and last log time
 
     def on_schema(self, schema: Schema) -> None:
         if schema.id not in self.schemas:
@@ -81,6 +79,17 @@ class _Copy:
                 self.states += times.shape[0]
         self.first = start if self.first is None else min(self.first, start)
         self.last = max(self.last, end)
+        self.spans.append((messages.offset, start, end))
+
+    def lost(self, verdict: Verdict) -> str | None:
+        """The verdict's problem, and each damaged chunk as the stretch of log time
+        (from the first message kept) that went with it, as the reader names it."""
+        found = verdict.problem()
+        if found is None or not verdict.damage:
+            return found
+        origin = self.first or 0
+        spans = [(o, (a - origin) / 1e9, (b - origin) / 1e9) for o, a, b in self.spans]
+        return f"{found}; missing: " + "; ".join(missing_stretches(verdict, spans))
 
 
 def recover(source: str | Path, target: str | Path) -> Recovered:
@@ -100,9 +109,9 @@ def recover(source: str | Path, target: str | Path) -> Recovered:
             out.close()
             dst.unlink(missing_ok=True)
             raise
-        dropped = verdict.problem()
+        dropped = copy.lost(verdict)
         if dropped is not None:  # the new file is intact; what it lacks stays on record
             writer.metadata("recovery", {"source": src.name, "dropped": dropped})
         writer.finish()
     span = 0.0 if copy.first is None else (copy.last - copy.first) / 1e9
-    return Recovered(copy.messages, copy.states, span, verdict)
+    return Recovered(copy.messages, copy.states, span, verdict, dropped)
