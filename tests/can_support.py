@@ -44,6 +44,11 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
     can["sensor"]["dbc"] = str(DRIVERS / "sensors" / "ati-canoem.dbc")
     can["emulator"]["faults"] = copy.deepcopy(faults or [])
     data["safety"]["overrun_streak_max"] = 1000  # these tests are about the bus, not stalls
+    # The emulator answers over a loopback WebSocket through Python threads in a second
+    # process; on a loaded 2-CPU machine it falls behind by up to ~130 ms now and then
+    # (seen: sample ages p99 128 ms, backlogs that drain), which a wire never does. The
+    # tests' sensor faults are permanent, so they still stop the run, 200 ms after.
+    data["safety"]["sensor_timeout_ticks"] = 100
     # An SDO answer normally takes a millisecond; this VM has stalled a test's process
     # past the 0.3 s default once under a loaded CI run (bring-up: "No SDO response").
     can["sdo_timeout_s"] = 2.0

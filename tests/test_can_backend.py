@@ -87,12 +87,7 @@ def test_a_recipe_runs_through_the_can_path() -> None:
 
 
 def _faulted(kind: str, expect: Fault, **fault: float | str) -> CanRun:
-    data = can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}])
-    if not kind.startswith("sensor"):
-        # A link fault is the subject: on a loaded machine the emulator's loopback can
-        # hold a sensor sample back past the 50 ms default and fault first (seen in CI)
-        data["safety"]["sensor_timeout_ticks"] = 100
-    run = run_can(data, int(1.4 * RATE_HZ))
+    run = run_can(can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}]), int(1.4 * RATE_HZ))
     assert run.sup.fault is expect, (run.sup.fault, run.fault_events())
     assert run.sup.state is RunState.FAULT
     assert run.fault_events()[0] is expect  # the event the recorder writes

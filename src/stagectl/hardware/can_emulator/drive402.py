@@ -83,10 +83,6 @@ class EmulatedDrive(EmulatedNode):
         elif index == p.TARGET_POSITION:
             self.target_counts = struct.unpack("<i", data)[0]
 
-    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if self.operational:
-            self._pending[can_id] = bytes(data)  # synchronous: applied at SYNC
-
     # -- the 402 state machine ---------------------------------------------
     @property
     def statusword(self) -> int:

@@ -48,8 +48,9 @@ class EmulatedForceNode(EmulatedNode):
     def on_sync(self) -> None:
         self.apply_rpdos()
         if self.malformed and self.operational:
-            for cob, _every, _entries in self._tpdos:
-                self.network.send_message(cob, b"\x01\x02\x03")  # 3 bytes for an INTEGER32
+            for m in self.tpdos:
+                if m.cob_id is not None:  # an enabled map always has one
+                    self.network.send_message(m.cob_id, b"\x01\x02\x03")  # 3 bytes for an INTEGER32
         elif self.late_s > 0:
             threading.Timer(self.late_s, self.transmit).start()
         else:

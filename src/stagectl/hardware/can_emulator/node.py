@@ -1,11 +1,13 @@
-"""An emulated CANopen slave: canopen's LocalNode plus the PDO service it lacks.
+"""An emulated CANopen slave: canopen's LocalNode, with its PDO maps run.
 
-canopen's LocalNode serves SDO, NMT and heartbeat but does not run PDOs. This
-adds them as CiA 301 says: when the node goes OPERATIONAL it reads the PDO
-configuration the master wrote by SDO from its own object dictionary;
-synchronous RPDOs are stored on reception and applied at the next SYNC,
-event-driven ones (transmission type 254/255) on reception;
-synchronous TPDOs are built at SYNC from the live object values (read
+canopen's LocalNode serves SDO, NMT and heartbeat, and holds PDO maps
+(``node.rpdo``, ``node.tpdo``) but never runs them. This runs them as CiA 301
+says: when the node goes OPERATIONAL, canopen's ``PdoMap.read`` reads the
+configuration the master wrote by SDO from the node's own object dictionary
+(and subscribes the enabled RPDOs); a synchronous RPDO received is applied at
+the next SYNC, an event-driven one (transmission type 254/255) on reception,
+each mapped entry written into its object (the write callbacks run);
+synchronous TPDOs are filled at SYNC from the live object values (read
 callbacks), every n-th SYNC as the transmission type says.
 """
 
@@ -14,8 +16,8 @@ from __future__ import annotations
 from typing import Any
 
 import canopen
+from canopen.pdo import PdoMap
 
-PdoEntries = list[tuple[int, int, int]]  # (index, subindex, bits)
 NMT_RESET_NODE = 0x81
 NMT_RESET_COMMUNICATION = 0x82
 ASYNC_TRANSMISSION = 254  # CiA 301: 254/255 event-driven; 0-240 synchronous
@@ -32,10 +34,11 @@ class EmulatedNode:
         network.subscribe(0, self._on_nmt)
         self.silent = False  # injected: sends nothing any more
         self.syncs = 0
-        self._rpdos: list[tuple[int, PdoEntries]] = []
-        self._tpdos: list[tuple[int, int, PdoEntries]] = []
-        self._pending: dict[int, bytes] = {}
-        self._async: set[int] = set()  # RPDOs with transmission type 254/255
+        self.rpdos: list[PdoMap] = []  # the enabled maps, as read at the last NMT start
+        self.tpdos: list[PdoMap] = []
+        self._pending: set[int] = set()  # synchronous RPDOs received since the last SYNC
+        for m in self.node.rpdo.values():
+            m.add_callback(self._on_rpdo)
 
     def boot(self) -> None:
         self.node.nmt.state = "INITIALISING"  # sends the boot-up message
@@ -90,71 +93,61 @@ class EmulatedNode:
         for index in list(store):
             if application or 0x1000 <= index <= 0x1FFF:
                 del store[index]
-        self._rpdos, self._tpdos, self._pending = [], [], {}
+        self.rpdos, self.tpdos, self._pending = [], [], set()
         self._on_reset(application)
         EmulatedNode.boot(self)  # the device's own boot() would move it: the axis stays put
 
-    def _entries(self, map_index: int) -> PdoEntries:
-        out = []
-        for sub in range(1, self.stored(map_index, 0) + 1):
-            v = self.stored(map_index, sub)
-            out.append((v >> 16, (v >> 8) & 0xFF, v & 0xFF))
-        return out
-
     def _load_pdo_config(self) -> None:
-        """Read the mapping the master wrote; an invalid COB-ID (bit 31) means unused."""
-        od = self.node.object_dictionary
-        self._rpdos, self._tpdos, self._async = [], [], set()
-        for n in range(512):
-            if 0x1400 + n not in od:
-                break
-            cob = self.stored(0x1400 + n, 1)
-            if not cob & 0x80000000:
-                self._rpdos.append((cob & 0x7FF, self._entries(0x1600 + n)))
-                if self.stored(0x1400 + n, 2) >= ASYNC_TRANSMISSION:
-                    self._async.add(cob & 0x7FF)
-                self.network.subscribe(cob & 0x7FF, self._on_rpdo)
-        for n in range(512):
-            if 0x1800 + n not in od:
-                break
-            cob = self.stored(0x1800 + n, 1)
-            if not cob & 0x80000000:
-                every = self.stored(0x1800 + n, 2)
-                self._tpdos.append((cob & 0x7FF, every, self._entries(0x1A00 + n)))
+        """canopen reads each map from the objects the master wrote (an invalid COB-ID,
+        bit 31, leaves a map disabled) and subscribes the enabled RPDOs. A TPDO map
+        read this way is subscribed too, to the node's own COB-ID: unsubscribed here,
+        since a slave does not receive what it transmits."""
+        network = self.network
+        for m in self.node.tpdo.values():
+            if m.enabled and m.cob_id is not None:
+                network.unsubscribe(m.cob_id, m.on_message)
+        self.node.rpdo.read()
+        self.node.tpdo.read()
+        for m in self.node.tpdo.values():
+            if m.enabled and m.cob_id is not None:
+                network.unsubscribe(m.cob_id, m.on_message)
+        self.rpdos = [m for m in self.node.rpdo.values() if m.enabled]
+        self.tpdos = [m for m in self.node.tpdo.values() if m.enabled]
+        self._pending = set()
 
-    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        if not self.operational:
+    def _on_rpdo(self, m: PdoMap) -> None:
+        if not self.operational or m not in self.rpdos:
             return
-        if can_id in self._async:  # event-driven (254/255): applied on reception
-            entries = next(e for cob, e in self._rpdos if cob == can_id)
-            self._apply(bytes(data), entries)
+        if (m.trans_type or 0) >= ASYNC_TRANSMISSION:  # event-driven: applied on reception
+            self._apply(m)
         else:
-            self._pending[can_id] = bytes(data)  # synchronous: applied at SYNC
+            self._pending.add(id(m))  # synchronous: its latest data applied at SYNC
 
     def apply_rpdos(self) -> None:
         """At SYNC: write what the synchronous RPDOs carried into the objects."""
         self.syncs += 1
-        for cob, entries in self._rpdos:
-            data = self._pending.pop(cob, None)
-            if data is not None:
-                self._apply(data, entries)
+        for m in self.rpdos:
+            if id(m) in self._pending:
+                self._apply(m)
+        self._pending = set()
 
-    def _apply(self, data: bytes, entries: PdoEntries) -> None:
-        """An RPDO's bytes into its mapped objects (the write callbacks run)."""
-        offset = 0
-        for index, sub, bits in entries:
-            size = bits // 8
-            chunk = data[offset : offset + size]
-            offset += size
-            if len(chunk) == size:
-                self.node.set_data(index, sub, chunk)
+    def _apply(self, m: PdoMap) -> None:
+        """An RPDO's mapped entries into their objects (the write callbacks run); a
+        frame too short for an entry leaves that object as it was."""
+        bits = 8 * len(m.data)
+        for var in m:
+            if var.length and var.offset is not None and var.offset + var.length <= bits:
+                self.node.set_data(var.index, var.subindex, bytes(var.get_data()))
 
     def transmit(self) -> None:
         """At SYNC: send the TPDOs due now, from the live object values."""
         if not self.operational or self.silent:
             return
-        for cob, every, entries in self._tpdos:
+        for m in self.tpdos:
+            every = m.trans_type or 0
             if not 1 <= every <= 240 or self.syncs % every:
                 continue
-            data = b"".join(self.node.get_data(i, s)[: bits // 8] for i, s, bits in entries)
-            self.network.send_message(cob, data)
+            for var in m:
+                if var.length:
+                    var.set_data(self.node.get_data(var.index, var.subindex)[: var.length // 8])
+            m.transmit()

@@ -33,6 +33,7 @@ from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
 from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
 from stagectl.hardware.can_emulator.force404 import EmulatedForceNode
+from stagectl.hardware.can_emulator.loopback import open_loopback
 from stagectl.hardware.can_emulator.node import EmulatedNode
 from stagectl.sim.homing import HomingRun
 from stagectl.sim.rig import SimRig
@@ -54,7 +55,7 @@ class EmulatedRig:
         assert cfg.can is not None
         self.cfg = cfg
         c = cfg.can
-        self.bus = can.Bus(interface="virtual", channel=c.channel, receive_own_messages=False)
+        self.bus = open_loopback(c.channel)
         self.network = canopen.Network(self.bus)
         self.period_s = 1.0 / cfg.run.rate_hz
         self.physics = SimRig(stage_params(cfg), cfg.run.start_position_mm, sensor_noise(cfg))
@@ -156,8 +157,8 @@ class EmulatedRig:
                 name: {
                     "state": d.state,
                     "mode": d.mode,
-                    "rpdos": len(d._rpdos),
-                    "tpdos": len(d._tpdos),
+                    "rpdos": len(d.rpdos),
+                    "tpdos": len(d.tpdos),
                     "stored": {
                         f"{i:04X}:{s}": d.stored_or_none(i, s) for i, s in self.SNAPSHOT_OBJECTS
                     },

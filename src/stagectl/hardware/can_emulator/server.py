@@ -26,6 +26,7 @@ from typing import Any
 from can_remote.server import ClientRequestHandler, RemoteServer
 
 from stagectl.config.schema import RunConfig
+from stagectl.hardware.can_emulator.loopback import INTERFACE as LOOPBACK
 from stagectl.hardware.can_emulator.rig import EmulatedRig
 
 log = logging.getLogger("stagectl.emulator")
@@ -55,7 +56,7 @@ class EmulatorServer:
             self._server = RemoteServer(
                 host=host,
                 port=port,
-                bustype="virtual",
+                bustype=LOOPBACK,
                 channel=channel,
                 receive_own_messages=False,
             )
