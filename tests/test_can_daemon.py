@@ -25,8 +25,9 @@ def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_p
         b = rt.bridge
         hello_health = b.status()["backend_health"]
         assert hello_health["bus_load_pct"] > 40  # the bus load is in the status API
-        _until(lambda: b.status()["fault"] == "drive_fault")
+        _until(lambda: b.status()["fault"] is not None, timeout=30.0)
         st = b.status()
+        assert st["fault"] == "drive_fault", (st["fault"], said)
         assert st["state"] == "FAULT"
         _until(lambda: b.status()["backend_health"]["last_emcy_code"] == 0x2310)  # 10 Hz
         _until(lambda: not b.status()["run_active"])  # a fault in place ends the run

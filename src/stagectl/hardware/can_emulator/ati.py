@@ -50,7 +50,9 @@ class EmulatedAtiSensor:
         self.sign = sign
         self.offsets = np.array(offsets, dtype=float)
         self._inverse = np.linalg.inv(CALIBRATION)
-        self._per_unit = np.array([COUNTS_PER_FORCE] * 3 + [COUNTS_PER_TORQUE] * 3, dtype=float)
+        self._per_unit = [float(COUNTS_PER_FORCE)] * 3 + [float(COUNTS_PER_TORQUE)] * 3
+        self._column = [float(v) for v in self._inverse[:, axis]]
+        self._offsets = [float(v) for v in self.offsets]
         self.force_n = 0.0
         self.silent = False
         self.late_s = 0.0
@@ -63,10 +65,15 @@ class EmulatedAtiSensor:
         self.force_n = force_n
 
     def gauges(self) -> list[int]:
-        ft = np.zeros(6)
-        ft[self.axis] = self.sign * self.force_n
-        sg = self._inverse @ (ft * self._per_unit) + self.offsets
-        return [int(v) for v in np.clip(np.round(sg), -32768, 32767)]
+        """SG = C⁻¹·(FT·counts) + offset, rounded to int16. Only the configured axis
+        carries force, so that is one column of C⁻¹ times one number, in plain floats:
+        it runs for every request on the notifier thread, where numpy's per-call cost
+        was the larger part of the reply."""
+        ft = self.sign * self.force_n * self._per_unit[self.axis]
+        return [
+            min(max(round(c * ft + o), -32768), 32767)
+            for c, o in zip(self._column, self._offsets, strict=True)
+        ]
 
     def _on_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) > 1:
