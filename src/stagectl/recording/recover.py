@@ -25,7 +25,6 @@ class Recovered(NamedTuple):
     messages: int
     state_messages: int
     last_time_s: float  # log time of the last message, relative to the first
-    verdict: Verdict
     dropped: str | None  # what the input lacked or lost, in one line (None: it was intact)
 
 
@@ -114,4 +113,4 @@ def recover(source: str | Path, target: str | Path) -> Recovered:
             writer.metadata("recovery", {"source": src.name, "dropped": dropped})
         writer.finish()
     span = 0.0 if copy.first is None else (copy.last - copy.first) / 1e9
-    return Recovered(copy.messages, copy.states, span, verdict, dropped)
+    return Recovered(copy.messages, copy.states, span, dropped)

@@ -26,6 +26,8 @@ INTERFACE = "stagectl-loopback"
 
 class LoopbackBus(VirtualBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        # python-can 4.6's VirtualBus.send, with its deepcopy replaced; it offers no
+        # hook for the copy alone
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
         all_sent = True

@@ -36,7 +36,7 @@ class EmulatedNode:
         self.syncs = 0
         self.rpdos: list[PdoMap] = []  # the enabled maps, as read at the last NMT start
         self.tpdos: list[PdoMap] = []
-        self._pending: set[int] = set()  # synchronous RPDOs received since the last SYNC
+        self._pending: set[PdoMap] = set()  # synchronous RPDOs received since the last SYNC
         for m in self.node.rpdo.values():
             m.add_callback(self._on_rpdo)
 
@@ -100,17 +100,13 @@ class EmulatedNode:
     def _load_pdo_config(self) -> None:
         """canopen reads each map from the objects the master wrote (an invalid COB-ID,
         bit 31, leaves a map disabled) and subscribes the enabled RPDOs. A TPDO map
-        read this way is subscribed too, to the node's own COB-ID: unsubscribed here,
-        since a slave does not receive what it transmits."""
-        network = self.network
-        for m in self.node.tpdo.values():
-            if m.enabled and m.cob_id is not None:
-                network.unsubscribe(m.cob_id, m.on_message)
+        read this way is subscribed too, to the node's own COB-ID: unsubscribed at
+        once, since a slave does not receive what it transmits."""
         self.node.rpdo.read()
         self.node.tpdo.read()
         for m in self.node.tpdo.values():
             if m.enabled and m.cob_id is not None:
-                network.unsubscribe(m.cob_id, m.on_message)
+                self.network.unsubscribe(m.cob_id, m.on_message)
         self.rpdos = [m for m in self.node.rpdo.values() if m.enabled]
         self.tpdos = [m for m in self.node.tpdo.values() if m.enabled]
         self._pending = set()
@@ -121,13 +117,13 @@ class EmulatedNode:
         if (m.trans_type or 0) >= ASYNC_TRANSMISSION:  # event-driven: applied on reception
             self._apply(m)
         else:
-            self._pending.add(id(m))  # synchronous: its latest data applied at SYNC
+            self._pending.add(m)  # synchronous: its latest data applied at SYNC
 
     def apply_rpdos(self) -> None:
         """At SYNC: write what the synchronous RPDOs carried into the objects."""
         self.syncs += 1
         for m in self.rpdos:
-            if id(m) in self._pending:
+            if m in self._pending:
                 self._apply(m)
         self._pending = set()
 
