@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
-import os
 import signal
 from multiprocessing.connection import Connection
 from typing import Any
@@ -23,29 +22,9 @@ from typing import Any
 from stagectl.config.schema import RunConfig
 from stagectl.hardware.interface import DriverError
 
-EMULATOR_PRIORITY_BELOW_LOOP = 2  # the loop at daemon.realtime_priority, its helpers one below
 START_TIMEOUT_S = 30.0  # a cold interpreter importing canopen and numpy, on a busy machine
 ANSWER_TIMEOUT_S = 1.0
 log = logging.getLogger("stagectl.emulator")
-
-
-def _like_hardware(priority: int) -> None:
-    """SCHED_FIFO below the control loop (50) and its receive threads (49).
-
-    The emulator stands in for drives and a sensor that have processors of their
-    own. At SCHED_OTHER it shares a CPU with whatever else runs (a test suite, a
-    browser drawing the dashboard), and on a loaded 2-CPU machine its replies fell
-    behind by up to ~130 ms, which no wire does; the control loop then faulted on
-    stale samples. Below the loop's priorities it still never delays the loop. One
-    GIL bounds it to about one core; the kernel's RT throttling bounds the rest.
-    Where SCHED_FIFO is not permitted it runs as before.
-    """
-    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
-        return
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as exc:
-        log.info("emulator: SCHED_FIFO %d not permitted (%s)", priority, exc.strerror)
 
 
 def _child(cfg: RunConfig, conn: Connection) -> None:
@@ -53,7 +32,6 @@ def _child(cfg: RunConfig, conn: Connection) -> None:
     from stagectl.logs import route_logs
 
     route_logs()
-    _like_hardware(cfg.daemon.realtime_priority - EMULATOR_PRIORITY_BELOW_LOOP)
     from stagectl.hardware.can_emulator.server import EmulatorServer, serve_emulator
 
     def ready(url: str) -> None:

@@ -122,16 +122,28 @@ class EmulatedRig:
         self._watchdog.start()
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """Heard when the frame reached this rig's bus, not when a thread got to it.
+
+        A drive's CAN controller takes a heartbeat in hardware the moment it is on
+        the wire; here the frame may wait behind others in the bus queue while the
+        process is busy (a loaded machine), and counting it from then would make a
+        host look silent that was not (and a dead host's loss come late). The
+        loopback bus stamps each frame with the wall clock as it is queued; only
+        its age, a few milliseconds, is taken from that clock.
+        """
         if len(data) == 1:
-            self.heard[can_id - p.HEARTBEAT_BASE] = time.monotonic_ns()
+            age_ns = max(0, round((time.time() - timestamp) * 1e9))
+            self.heard[can_id - p.HEARTBEAT_BASE] = time.monotonic_ns() - age_ns
 
     def _watch(self) -> None:
         while self._watching.is_set():
+            time.sleep(WATCH_PERIOD_S)
+            if not self.bus.queue.empty():
+                continue  # a heartbeat may be among the frames still waiting: judge after
             now = time.monotonic_ns()
             with self._lock:
                 for drive in (self.z, self.x):
                     drive.watch_heartbeats(self.heard, now)
-            time.sleep(WATCH_PERIOD_S)
 
     def stop(self) -> None:
         """Idempotent, and safe before start(): the bus is released either way."""

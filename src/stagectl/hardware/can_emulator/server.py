@@ -17,6 +17,7 @@ page cannot put frames on the bus.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 from collections.abc import Callable
@@ -31,6 +32,26 @@ from stagectl.hardware.can_emulator.rig import EmulatedRig
 
 log = logging.getLogger("stagectl.emulator")
 SWITCH_INTERVAL_S = 0.0002
+PRIORITY_BELOW_LOOP = 2  # the loop at daemon.realtime_priority, its helpers one below
+
+
+def run_like_hardware(priority: int) -> None:
+    """SCHED_FIFO below the control loop (50) and its receive threads (49).
+
+    The emulator stands in for drives and a sensor that have processors of their
+    own. At SCHED_OTHER it shares a CPU with whatever else runs (a test suite, a
+    browser drawing the dashboard), and on a loaded 2-CPU machine its replies fell
+    behind by up to ~130 ms, which no wire does; the control loop then faulted on
+    stale samples. Below the loop's priorities it still never delays the loop. One
+    GIL bounds it to about one core; the kernel's RT throttling bounds the rest.
+    Where SCHED_FIFO is not permitted it runs as before.
+    """
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        log.info("emulator: SCHED_FIFO %d not permitted (%s)", priority, exc.strerror)
 
 
 class _MastersOnly(ClientRequestHandler):  # type: ignore[misc]  # untyped library
@@ -99,6 +120,7 @@ def serve_emulator(
     # server's writer); at Python's default 5 ms GIL switch interval each hand-off
     # may wait that long, a whole cycle at 500 Hz. The control process uses 1 ms.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    run_like_hardware(cfg.daemon.realtime_priority - PRIORITY_BELOW_LOOP)
     for name in ("can_remote", "can_remote.server", "can_remote.protocol"):
         logging.getLogger(name).setLevel(logging.WARNING)  # a line per connection is noise
     emulator = EmulatorServer(cfg, host, port)
