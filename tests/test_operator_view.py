@@ -94,6 +94,15 @@ def test_the_essentials_are_on_screen_without_scrolling(
         page.context.close()
 
 
+def _grab(page: Page, locator: Any) -> bytes:
+    """A screenshot of the element's box, from the page: Playwright's element
+    screenshot first waits for two animation frames with the same box, and with
+    both CPUs busy a page's frames come so seldom that it timed out (40 s)."""
+    box = _box(locator)
+    assert box is not None, "the element has no box"
+    return page.screenshot(clip=box)
+
+
 def _burn() -> None:
     while True:
         pass
@@ -121,9 +130,9 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(
             chart = page.locator(".uplot canvas").first
             expect(chart).to_be_visible(timeout=20_000)
             time.sleep(3.0)
-            before = chart.screenshot()
+            before = _grab(page, chart)
             time.sleep(2.0)
-            after = chart.screenshot()
+            after = _grab(page, chart)
             shot(page, f"charts-under-load-{load + 1}")
             assert served.status()["run_active"], f"load {load + 1}: the run ended first"
             assert before != after, f"load {load + 1}: the force chart stood still"

@@ -15,7 +15,7 @@ from stagectl.headless.run import simulate
 from stagectl.headless.scenarios import run_scenarios, scenarios_of
 from stagectl.recording.reader import read_run
 from stagectl.report.metrics import run_metrics
-from stagectl.study.compare import METHOD_NAMES
+from stagectl.study.methods import METHOD_NAMES
 from stagectl.study.tune import pareto_front
 
 FIG6 = str(CONFIGS / "paper-fig6.toml")

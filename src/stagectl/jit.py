@@ -12,10 +12,11 @@ is the baseline the benchmark compares against.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -24,12 +25,38 @@ NUMERIC_PACKAGES = ("core", "sim", "headless")
 
 JIT_DISABLED = os.environ.get("STAGECTL_NO_JIT", "") not in ("", "0")
 
-try:  # numba is a dependency, but the pure functions must not need it to import.
-    from numba.extending import register_jitable as _register_jitable
+#: numba is a dependency, but the pure functions must not need it to import, and
+#: importing it costs 0.4 s: a CLI command that compiles nothing (``--help``,
+#: ``ctl``, ``eds-check``) should not pay that. So the marks below only note each
+#: function, and the first compile_loop registers them with numba, before anything
+#: is compiled; a function marked after that is registered at once.
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised only on broken installs
-    HAVE_NUMBA = False
+
+class _Marks:
+    """The marked functions not yet registered; none once numba has them all."""
+
+    pending: ClassVar[list[tuple[Callable[..., Any], bool]]] = []
+    registered: ClassVar[bool] = False
+
+
+def _register(func: Callable[..., Any], inline: bool) -> None:
+    from numba.extending import register_jitable
+
+    # register_jitable returns the function itself: only numba's overload table changes
+    if inline:
+        register_jitable(inline="always")(func)
+    else:
+        register_jitable(func)
+
+
+def _mark(func: F, inline: bool) -> F:
+    if HAVE_NUMBA:
+        if _Marks.registered:
+            _register(func, inline)
+        else:
+            _Marks.pending.append((func, inline))
+    return func
 
 
 def jitable(func: F) -> F:
@@ -38,10 +65,7 @@ def jitable(func: F) -> F:
     The function object returned is the original one, so interpreted callers
     see no difference.
     """
-    if not HAVE_NUMBA:
-        return func
-    result: F = _register_jitable(func)
-    return result
+    return _mark(func, inline=False)
 
 
 def jitable_inline(func: F) -> F:
@@ -51,10 +75,7 @@ def jitable_inline(func: F) -> F:
     every array in the arguments is reference-counted up and down, atomically, and
     a tick's calls cost it more that way than its arithmetic (see sim/stage.py).
     """
-    if not HAVE_NUMBA:
-        return func
-    result: F = _register_jitable(inline="always")(func)
-    return result
+    return _mark(func, inline=True)
 
 
 def compile_loop(func: F) -> F:
@@ -66,6 +87,12 @@ def compile_loop(func: F) -> F:
     if JIT_DISABLED or not HAVE_NUMBA:
         return func
     import numba
+
+    if not _Marks.registered:
+        for pending, inline in _Marks.pending:
+            _register(pending, inline)
+        _Marks.pending.clear()
+        _Marks.registered = True
 
     numba.config.CACHE_DIR = str(_cache_dir())  # type: ignore[attr-defined]
     compiled: F = numba.njit(cache=True, nogil=True)(func)  # type: ignore[assignment]

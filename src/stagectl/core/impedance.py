@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import expm
 
 from stagectl.jit import jitable
 
@@ -56,6 +55,8 @@ def design_impedance(
     block[1, 0] = -k / m
     block[1, 1] = -b / m
     block[1, 2] = 1.0 / m
+    from scipy.linalg import expm  # 0.3 s to import: only where a filter is built
+
     phi = expm(block * period_s)
     return ImpedanceFilter(
         float(phi[0, 0]),

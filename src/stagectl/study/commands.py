@@ -20,8 +20,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from stagectl.config import ConfigError, load_config
-    from stagectl.study.compare import METHODS, best_ss_method, compare_scenario, scenario_files
+    from stagectl.study.compare import best_ss_method, compare_scenario, scenario_files
     from stagectl.study.compare_plots import write_comparison_plot
+    from stagectl.study.methods import METHODS
 
     files = scenario_files(Path(args.scenarios))
     if not files:
@@ -84,7 +85,7 @@ def _positive_int(text: str) -> int:
 
 
 def add_parsers(sub: Any) -> None:
-    from stagectl.study.compare import METHOD_NAMES
+    from stagectl.study.methods import METHOD_NAMES
 
     cmp = sub.add_parser(
         "compare", help="the paper's method and the baselines side by side on scenarios"

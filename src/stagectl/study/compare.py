@@ -33,24 +33,7 @@ from stagectl.config import RunConfig, parse_config
 from stagectl.headless.kernel import COLUMN
 from stagectl.headless.run import simulate
 from stagectl.report.metrics import STEADY_FRACTION, first_contact_peak, stage_metrics
-
-
-class Method(NamedTuple):
-    name: str  # as printed and in the JSON
-    generator: str
-    ilc: bool
-    summary: str
-
-
-METHODS: tuple[Method, ...] = (
-    Method("fixed", "fixed", False, "the paper's fixed x_r (Fig. 4)"),
-    Method("adaptive", "adaptive", False, "the paper's adaptive x_r (Fig. 5)"),
-    Method("adaptive+ilc", "adaptive", True, "the paper's adaptive x_r with ILC (Fig. 6)"),
-    Method("seraji", "seraji", False, "Seraji & Colbaugh 1997, direct adaptive"),
-    Method("jung", "jung", False, "Jung, Hsia & Bonitz 2004, null stiffness, adaptive Φ"),
-    Method("integral", "integral", False, "integral force control on x_r"),
-)
-METHOD_NAMES = tuple(m.name for m in METHODS)
+from stagectl.study.methods import METHODS, Method
 
 
 def _with_method(

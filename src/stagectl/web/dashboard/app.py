@@ -26,13 +26,17 @@ from stagectl.web.dashboard.geometry import StageGeometry
 from stagectl.web.dashboard.views import ClientView
 from stagectl.web.guard import Guard, GuardError
 
-REFRESH_HZ = 20.0
+#: 10 Hz: a 10 s chart window moves in 1 % steps, smooth to the eye. At 20 Hz a
+#: GPU-less browser spent 8.8 CPU-seconds in 15 s drawing the dashboard (its
+#: renderer) and the daemon's web process 3.2; at 10 Hz 4.8 and 1.9, on a 2-CPU
+#: machine where the same CPUs run the control loop and, in tests, everything else.
+REFRESH_HZ = 10.0
 #: The charts follow every refresh. Text panels re-render as markdown, so they
 #: follow at 5 Hz, as fast as anyone reads a number. The stage view follows at
 #: ``scene_hz``: each change of the WebGL scene makes viser's client draw for
 #: 250 ms (views.py says what that costs without a GPU). At the default 5 Hz
 #: both land on the same refreshes, so the others carry chart data only.
-PANEL_EVERY = 4
+PANEL_EVERY = 2
 WORK_PANEL_PX = 640
 log = logging.getLogger("stagectl.dashboard")
 

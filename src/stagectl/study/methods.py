@@ -1,0 +1,28 @@
+"""The methods `stagectl compare` puts side by side: names only, cheap to import.
+
+The CLI builds its parser (choices for ``--methods``) from these on every
+command, ``--help`` included; the compare module itself imports the compiled
+tick, which is not free.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+
+class Method(NamedTuple):
+    name: str  # as printed and in the JSON
+    generator: str
+    ilc: bool
+    summary: str
+
+
+METHODS: tuple[Method, ...] = (
+    Method("fixed", "fixed", False, "the paper's fixed x_r (Fig. 4)"),
+    Method("adaptive", "adaptive", False, "the paper's adaptive x_r (Fig. 5)"),
+    Method("adaptive+ilc", "adaptive", True, "the paper's adaptive x_r with ILC (Fig. 6)"),
+    Method("seraji", "seraji", False, "Seraji & Colbaugh 1997, direct adaptive"),
+    Method("jung", "jung", False, "Jung, Hsia & Bonitz 2004, null stiffness, adaptive Φ"),
+    Method("integral", "integral", False, "integral force control on x_r"),
+)
+METHOD_NAMES = tuple(m.name for m in METHODS)
