@@ -19,6 +19,9 @@ _until = functools.partial(until, timeout=15.0)
 def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_path: Path) -> None:
     data = can_demo(2.0, [{"kind": "drive_fault", "at_s": 2.0, "value": 0x2310}])
     data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=True)
+    # about the drive's fault, not the heartbeat: twice in fresh-clone CI runs on a
+    # loaded 2-CPU machine the Python emulator's heartbeats came 300 ms apart first
+    data["can"]["heartbeat_tolerance"] = 10.0
     cfg = parse_config(data)
     said: list[str] = []
     with DaemonRuntime(cfg, said.append) as rt:
