@@ -94,3 +94,19 @@ def test_a_second_emulator_on_a_taken_port_says_so_in_one_line(
         proc.stderr.strip()
         == f"error: emulator: cannot listen on 127.0.0.1:{port}: Address already in use"
     )
+
+
+def test_the_probe_asks_at_its_rate_however_long_a_turn_takes() -> None:
+    """The sample count judges the sensor, not the host: a turn that takes half its
+    period (a loaded machine) still gives every turn, each at its own time."""
+    import time
+
+    from stagectl.hardware.can.probe import _paced
+
+    start = time.monotonic()
+    began = []
+    for k in _paced(100.0, 0.5):
+        began.append(time.monotonic() - start - k / 100.0)
+        time.sleep(0.005)  # the turn's own work
+    assert len(began) == 50  # a sleep of one period after each turn gave 33
+    assert min(began) >= 0.0  # no turn before its time

@@ -39,9 +39,10 @@ def map_pdos(
 ) -> None:
     """``rpdo``/``tpdo`` are (COB-ID, entries), ``rpdo`` None for a node that only sends;
     ``what`` names the device in errors."""
+    rpdo_cob, rpdo_entries = rpdo if rpdo is not None else (0, None)
     plan: list[tuple[PdoBase, int, Entries | None]] = [
-        (node.rpdo, *(rpdo or (0, None))),
-        (node.tpdo, *tpdo),
+        (node.rpdo, rpdo_cob, rpdo_entries),
+        (node.tpdo, tpdo[0], tpdo[1]),
     ]
     try:
         for maps, cob, entries in plan:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -131,13 +132,11 @@ def _ati_rows(network: canopen.Network, cfg: RunConfig) -> list[Row]:
         return [Row(who, "answers", str(exc), "DIFFERS")]
     forces: list[float] = []
     seen = sensor.samples
-    end = time.monotonic() + SENSOR_S
-    while time.monotonic() < end:
-        sensor.request()
-        time.sleep(1.0 / SENSOR_HZ)
-        if sensor.samples != seen:
+    for _ in _paced(SENSOR_HZ, SENSOR_S):
+        if sensor.samples != seen:  # the answer to the previous turn's request
             seen = sensor.samples
             forces.append(sensor.force_n)
+        sensor.request()
     return _sample_rows(who, forces)
 
 
@@ -154,14 +153,24 @@ def _cia404_rows(network: canopen.Network, cfg: RunConfig, answered: set[int]) -
     node = canopen.RemoteNode(se.node_id, od)
     network.add_node(node)
     forces: list[float] = []
-    end = time.monotonic() + SENSOR_S
-    while time.monotonic() < end:  # by SDO: no SYNC, no PDO, nothing changed on the node
+    for _ in _paced(SENSOR_HZ, SENSOR_S):  # by SDO: no SYNC, no PDO, nothing changed
         counts = _read(node, p.AI_INPUT_PV, 1)
         if counts is not None:
             signed = counts - (1 << 32) if counts >= 1 << 31 else counts
             forces.append(se.sign * se.newton_per_count * (signed - se.bias_counts[0]))
-        time.sleep(1.0 / SENSOR_HZ)
     return _sample_rows(who, forces)
+
+
+def _paced(rate_hz: float, seconds: float) -> Iterator[int]:
+    """``rate_hz × seconds`` turns, each at its own time from the start: the time a
+    turn takes is not added to the period, so a busy host asks as often as an idle
+    one and the sample count judges the sensor, not the probe's machine."""
+    start = time.monotonic()
+    for k in range(round(rate_hz * seconds)):
+        wait = start + k / rate_hz - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        yield k
 
 
 def _sample_rows(who: str, forces: list[float]) -> list[Row]:

@@ -53,7 +53,9 @@ class StageGeometry(NamedTuple):
 
     def z(self, x_mm: Mm) -> Mm:
         """View height of a Z position: up is away from the plate, 0 at nominal x_e."""
-        return -(x_mm - self.surface_mm) * self.z_units_per_mm
+        # named with its type: numpy's operators on an array are typed Any
+        height: Mm = (self.surface_mm - x_mm) * self.z_units_per_mm
+        return height
 
 
 def _section(cfg: dict[str, object], name: str) -> dict[str, object]:
