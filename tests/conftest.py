@@ -14,6 +14,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from stagectl.config import RunConfig, parse_config
 from stagectl.config.toml_write import dumps_config
 
@@ -28,6 +30,18 @@ pytest_plugins = ("browser_fixtures", "can_support")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups (--dist loadgroup)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A worker per core (pyproject's addopts) takes whole modules, so its
+    fixtures (a Chromium, a daemon) are made once. The modules marked emulated_rig share
+    one worker: each runs a real-time loop and a Python emulator beside it, and two such
+    pairs on two cores starve each other's emulator (a drive misses its heartbeats)."""
+    for item in items:
+        rig = item.get_closest_marker("emulated_rig") is not None
+        group = "emulated-rig" if rig else item.nodeid.split("::", 1)[0]
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 def config_dict(name: str) -> dict[str, Any]:

@@ -18,6 +18,9 @@ from stagectl.hardware.can_emulator.ati import CALIBRATION
 from stagectl.hardware.interface import DriverError, StageCommand
 from stagectl.hardware.registry import create_driver
 
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
+
 RATE_HZ = 500
 
 

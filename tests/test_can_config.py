@@ -12,6 +12,9 @@ from conftest import ROOT, run_cli, write_toml
 from stagectl.config import load_config
 from stagectl.hardware.registry import preflight
 
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
+
 EDS = (DRIVERS / "stagectl-cia402.eds").read_text()
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+import pytest
+
 from can_support import can_demo
 from conftest import until
 from stagectl.config import parse_config
@@ -12,6 +14,9 @@ from stagectl.daemon.events import Source
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
 from stagectl.recording.schema import HEALTH_TOPIC
+
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
 
 _until = functools.partial(until, timeout=15.0)
 

@@ -25,6 +25,9 @@ from stagectl.hardware.interface import DriverError, Homing, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.hardware.sim import SimDriver
 
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
+
 
 def sim_unhomed(**sim: Any) -> RunConfig:
     data = short(config_dict("sim"), 1.0)

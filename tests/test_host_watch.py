@@ -16,12 +16,16 @@ from pathlib import Path
 import can
 import canopen
 import httpx
+import pytest
 
 from can_support import DRIVERS, can_demo
 from conftest import write_toml
 from daemon_process import Daemon
 from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
+
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
 
 EMCY_Z = p.EMCY_BASE + 1
 TOKEN = "host-watch-test-token-0123456789"

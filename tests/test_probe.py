@@ -7,9 +7,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import can
+import pytest
 
 from can_support import DRIVERS, can_demo
 from conftest import ROOT, run_cli, write_toml
+
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
 
 
 def _host_config(tmp_path: Path, url: str, **changes: object) -> Path:

@@ -18,6 +18,9 @@ import pytest
 
 from can_support import DRIVERS
 
+#: the emulated rig's processes run real time: one such module at a time (conftest)
+pytestmark = pytest.mark.emulated_rig
+
 EDS = str(DRIVERS / "stagectl-cia402.eds")
 COUNTS_PER_MM = (1 << 20) / 10.0  # the demo's 20-bit encoder on a 10 mm lead
 
