@@ -192,6 +192,10 @@ def test_e_stop_in_the_browser_reaches_estop(browser: BrowserContext, served: Se
     shot(page, "estop")
     viewer.close()
     page.close()
+    # the daemon's output says who watched: both browsers came and went
+    served.daemon.wait_for(r"browser 1 connected \(1 watching\)")
+    served.daemon.wait_for(r"browser 2 connected \(2 watching\)")
+    served.daemon.wait_for(r"browser \d left \(0 watching\)")
 
 
 @pytest.fixture

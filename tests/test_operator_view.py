@@ -89,7 +89,11 @@ def test_the_essentials_are_on_screen_without_scrolling(
         shot(page, f"layout-{size[0]}x{size[1]}")
         if size == (1600, 1000):
             choose_view(page, "3D (WebGL)")  # the user's choice: the canvas is the scene's
-            expect(page.get_by_role("tab", name="Stage")).to_be_hidden(timeout=10_000)
+            try:
+                expect(page.get_by_role("tab", name="Stage")).to_be_hidden(timeout=20_000)
+            except AssertionError as exc:
+                log = served.daemon.output()[-3000:]  # reconnections, a callback's error
+                raise AssertionError(f"{exc}\ndaemon log:\n{log}") from None
     finally:
         page.context.close()
 

@@ -39,6 +39,8 @@ REFRESH_HZ = 10.0
 PANEL_EVERY = 2
 WORK_PANEL_PX = 640
 log = logging.getLogger("stagectl.dashboard")
+# browsers coming and going are said in the daemon's output (the libraries stay at warnings)
+log.setLevel(logging.INFO)
 
 
 class DashboardError(Exception):
@@ -142,6 +144,8 @@ class Dashboard:
             view.update(self._frame, stage_drawing(self._frame, self.geometry))
             self.clients[client.client_id] = controls
             self.views[client.client_id] = view
+            watching = len(self.clients)
+        log.info("browser %d connected (%d watching)", client.client_id + 1, watching)
 
     def _refused(self, detail: dict[str, Any]) -> None:
         """A wrong token in a browser: into the journal (where the daemon keeps one)."""
@@ -152,6 +156,8 @@ class Dashboard:
         with self._lock:
             self.clients.pop(client.client_id, None)
             self.views.pop(client.client_id, None)
+            watching = len(self.clients)
+        log.info("browser %d left (%d watching)", client.client_id + 1, watching)
 
     def refresh(self) -> None:
         frame = self.feed.frame()
