@@ -36,8 +36,9 @@ CONFIGS = ROOT / "configs"
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """A worker per core (pyproject's addopts) takes whole modules, so its
     fixtures (a Chromium, a daemon) are made once. The modules marked emulated_rig share
-    one worker: each runs a real-time loop and a Python emulator beside it, and two such
-    pairs on two cores starve each other's emulator (a drive misses its heartbeats)."""
+    one worker: each runs a real-time loop and a Python emulator beside it (SCHED_FIFO
+    where allowed), and two such pairs on two cores would leave the emulators no core
+    of their own, while these tests judge the emulated drives' timing."""
     for item in items:
         rig = item.get_closest_marker("emulated_rig") is not None
         group = "emulated-rig" if rig else item.nodeid.split("::", 1)[0]

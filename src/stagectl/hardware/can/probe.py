@@ -137,6 +137,9 @@ def _ati_rows(network: canopen.Network, cfg: RunConfig) -> list[Row]:
             seen = sensor.samples
             forces.append(sensor.force_n)
         sensor.request()
+    time.sleep(1.0 / SENSOR_HZ)  # the last request's answer
+    if sensor.samples != seen:
+        forces.append(sensor.force_n)
     return _sample_rows(who, forces)
 
 
