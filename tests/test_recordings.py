@@ -335,3 +335,39 @@ def test_every_field_of_every_message_decodes_with_stock_protobuf(recorded: Path
     for name in names:
         np.testing.assert_array_equal(np.asarray(got[name]), ours[name], err_msg=name)
     assert rows == read_run(recorded).states["t_s"].size
+
+
+@pytest.mark.parametrize("rows_per_turn", [50, 170, 2000])
+def test_loop_statistics_are_cut_on_the_loops_clock_however_often_the_recorder_ran(
+    tmp_path: Path, rows_per_turn: int
+) -> None:
+    """A recorder that a busy machine lets run every 170 ms (or once) writes the same
+    100 ms windows as one that runs every 50 ms: the file does not say how busy the
+    machine was, only how the loop kept time."""
+    from stagectl.daemon.recorder import Recorder
+    from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring
+    from stagectl.recording.schema import STATS_TOPIC
+
+    cfg = parse_config(demo(2.0))
+    ring = Ring(None, 8, len(ROW_FIELDS), create=True)
+    events = Ring(None, 8, len(EVENT_FIELDS), create=True)
+    rec = Recorder(cfg, ring, events, tmp_path, on_error=lambda why: None)
+    rows = np.zeros((2000, len(ROW_FIELDS)))
+    ticks = np.arange(2000)
+    rows[:, ROW["time_ns"]] = 5e12 + ticks * 1e6 + (ticks % 7) * 1e4  # 1 kHz, some jitter
+    rows[:, ROW["t_s"]] = ticks / 1000
+    rows[:, ROW["lateness_ns"]] = (ticks % 7) * 1e4
+    rows[:, ROW["run_active"]] = 1.0
+    rows[:, ROW["run_id"]] = 1.0
+    for first in range(0, 2000, rows_per_turn):
+        rec._consume(rows[first : first + rows_per_turn])
+    rec._close()
+    [path] = tmp_path.glob("*.mcap")
+    stats = read_run(path).topics[STATS_TOPIC]
+    assert len(stats) == 19  # the 20th window is not over when the rows end
+    assert [s["ticks"] for s in stats] == [100] * 19
+    assert [s["t_s"] for s in stats] == pytest.approx([k / 10 + 0.099 for k in range(19)])
+    assert {s["lateness_max_us"] for s in stats} == {60.0}
+    for shared in (ring, events):
+        shared.close()
+        shared.unlink()

@@ -110,6 +110,7 @@ class Recorder(threading.Thread):
         self._run_start_ns = 0.0
         self._last_flush = time.monotonic()
         self._stats_rows: list[np.ndarray] = []
+        self._stats_end_ns: float | None = None  # where the statistics window open ends
         self.paths: list[Path] = []
         self.error: str | None = None
         self.lost_rows = 0
@@ -268,6 +269,7 @@ class Recorder(threading.Thread):
         self._journal_line(time.monotonic_ns(), "recording", "open", "daemon", {"file": path.name})
         self._last_flush = time.monotonic()
         self._stats_rows = []
+        self._stats_end_ns = None
 
     def _write(self, part: np.ndarray) -> None:
         assert self._writer is not None
@@ -310,14 +312,30 @@ class Recorder(threading.Thread):
         self._pending_notes = later
 
     def _stats(self, part: np.ndarray) -> None:
-        assert self._writer is not None
+        """A statistics message per STATS_PERIOD_NS of the loop's own clock, cut from the
+        rows however many this turn brought: a recorder that a busy machine let run
+        seldom writes the same windows as an idle one (it wrote one per turn before,
+        170 ms apart on a loaded machine instead of 100)."""
         self._stats_rows.append(part)
-        t_first = float(self._stats_rows[0][0, ROW["time_ns"]])
-        t_last = float(part[-1, ROW["time_ns"]])
-        if t_last - t_first < STATS_PERIOD_NS:
-            return
-        rows = np.concatenate(self._stats_rows)
-        self._stats_rows = []
+        rows = np.concatenate(self._stats_rows) if len(self._stats_rows) > 1 else part
+        times = rows[:, ROW["time_ns"]]
+        if self._stats_end_ns is None:  # windows on a grid from the run's first tick
+            self._stats_end_ns = float(times[0]) + STATS_PERIOD_NS
+        start = 0
+        while True:  # a window is written once a row past its end has come
+            end = int(np.searchsorted(times, self._stats_end_ns, side="left"))
+            if end >= rows.shape[0]:
+                break
+            if end > start:  # a window the loop stalled through has no rows to tell of
+                self._stats_window(rows[start:end])
+            start = end
+            self._stats_end_ns += STATS_PERIOD_NS
+        self._stats_rows = [rows[start:]]
+
+    def _stats_window(self, rows: np.ndarray) -> None:
+        assert self._writer is not None
+        t_first = float(rows[0, ROW["time_ns"]])
+        t_last = float(rows[-1, ROW["time_ns"]])
         body = lateness_stats(rows[:, ROW["lateness_ns"]])
         span_s = (t_last - t_first) / 1e9
         body.update(

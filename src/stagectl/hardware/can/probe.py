@@ -131,16 +131,15 @@ def _ati_rows(network: canopen.Network, cfg: RunConfig) -> list[Row]:
     except DriverError as exc:
         return [Row(who, "answers", str(exc), "DIFFERS")]
     forces: list[float] = []
-    seen = sensor.samples
+    first = seen = sensor.samples
     for _ in _paced(SENSOR_HZ, SENSOR_S):
         if sensor.samples != seen:  # the answer to the previous turn's request
             seen = sensor.samples
             forces.append(sensor.force_n)
         sensor.request()
     time.sleep(1.0 / SENSOR_HZ)  # the last request's answer
-    if sensor.samples != seen:
-        forces.append(sensor.force_n)
-    return _sample_rows(who, forces)
+    # answers counted as they came: two that a busy bus delivered in one turn are two
+    return _sample_rows(who, forces, sensor.samples - first)
 
 
 def _cia404_rows(network: canopen.Network, cfg: RunConfig, answered: set[int]) -> list[Row]:
@@ -161,7 +160,7 @@ def _cia404_rows(network: canopen.Network, cfg: RunConfig, answered: set[int]) -
         if counts is not None:
             signed = counts - (1 << 32) if counts >= 1 << 31 else counts
             forces.append(se.sign * se.newton_per_count * (signed - se.bias_counts[0]))
-    return _sample_rows(who, forces)
+    return _sample_rows(who, forces, len(forces))
 
 
 def _paced(rate_hz: float, seconds: float) -> Iterator[int]:
@@ -176,9 +175,9 @@ def _paced(rate_hz: float, seconds: float) -> Iterator[int]:
         yield k
 
 
-def _sample_rows(who: str, forces: list[float]) -> list[Row]:
+def _sample_rows(who: str, forces: list[float], n: int) -> list[Row]:
+    """The sample count ``n`` against the rate asked for; the force seen in ``forces``."""
     want = f"≥ {int(SENSOR_S * SENSOR_HZ * 0.9)} samples in {SENSOR_S:g} s"
-    n = len(forces)
     rows = [
         Row(f"{who}: samples", want, str(n), "ok" if n >= SENSOR_S * SENSOR_HZ * 0.9 else "DIFFERS")
     ]
