@@ -164,7 +164,8 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: 
     view = page.locator("canvas").first
     before = view.screenshot()
     choose_view(page, "3D (WebGL)")
-    expect(page.locator("[data-stagectl=drawing]")).to_be_hidden()
+    # the server answers the choice; a loaded machine took longer than 5 s once
+    expect(page.locator("[data-stagectl=drawing]")).to_be_hidden(timeout=20_000)
     time.sleep(1.5)
     assert view.screenshot() != before  # the scene (tool, plate, arrow) is drawn
     choose_view(page, "off")

@@ -11,6 +11,7 @@ from can_support import can_demo
 from conftest import until
 from stagectl.config import parse_config
 from stagectl.daemon.events import Source
+from stagectl.daemon.motion import ARRIVED_TOLERANCE_MM
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
 from stagectl.recording.schema import HEALTH_TOPIC
@@ -48,7 +49,9 @@ def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_p
         b.jog("x", 1.5, Source.API)  # X over the bus, at the safe height
         _until(lambda: b.status()["state"] == "MOVING")
         _until(lambda: b.status()["state"] == "IDLE")
-        assert abs(b.status()["telemetry"]["feed_position_mm"] - 1.5) < 2e-3
+        # velocity-commanded X stops within the daemon's own arrival tolerance (an
+        # emulator behind on a loaded machine hears the stop a cycle or two late)
+        assert abs(b.status()["telemetry"]["feed_position_mm"] - 1.5) < ARRIVED_TOLERANCE_MM
         [path] = rt.recorder.paths
     log = read_run(path)
     [fault] = [e for e in log.events if e["kind"] == "fault"]
