@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import fcntl
 import os
 import socket
 import subprocess
@@ -19,6 +20,8 @@ import pytest
 from stagectl.config import RunConfig, parse_config
 from stagectl.config.toml_write import dumps_config
 
+#: where a user's daemons lock their ports (read before the line below makes the tests' own)
+USERS_LOCK_DIR = Path(os.environ.get("STAGECTL_LOCK_DIR") or tempfile.gettempdir())
 # The tests' daemons lock their ports in a folder of their own, so they run beside a
 # user's daemon (and a user's daemon never blocks them); subprocesses inherit it.
 os.environ["STAGECTL_LOCK_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-locks-")
@@ -30,6 +33,29 @@ pytest_plugins = ("browser_fixtures", "can_support")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
+
+
+def daemons_beside() -> int:
+    """How many `stagectl serve` run on this machine outside the tests: the pids in the
+    port locks they hold (a lock nobody holds is a daemon that ended)."""
+    pids = set()
+    for path in USERS_LOCK_DIR.glob("stagectl-*.lock"):
+        try:
+            with open(path) as fh:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)  # released as it closes
+                except BlockingIOError:
+                    pids.add(fh.read().strip() or path.name)
+        except OSError:
+            continue
+    return len(pids)
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: a worker per core, less one per daemon running beside the tests (its
+    real-time loop has a core: beside a user's demo, two workers on two cores made the
+    emulated drives and the browsers miss their times, a few tests a run)."""
+    return max(1, len(os.sched_getaffinity(0)) - daemons_beside())
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups (--dist loadgroup)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -131,6 +132,13 @@ def test_jog_and_lift_between_runs_from_the_api_and_the_shell(api) -> None:  # t
         assert client.post("/api/jog", headers=auth, json=body).status_code == 422
     r = client.post("/api/jog", headers=auth, content=b'{"axis": "z", "step_mm": NaN}')
     assert r.status_code == 422
+    # until the loop's first ticks the position is unknown, and a jog is refused for that
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        position = (client.get("/api/status").json().get("telemetry") or {}).get("position_mm")
+        if isinstance(position, float) and math.isfinite(position):
+            break
+        time.sleep(0.02)
     r = client.post("/api/jog", headers=auth, json={"axis": "z", "step_mm": 0.01})
     assert r.status_code == 409 and "lift first" in r.json()["detail"]  # it presses at power-on
     assert client.post("/api/lift", headers=auth).status_code == 200

@@ -56,3 +56,27 @@ def test_a_host_this_machine_cannot_listen_on_is_a_config_error_even_on_port_0()
     data["web"] = {"port": 0, "api_port": 0, "host": "192.0.2.77"}  # TEST-NET: not ours
     with pytest.raises(ResourceError, match=r"web.host: cannot listen on 192.0.2.77"):
         claim(parse_config(data))
+
+
+def test_the_suite_takes_a_worker_fewer_per_daemon_running_beside_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A held port lock is a daemon (its pid in the file); one left behind is not."""
+    import fcntl
+
+    import conftest
+
+    monkeypatch.setattr(conftest, "USERS_LOCK_DIR", tmp_path)
+    (tmp_path / "stagectl-tcp-8080.lock").write_text("4242")  # a daemon that ended
+    assert conftest.daemons_beside() == 0
+    held = []
+    for port in (9080, 9081):  # one daemon, two ports
+        fh = open(tmp_path / f"stagectl-tcp-{port}.lock", "a+")  # noqa: SIM115
+        fh.write("777")
+        fh.flush()
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.append(fh)
+    assert conftest.daemons_beside() == 1
+    for fh in held:
+        fh.close()
+    assert conftest.daemons_beside() == 0
