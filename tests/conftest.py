@@ -52,15 +52,14 @@ def daemons_beside() -> int:
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    """``-n auto``: a worker per core, less one per daemon running beside the tests (its
-    real-time loop has a core: beside a user's demo, two workers on two cores made the
-    emulated drives and the browsers miss their times, a few tests a run)."""
+    """``-n auto`` (not the default): a worker per core, less one per daemon running
+    beside the tests, whose real-time loop has a core of its own."""
     return max(1, len(os.sched_getaffinity(0)) - daemons_beside())
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups (--dist loadgroup)
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """A worker per core (pyproject's addopts) takes whole modules, so its
+    """With ``pytest -n auto --dist loadgroup`` a worker takes whole modules, so its
     fixtures (a Chromium, a daemon) are made once. The modules marked emulated_rig share
     one worker: each runs a real-time loop and a Python emulator beside it (SCHED_FIFO
     where allowed), and two such pairs on two cores would leave the emulators no core
