@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import fcntl
 import os
 import socket
 import subprocess
@@ -19,9 +18,10 @@ import pytest
 
 from stagectl.config import RunConfig, parse_config
 from stagectl.config.toml_write import dumps_config
+from stagectl.daemon.resources import lock_dir, running_daemons
 
 #: where a user's daemons lock their ports (read before the line below makes the tests' own)
-USERS_LOCK_DIR = Path(os.environ.get("STAGECTL_LOCK_DIR") or tempfile.gettempdir())
+USERS_LOCK_DIR = lock_dir()
 # The tests' daemons lock their ports in a folder of their own, so they run beside a
 # user's daemon (and a user's daemon never blocks them); subprocesses inherit it.
 os.environ["STAGECTL_LOCK_DIR"] = tempfile.mkdtemp(prefix="stagectl-test-locks-")
@@ -36,19 +36,8 @@ CONFIGS = ROOT / "configs"
 
 
 def daemons_beside() -> int:
-    """How many `stagectl serve` run on this machine outside the tests: the pids in the
-    port locks they hold (a lock nobody holds is a daemon that ended)."""
-    pids = set()
-    for path in USERS_LOCK_DIR.glob("stagectl-*.lock"):
-        try:
-            with open(path) as fh:
-                try:
-                    fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)  # released as it closes
-                except BlockingIOError:
-                    pids.add(fh.read().strip() or path.name)
-        except OSError:
-            continue
-    return len(pids)
+    """How many `stagectl serve` run on this machine outside the tests."""
+    return len(running_daemons(USERS_LOCK_DIR))
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:

@@ -49,8 +49,9 @@ def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_p
         b.jog("x", 1.5, Source.API)  # X over the bus, at the safe height
         _until(lambda: b.status()["state"] == "MOVING")
         _until(lambda: b.status()["state"] == "IDLE")
-        # velocity-commanded X stops within the daemon's own arrival tolerance (an
-        # emulator behind on a loaded machine hears the stop a cycle or two late)
+        # X is velocity-commanded and coasts to rest: judged by the tolerance the daemon
+        # allows an axis at its target (an emulator behind on a loaded machine hears the
+        # stop a cycle or two late)
         assert abs(b.status()["telemetry"]["feed_position_mm"] - 1.5) < ARRIVED_TOLERANCE_MM
         [path] = rt.recorder.paths
     log = read_run(path)

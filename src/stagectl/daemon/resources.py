@@ -97,11 +97,31 @@ def claim(cfg: RunConfig) -> Claim:
     return Claim(files)
 
 
+def _lock_path(folder: Path, key: str) -> Path:
+    return folder / f"stagectl-{key}.lock"
+
+
+def running_daemons(folder: Path | None = None) -> set[str]:
+    """The pids of the daemons holding locks in ``folder`` (the lock folder by default):
+    a lock file nobody holds is one a daemon left behind when it ended."""
+    pids = set()
+    for path in (folder or lock_dir()).glob(_lock_path(Path(), "*").name):
+        try:
+            with open(path) as fh:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)  # released as it closes
+                except BlockingIOError:
+                    pids.add(fh.read().strip() or path.name)
+        except OSError:
+            continue
+    return pids
+
+
 def _lock(res: Resource) -> IO[str]:
     folder = lock_dir()
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fh = open(folder / f"stagectl-{res.key}.lock", "a+")  # noqa: SIM115 - held for life
+        fh = open(_lock_path(folder, res.key), "a+")  # noqa: SIM115 - held for life
     except OSError as exc:
         raise ResourceError(f"cannot use the lock folder {folder}: {exc.strerror or exc}") from None
     try:
