@@ -52,6 +52,21 @@ def test_a_run_that_never_settles_says_so_with_its_time_to_the_end_as_a_bound() 
     assert score(_trace(np.full(4000, 20.0))).settled is True
 
 
+def test_settling_is_the_contact_stage_s_and_a_later_feed_is_the_path_s() -> None:
+    """Settled 0.2 s after contact in the press; the feed that follows leaves the band,
+    which the path's figures judge, not the step response's settling time."""
+    n = 10_000
+    f = np.full(n, 20.0)
+    f[100:300] = 22.0
+    f[5000:] += 1.0 * np.sign(np.sin(np.arange(5000) / 50.0))  # ±1 N (5 %) along the feed
+    s = score(_trace(f, feed_from=5000))
+    assert s.settled is True and s.settling_s == pytest.approx(0.2)
+    assert s.path_max_abs_error_n == pytest.approx(1.0)
+    f[4900:5000] = 25.0  # out of the band at the press's end: never settled in its stage
+    s = score(_trace(f, feed_from=5000))
+    assert s.settled is False and s.settling_s == pytest.approx(4.9)
+
+
 def test_the_path_figures_and_contact_losses() -> None:
     n = 10_000
     f = np.full(n, 20.0)

@@ -165,6 +165,49 @@ def test_roughness_is_band_limited_seeded_and_of_its_rms() -> None:
     assert np.array_equal(h, again)  # the same seed, the same plate
 
 
+def test_self_affine_roughness_has_its_hurst_slope() -> None:
+    """With ``hurst`` H the power falls as q^-(1 + 2H) across the band (fitted on
+    log-log over the band's wavenumbers), the rms and the band stay as asked."""
+    from stagectl.config.build import roughness_table
+
+    slopes = {}
+    for hurst in (None, 0.8):
+        rough = {"rms_mm": 0.001, "wavelength_min_mm": 0.1, "wavelength_max_mm": 10.0}
+        if hurst is not None:
+            rough["hurst"] = hurst
+        env = parse_config(
+            demo(
+                2.0,
+                environment={"stiffness_n_per_mm": 1000.0, "location_mm": 0.1, "roughness": rough},
+            )
+        ).environment
+        _, dx, h = roughness_table(env)
+        assert np.sqrt(np.mean(h**2)) == pytest.approx(0.001, rel=1e-9)
+        power = np.abs(np.fft.rfft(h)) ** 2
+        q = np.arange(power.size) / (h.size * dx)
+        band = (q >= 1 / 10.0) & (q <= 1 / 0.1)
+        slopes[hurst] = np.polyfit(np.log(q[band]), np.log(power[band]), 1)[0]
+        assert power[~band].sum() < 1e-12 * power.sum()
+    assert abs(slopes[None]) < 0.1  # flat
+    assert slopes[0.8] == pytest.approx(-(1 + 2 * 0.8), abs=0.1)
+
+
+def test_a_ball_tip_meets_a_step_on_its_arc() -> None:
+    """The bench's step is what a 5 mm ball can follow over a sharp 20 µm edge: it
+    rises from √(2Rh − h²) before the edge, on the circle about the edge's corner."""
+    from stagectl.study.bench_suite import step_envelope
+
+    r, h, edge = 5.0, 0.02, 30.0
+    prof = step_envelope(edge, h, r)
+    x, v = np.array(prof["x_mm"]), -np.array(prof["value"])
+    reach = math.sqrt(2 * r * h - h * h)
+    assert x[1] == pytest.approx(edge - reach) and v[1] == 0.0 and v[-2] == h
+    assert np.all(np.diff(x) > 0) and np.all(np.diff(v) >= 0)
+    # each point: the ball resting there touches the corner (its centre is R from it)
+    centre_z = v[1:-1] + r
+    assert np.hypot(edge - x[1:-1], centre_z - h) == pytest.approx(r, abs=1e-12)
+
+
 def test_backlash_loses_motion_on_a_reversal() -> None:
     """With 20 µm of play the tool's carriage stays put while the nut turns back 20 µm."""
     rig, _ = _rig(

@@ -215,7 +215,8 @@ def plate_k_e(env: EnvironmentSection) -> float:
 
 def roughness_table(env: EnvironmentSection) -> tuple[float, float, np.ndarray]:
     """(x0, dx, heights): a seeded Gaussian height, band-limited by its FFT to the
-    wavelengths asked for, scaled to its rms, on a grid of an eighth of the shortest."""
+    wavelengths asked for (shaped to q^−(1/2 + H) in amplitude if self-affine), scaled
+    to its rms, on a grid of an eighth of the shortest."""
     r = env.roughness
     if r is None or r.rms_mm == 0.0:
         return 0.0, 1.0, np.zeros(1)
@@ -230,6 +231,9 @@ def roughness_table(env: EnvironmentSection) -> tuple[float, float, np.ndarray]:
         out=np.full(spectrum.size, np.inf),
     )
     band = (wavelength >= r.wavelength_min_mm) & (wavelength <= r.wavelength_max_mm)
+    if r.hurst is not None:
+        q_ratio = np.where(band, r.wavelength_max_mm / wavelength, 1.0)  # q / q_min
+        spectrum = spectrum * q_ratio ** -(0.5 + r.hurst)
     heights = np.fft.irfft(np.where(band, spectrum, 0.0), n)
     rms = float(np.sqrt(np.mean(heights**2)))
     return 0.0, float(dx), heights * (r.rms_mm / rms) if rms > 0 else heights

@@ -310,13 +310,17 @@ class ContactLawSection(Strict):
 
 class RoughnessSection(Strict):
     """A band-limited random height along X (seeded): Gaussian, ``rms_mm`` high, with
-    wavelengths between the two bounds; it tiles along X every ``length_mm``."""
+    wavelengths between the two bounds; it tiles along X every ``length_mm``. Its
+    spectrum is flat across the band, or with ``hurst`` self-affine as measured
+    surfaces are: power ∝ q^−(1 + 2H) in the wavenumber q (H of 0.7–0.9 for most
+    machined and natural surfaces; Persson et al. 2005)."""
 
     rms_mm: Annotated[float, Field(ge=0, le=1)]
     wavelength_min_mm: Annotated[float, Field(gt=1e-3, le=1.0e4)] = 0.5
     wavelength_max_mm: Annotated[float, Field(gt=1e-3, le=1.0e4)] = 5.0
     length_mm: Annotated[float, Field(gt=0, le=1.0e4)] = 200.0
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
+    hurst: Annotated[float, Field(ge=0, le=1)] | None = None
 
     @model_validator(mode="after")
     def _band(self) -> RoughnessSection:

@@ -11,10 +11,11 @@ per-tick trace:
   max f / f_d − 1), and the mean and σ of f − f_d (``contact_mean_abs_error_n`` is
   the mean of |f − f_d|, ``contact_std_error_n`` the σ of f − f_d);
 * **settling**: from the judged event (first contact, or the scenario's last
-  set-point step) until |f − f_d| stays within ``SETTLING_BAND`` × f_d
-  (``settling_s``); a run that never settles has ``settled`` false and
-  ``settling_s`` the time to its end, a lower bound, not null (null is a
-  metric that does not apply);
+  set-point step) until |f − f_d| stays within ``SETTLING_BAND`` × f_d to the
+  end of the event's stage (``settling_s``): a step response's measure; what a
+  later feed does to the force is the path's (below). A run that never settles
+  has ``settled`` false and ``settling_s`` the time to its stage's end, a lower
+  bound, not null (null is a metric that does not apply);
 * **the path**: every tick of the stages that feed X: the max, mean and σ of the
   error, and ``contact_losses``, the times f fell below ``LOSS_FRACTION`` × f_d;
 * **the steady state**: the last ``STEADY_FRACTION`` of the last stage:
@@ -99,10 +100,12 @@ def score(tr: Trace, settle_from_s: float | None = None) -> Scores:
         contact_mean = float(np.mean(np.abs(error[window])))
         contact_std = float(np.std(error[window]))
         judged_from = t_c if settle_from_s is None else settle_from_s
-        settling = settling_time_s(t, f, fd, judged_from)
+        stage = tr.stage[min(int(np.searchsorted(t, judged_from)), t.size - 1)]
+        through = tr.stage == stage  # the judged event's stage
+        settling = settling_time_s(t[through], f[through], fd[through], judged_from)
         settled = settling is not None
-        if settling is None:  # never: not "does not apply", but at least the rest of the run
-            settling = float(t[-1] - judged_from + np.median(np.diff(t)))
+        if settling is None:  # never: not "does not apply", but at least the rest of it
+            settling = float(t[through][-1] - judged_from + np.median(np.diff(t)))
     path_max = path_mean = path_std = None
     losses: int | None = None
     on_path = tr.feeding & (t >= float(t[touched[0]])) if touched.size else tr.feeding

@@ -15,6 +15,7 @@ plates is a list of calls.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -130,54 +131,88 @@ def steps() -> Scenario:
     )
 
 
-def _rough(cfg: Config) -> None:
-    cfg["environment"]["roughness"] = {
-        "rms_mm": 0.0005,
-        "wavelength_min_mm": 0.5,
-        "wavelength_max_mm": 5.0,
-        "length_mm": 400.0,
-        "seed": 25,
-    }
+#: The plate of the feeds: a ground steel plate's waviness, 0.5 µm rms at wavelengths of
+#: 0.5–5 mm, self-affine as measured surfaces are (Hurst exponent 0.8: Persson et al.,
+#: J. Phys.: Condens. Matter 17 (2005) R1), so most of its height is in the long waves.
+ROUGHNESS = {
+    "rms_mm": 0.0005,
+    "wavelength_min_mm": 0.5,
+    "wavelength_max_mm": 5.0,
+    "length_mm": 400.0,
+    "seed": 25,
+    "hurst": 0.8,
+}
+
+#: The tool of the feeds: a finishing tool on a compliant mount (0.3 kg on 1.5 kN/mm,
+#: 356 Hz free). Force-controlled finishing puts compliance between the axis and the
+#: plate because a stiff one cannot follow a plate: on steel under a rigid tool 1 µm
+#: of height is 8.6 N (the plate's 20 kN/mm in series with the servo's 15 kN/mm),
+#: and a loop whose delay bounds its crossover near 30 Hz leaves most of a 10–100 Hz
+#: disturbance. The ``rigid`` suite runs the same feeds with a rigid tool, to show it.
+FINISHING_TOOL = {"mass_kg": 0.3, "stiffness_n_per_mm": 1500.0, "damping_n_s_per_mm": 0.05}
+
+
+def _rough(cfg: Config, rigid: bool = False) -> None:
+    cfg["environment"]["roughness"] = dict(ROUGHNESS)
     cfg["environment"]["friction_coefficient"] = 0.2
+    if not rigid:
+        cfg["tool"] = dict(FINISHING_TOOL)
 
 
-def feed(speed_mm_per_s: float) -> Scenario:
+def _tool(rigid: bool) -> str:
+    return "a rigid tool" if rigid else "a compliant finishing tool"
+
+
+def feed(speed_mm_per_s: float, rigid: bool = False) -> Scenario:
     travel = 150.0
     seconds = min(60.0, travel / speed_mm_per_s)
     return _scenario(
-        f"feed-{speed_mm_per_s:g}",
-        f"a straight feed at {speed_mm_per_s:g} mm/s over a rough steel plate (0.5 µm rms)",
+        f"feed-{speed_mm_per_s:g}" + ("-rigid" if rigid else ""),
+        f"a straight feed at {speed_mm_per_s:g} mm/s over a rough steel plate (0.5 µm rms),"
+        f" {_tool(rigid)}",
         [_stage("press", 4.0), _stage("feed", seconds, feed=speed_mm_per_s)],
-        _rough,
+        lambda cfg: _rough(cfg, rigid),
         published="straight",
     )
 
 
-def ramp() -> Scenario:
+def ramp(rigid: bool = False) -> Scenario:
     def change(cfg: Config) -> None:
-        _rough(cfg)
+        _rough(cfg, rigid)
         cfg["environment"]["surface_profile_mm"] = {"x_mm": [0, 20, 80], "value": [0, 0, -0.6]}
 
     return _scenario(
-        "ramp",
-        "a ramp under the feed at 10 mm/s: the plate rises 10 µm per mm (steel)",
+        "ramp" + ("-rigid" if rigid else ""),
+        f"a ramp under the feed at 10 mm/s: the plate rises 10 µm per mm (steel), {_tool(rigid)}",
         [_stage("press", 4.0), _stage("feed", 10.0, feed=10.0)],
         change,
         published="ramp",
     )
 
 
-def height_step() -> Scenario:
+def step_envelope(
+    edge_mm: float, height_mm: float, tip_radius_mm: float, points: int = 12
+) -> dict[str, list[float]]:
+    """The profile a ball tip of ``tip_radius_mm`` follows over a sharp step up of
+    ``height_mm`` at ``edge_mm``: it meets the edge √(2Rh) before it and rolls over
+    it on a circle's arc (as a stylus does: its tip is a morphological filter)."""
+    r, h = tip_radius_mm, height_mm
+    reach = math.sqrt(r * r - (r - h) ** 2)
+    x = [edge_mm - reach + reach * i / (points - 1) for i in range(points)]
+    rise = [h - r + math.sqrt(r * r - (edge_mm - xi) ** 2) for xi in x]
+    rise[0], rise[-1] = 0.0, h
+    return {"x_mm": [0.0, *x, edge_mm + 70.0], "value": [0.0, *(0.0 - v for v in rise), -h]}
+
+
+def height_step(rigid: bool = False) -> Scenario:
     def change(cfg: Config) -> None:
-        _rough(cfg)
-        cfg["environment"]["surface_profile_mm"] = {
-            "x_mm": [0, 30, 30.05, 100],
-            "value": [0, 0, -0.02, -0.02],
-        }
+        _rough(cfg, rigid)
+        tip = cfg["environment"]["contact_law"]["tip_radius_mm"]
+        cfg["environment"]["surface_profile_mm"] = step_envelope(30.0, 0.02, tip)
 
     return _scenario(
-        "height-step",
-        "a 20 µm step up in the plate under the feed at 10 mm/s (steel)",
+        "height-step" + ("-rigid" if rigid else ""),
+        f"a 20 µm step up in the plate under the feed at 10 mm/s (steel), {_tool(rigid)}",
         [_stage("press", 4.0), _stage("feed", 8.0, feed=10.0)],
         change,
         published="step",
@@ -267,6 +302,14 @@ SUITES: dict[str, Callable[[], list[Scenario]]] = {
         hold(30.0),
     ],
     "quick": lambda: [approach(0.1), steps(), feed(10.0)],
+    # the feeds with a rigid tool: what no controller with this sensor's delay can hold
+    "rigid": lambda: [
+        feed(2.0, rigid=True),
+        feed(10.0, rigid=True),
+        feed(50.0, rigid=True),
+        ramp(rigid=True),
+        height_step(rigid=True),
+    ],
 }
 
 

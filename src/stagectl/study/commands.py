@@ -128,7 +128,9 @@ def add_parsers(sub: Any) -> None:
     bench = sub.add_parser(
         "bench", help="a suite of plants the controller does not assume, every method, scored"
     )
-    bench.add_argument("suite", nargs="?", default="standard", help="standard (default) or quick")
+    bench.add_argument(
+        "suite", nargs="?", default="standard", help="standard (default), quick or rigid"
+    )
     bench.add_argument("--methods", nargs="+", choices=METHOD_NAMES, help="a subset (default: all)")
     bench.add_argument("--out", default="bench", help="folder for bench.json and the PNGs")
     bench.add_argument(
