@@ -156,6 +156,21 @@ def test_the_probes_answer_is_read_warily(value: str, expected: tuple[str, int])
     assert parse_report(value) == expected
 
 
+def test_the_plant_s_truth_stands_beside_what_the_controller_reads() -> None:
+    """The sensor's reading beside the contact force at the tip; a real stage, which
+    has no truth to give (NaN), shows a dash, not a number."""
+    from stagectl.web.dashboard.displays import estimator_panel
+
+    sim = Frame(
+        latest={"force_n": 19.5, "force_true_n": 20.134, "stiffness_true_n_per_mm": 12625.0}
+    )
+    rows = {line.split("|")[1].strip(): line for line in estimator_panel(sim).splitlines()}
+    assert rows["f (N)"].replace(" ", "") == "|f(N)|19.50|20.13|"
+    assert "12625.0" in rows["k̂_e (N/mm)"]
+    real = Frame(latest={"force_n": 19.5, "force_true_n": float("nan")})
+    assert estimator_panel(real).splitlines()[2].replace(" ", "") == "|f(N)|19.50|—|"
+
+
 def test_a_force_of_almost_nothing_reads_zero_not_minus_zero() -> None:
     label = part(parse(stage_drawing(frame(force_n=-0.04, in_contact=0.0), G)), "force")
     assert label is not None

@@ -4,6 +4,7 @@ plates its estimator does not assume."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from stagectl.core.scheduled import (
     loop_gain_step,
     scheduled_increment_mm,
 )
-from stagectl.study.bench import run_one
+from stagectl.study.bench import run_one, with_method
 from stagectl.study.bench_suite import hold, suite
 from stagectl.study.methods import METHODS
 
@@ -119,3 +120,28 @@ def test_a_drifting_sensor_on_a_long_hold_with_and_without_the_observer() -> Non
         assert scores is not None and scores.ss_error_n is not None
         errors[compensate] = scores.ss_error_n
     assert errors[True] < 0.1 and errors[False] > 0.25, errors
+
+
+def test_the_zero_the_observer_takes_out_is_recorded(tmp_path: Any) -> None:
+    """What the controller subtracted from its reading is in the recording, beside the
+    reading and the truth: on a 3-minute hold it is the reading's slow gap to the true
+    force; with the observer off it is 0 throughout."""
+    from stagectl.config import parse_config
+    from stagectl.headless.run import simulate
+    from stagectl.recording.reader import read_run
+
+    [method] = [m for m in METHODS if m.name == "scheduled+drift"]
+    for compensate in (True, False):
+        data = with_method(hold(3.0).config, method)
+        data["drift"] = {"compensate": compensate}
+        path = tmp_path / f"hold-{compensate}.mcap"
+        simulate(parse_config(data), path)
+        st = read_run(path).states
+        drift = st["force_zero_drift_n"]
+        if not compensate:
+            assert np.all(drift == 0.0)
+            continue
+        tail = st["t_s"] > st["t_s"][-1] - 20.0
+        gap = float(np.mean(st["force_n"][tail] - st["force_true_n"][tail]))
+        assert gap > 0.2  # the zero did move (creep and drift)
+        assert float(np.mean(drift[tail])) == pytest.approx(gap, abs=0.05)

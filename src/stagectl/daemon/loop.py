@@ -228,6 +228,7 @@ def run_loop(
                 location_true_mm=reading.location_true_mm,
                 run_state=int(sup.state),
                 ilc_cycles=c.ilc.cycles,
+                force_zero_drift_n=c.drift.offset_n,
                 time_ns=deadline,
                 lateness_ns=lateness,
                 overruns=overruns.total,

@@ -59,6 +59,7 @@ class TickRow(NamedTuple):
     location_true_mm: float
     run_state: float
     ilc_cycles: float
+    force_zero_drift_n: float
     time_ns: float
     lateness_ns: float
     overruns: float

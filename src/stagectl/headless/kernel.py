@@ -41,7 +41,8 @@ STIFFNESS_TRUE = COLUMN["stiffness_true_n_per_mm"]
 LOCATION_TRUE = COLUMN["location_true_mm"]
 RUN_STATE = COLUMN["run_state"]
 ILC_CYCLES = COLUMN["ilc_cycles"]
-if len(COLUMN) != 18:
+FORCE_ZERO_DRIFT_N = COLUMN["force_zero_drift_n"]
+if len(COLUMN) != 19:
     raise RuntimeError("the State fields changed: write every one in _run_ticks")
 STATE_APPROACH = float(RunState.APPROACH)  # a headless run is controlling throughout
 STATE_IN_CONTACT = float(RunState.IN_CONTACT)
@@ -116,6 +117,7 @@ def _run_ticks(
         row[LOCATION_TRUE] = seen.location_mm
         row[RUN_STATE] = STATE_IN_CONTACT if cs.in_contact else STATE_APPROACH
         row[ILC_CYCLES] = cs.ilc.cycles
+        row[FORCE_ZERO_DRIFT_N] = cs.drift.offset_n
     return cs, ss, stage
 
 

@@ -78,6 +78,12 @@ STATE_FIELDS: tuple[StateField, ...] = (
     StateField("location_true_mm", "float", "true x_e (simulation only, else NaN)", MM_GRID),
     StateField("run_state", "fixed32", "supervisor state (stagectl.core.run_state.RunState)"),
     StateField("ilc_cycles", "fixed32", "completed ILC learning cycles"),
+    StateField(
+        "force_zero_drift_n",
+        "float",
+        "the sensor zero's drift the controller takes out of f ([drift]; 0 when off)",
+        N_GRID,
+    ),
 )
 STATE_NAMES = tuple(f.name for f in STATE_FIELDS)
 

@@ -319,11 +319,15 @@ def stage_list(frame: Frame) -> str:
 
 
 def estimator_panel(frame: Frame) -> str:
+    """The estimates beside the simulated plant's truth (— on a real stage). The force's
+    row is the sensor's reading beside the contact force at the tool's tip: a
+    compliant tool, a drifting zero or latency part them."""
     latest = frame.latest
     return "\n".join(
         [
             "| | estimate | true (sim) |",
             "|---|---|---|",
+            f"| f (N) | {fmt(latest.get('force_n'), 2)} | {fmt(latest.get('force_true_n'), 2)} |",
             f"| k̂_e (N/mm) | {fmt(latest.get('stiffness_estimate_n_per_mm'), 1)} "
             f"| {fmt(latest.get('stiffness_true_n_per_mm'), 1)} |",
             f"| x̂_e (mm) | {fmt(latest.get('location_estimate_mm'), 5)} "
