@@ -56,7 +56,7 @@ class Served:
             st = self.status()
             if check(st):
                 return st
-            time.sleep(0.05)
+            time.sleep(0.05)  # pacing: a condition's poll
         raise AssertionError(f"not reached; last status {self.status()}")
 
 
@@ -104,6 +104,18 @@ def open_page(browser: BrowserContext, url: str) -> Page:
 def shot(page: Page, name: str) -> None:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+
+
+def next_frames(page: Page, frames: int = 2) -> None:
+    """Wait for the page's next ``frames`` animation frames: what a click or a script
+    changed has been rendered and laid out by then (a condition, not a time)."""
+    page.evaluate(
+        """(n) => new Promise(done => {
+             const step = () => (--n <= 0 ? done() : requestAnimationFrame(step));
+             requestAnimationFrame(step);
+           })""",
+        frames,
+    )
 
 
 def sample_t(page: Page) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import os
 import socket
 import subprocess
@@ -112,8 +113,25 @@ def until(check: Callable[[], object], timeout: float = 10.0, what: str = "condi
     while time.monotonic() < deadline:
         if check():
             return
-        time.sleep(0.01)
+        time.sleep(0.01)  # pacing: a condition's poll
     raise AssertionError(f"{what} not reached within {timeout:g} s")
+
+
+def journal_until(
+    path: Path, check: Callable[[list[dict[str, Any]]], object], timeout: float = 10.0
+) -> list[dict[str, Any]]:
+    """The journal's entries once ``check`` holds for them: the recorder writes the
+    journal on its next poll, so a test waits for what it looks for, not a time. A line
+    being written is not read yet."""
+    lines: list[dict[str, Any]] = []
+
+    def written() -> bool:
+        text = path.read_text() if path.exists() else ""
+        lines[:] = [json.loads(x) for x in text[: text.rfind("\n") + 1].splitlines()]
+        return bool(check(lines))
+
+    until(written, timeout, f"the journal's entries in {path.name}")
+    return lines
 
 
 def free_ports(n: int) -> list[int]:

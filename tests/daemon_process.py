@@ -12,7 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 
 class Daemon:
@@ -49,8 +49,35 @@ class Daemon:
                 return m
             if self.proc.poll() is not None:
                 break
-            time.sleep(0.05)
+            time.sleep(0.05)  # pacing: a condition's poll
         raise AssertionError(f"{pattern!r} not seen; output:\n{self.output()}")
+
+    def api_url(self) -> str:
+        """The API's base URL, as the daemon printed it."""
+        return self.wait_for(r"(http://127\.0\.0\.1:\d+)/api/status").group(1)
+
+    def until_run_time(
+        self, seconds: float, timeout: float = 60.0, poll_s: float = 0.2
+    ) -> dict[str, Any]:
+        """Wait until the run's own clock (``/api/status``) has passed ``seconds``: a
+        test that needs a run to be so far in waits for its clock, not the wall's,
+        which a loaded machine runs ahead of it. Returns that status."""
+        import httpx
+
+        url = self.api_url() + "/api/status"
+        deadline = time.monotonic() + timeout
+        last: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            last = httpx.get(url, timeout=10.0).json()
+            row = last.get("telemetry") or {}
+            if last.get("run_active") and float(row.get("t_s", 0.0)) >= seconds:
+                return last
+            if self.proc.poll() is not None:
+                break
+            # a gentle poll: a status costs the daemon's CPU, which an emulated rig beside
+            # it on two cores needs
+            time.sleep(poll_s)  # pacing: a condition's poll
+        raise AssertionError(f"run time {seconds:g} s not reached; last status {last}")
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
         self.proc.send_signal(sig)

@@ -13,7 +13,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from conftest import run_cli
+from conftest import journal_until, run_cli, until
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
@@ -42,13 +42,23 @@ def api(tmp_path: Path) -> Iterator[Served]:
 
 
 def _until(client: httpx.Client, state: str, timeout: float = 10.0) -> dict:  # type: ignore[type-arg]
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        st = client.get("/api/status").json()
-        if st["state"] == state:
-            return st  # type: ignore[no-any-return]
-        time.sleep(0.02)
-    raise AssertionError(f"state {state} not reached")
+    seen: list[dict] = []  # type: ignore[type-arg]
+
+    def reached() -> bool:
+        seen[:] = [client.get("/api/status").json()]
+        return bool(seen[0]["state"] == state)
+
+    until(reached, timeout, f"state {state}")
+    return seen[0]
+
+
+def _journaled(rt: DaemonRuntime, name: str) -> list[dict]:  # type: ignore[type-arg]
+    """The journal's refusals of ``name``, once the recorder has written one."""
+
+    def refusals(lines: list[dict]) -> list[dict]:  # type: ignore[type-arg]
+        return [e for e in lines if e["kind"] == "rejected" and e["name"] == name]
+
+    return refusals(journal_until(rt.recorder.journal_path, refusals))
 
 
 def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: ignore[no-untyped-def]
@@ -77,9 +87,7 @@ def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: i
     assert (
         client.post("/api/stages/1/ilc", headers=auth, json={"enabled": False}).status_code == 200
     )
-    deadline = time.monotonic() + 5
-    while client.get("/api/status").json()["stages"][1]["ilc"] and time.monotonic() < deadline:
-        time.sleep(0.02)
+    until(lambda: not client.get("/api/status").json()["stages"][1]["ilc"], 5, "ILC off")
     assert client.get("/api/status").json()["stages"][1]["ilc"] is False
     health = client.get("/api/status").json()["backend_health"]
     assert health["drive_fault_code"] == 0 and "active_sensor_dropout" in health
@@ -104,11 +112,7 @@ def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: i
     _until(client, "ESTOP")
     r = client.post("/api/stages/1/ilc", headers=auth, json={"enabled": True})
     assert r.status_code == 409 and "ESTOP" in r.json()["detail"]
-    deadline = time.monotonic() + 5
-    while (
-        rt.recorder.current is not None or not rt.recorder.paths
-    ) and time.monotonic() < deadline:
-        time.sleep(0.02)
+    until(lambda: rt.recorder.current is None and rt.recorder.paths, 5, "the run recorded")
     runs = client.get("/api/runs").json()
     assert len(runs) == 2  # the run the open E-stop ended, and this one
     body = client.get(f"/api/runs/{runs[1]['id']}/mcap")
@@ -141,13 +145,13 @@ def test_jog_and_lift_between_runs_from_the_api_and_the_shell(api) -> None:  # t
         assert client.post("/api/jog", headers=auth, json=body).status_code == 422
     r = client.post("/api/jog", headers=auth, content=b'{"axis": "z", "step_mm": NaN}')
     assert r.status_code == 422
+
     # until the loop's first ticks the position is unknown, and a jog is refused for that
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
+    def known() -> bool:
         position = (client.get("/api/status").json().get("telemetry") or {}).get("position_mm")
-        if isinstance(position, float) and math.isfinite(position):
-            break
-        time.sleep(0.02)
+        return isinstance(position, float) and math.isfinite(position)
+
+    until(known, 10, "a known position")
     r = client.post("/api/jog", headers=auth, json={"axis": "z", "step_mm": 0.01})
     assert r.status_code == 409 and "lift first" in r.json()["detail"]  # it presses at power-on
     assert client.post("/api/lift", headers=auth).status_code == 200
@@ -172,9 +176,7 @@ def test_jog_and_lift_between_runs_from_the_api_and_the_shell(api) -> None:  # t
     assert r.status_code == 409 and "between runs" in r.json()["detail"]
     client.post("/api/stop", headers=auth)
     _until(client, "DONE", timeout=15)
-    deadline = time.monotonic() + 5
-    while rt.recorder.current is not None and time.monotonic() < deadline:
-        time.sleep(0.02)
+    until(lambda: rt.recorder.current is None, 5, "the recording closed")
     rt.stop()
     journal = [json.loads(line) for line in rt.recorder.journal_path.read_text().splitlines()]
     ops = [
@@ -230,13 +232,14 @@ def test_a_stage_switches_to_a_baseline_from_the_shell_and_the_api(api) -> None:
     assert r.status_code == 200
     r = client.post("/api/stages/1/generator", headers=auth, json={"generator": "pid"})
     assert r.status_code == 422  # not a generator: refused before the control process sees it
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline:
-        stages = client.get("/api/status").json()["stages"]
-        if [s["generator"] for s in stages[1:3]] == ["jung", "integral"]:
-            break
-        time.sleep(0.05)
-    assert [s["generator"] for s in stages[1:3]] == ["jung", "integral"]
+    until(
+        lambda: (
+            [s["generator"] for s in client.get("/api/status").json()["stages"][1:3]]
+            == ["jung", "integral"]
+        ),
+        5,
+        "both generators set",
+    )
 
 
 def test_a_reply_says_what_happened_to_the_command(api) -> None:  # type: ignore[no-untyped-def]
@@ -250,16 +253,15 @@ def test_a_reply_says_what_happened_to_the_command(api) -> None:  # type: ignore
 
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         first = pool.submit(client.post, "/api/stop", headers=auth)
-        time.sleep(0.001)
+        time.sleep(0.001)  # pacing: the second Stop leaves after the first
         second = pool.submit(client.post, "/api/stop", headers=auth)
         replies = sorted([first.result(), second.result()], key=lambda r: r.status_code)
     assert [r.status_code for r in replies] == [200, 409]
     assert replies[0].json()["state"] in ("RETRACT", "DONE")  # the state after its tick
     assert "no run or move in progress" in replies[1].json()["detail"]
-    time.sleep(0.3)  # the recorder's next poll writes the journal
-    lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
-    refused = [e for e in lines if e["kind"] == "rejected" and e["name"] == "stop"]
-    assert refused and "no run or move in progress" in refused[0]["detail"]["reason"]
+    # the recorder's next poll writes the journal
+    refused = _journaled(rt, "stop")
+    assert "no run or move in progress" in refused[0]["detail"]["reason"]
 
 
 def test_the_control_loops_own_refusal_comes_back_as_409_with_its_reason(tmp_path: Path) -> None:
@@ -277,10 +279,8 @@ def test_the_control_loops_own_refusal_comes_back_as_409_with_its_reason(tmp_pat
             b._commands.send(Command(Op.PAUSE, Source.API, ref=10_000))
         with pytest.raises(CommandRejected, match="nothing to pause"):
             b._verdict(Command(Op.PAUSE, Source.API), 10_000, 0)
-        time.sleep(0.3)
-    lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
-    refused = [e for e in lines if e["kind"] == "rejected" and e["name"] == "pause"]
-    assert refused and refused[0]["detail"]["reason"] == "not valid in the state the command met"
+        refused = _journaled(rt, "pause")
+    assert refused[0]["detail"]["reason"] == "not valid in the state the command met"
 
 
 def test_strict_numbers_a_string_is_not_one(api) -> None:  # type: ignore[no-untyped-def]

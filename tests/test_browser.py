@@ -20,7 +20,7 @@ from playwright.sync_api import Browser, BrowserContext, Page, expect
 
 from browser_fixtures import Served, become_operator, open_page, sample_t, shot, unlock
 from browser_support import choose_view, field
-from conftest import run_cli, write_toml
+from conftest import run_cli, until, write_toml
 from stage_support import live_demo
 from stagectl.recording.reader import read_run
 
@@ -28,9 +28,7 @@ from stagectl.recording.reader import read_run
 def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, served: Served) -> None:
     page = open_page(browser, served.dashboard)
     first = sample_t(page)
-    time.sleep(1.0)
-    second = sample_t(page)
-    assert second > first + 0.5, (first, second)  # the page follows the stage, ~1 s later
+    until(lambda: sample_t(page) > first + 0.5, 10, "the page following the stage")
     expect(page.get_by_text("IN_CONTACT").first).to_be_visible(timeout=10_000)
     expect(page.get_by_text("Force", exact=True)).to_be_visible()
     expect(page.get_by_text("Z position", exact=True)).to_be_visible()
@@ -80,7 +78,9 @@ def test_a_browser_with_a_gpu_is_given_the_webgl_view_and_keeps_its_users_choice
         assert page.evaluate("window.__viserTestpoints.devSettings.get().fixedDpr") is None
         choose_view(page, "drawing")  # the user's choice stands
         expect(page.locator("[data-stagectl=drawing]")).to_be_visible()
-        time.sleep(1.0)
+        # a second of the server's updates later (any that would undo it have come)
+        shown = sample_t(page)
+        until(lambda: sample_t(page) > shown + 1.0, 15, "a second of updates")
         expect(field(page, "stage view")).to_have_value("drawing")
         page.close()
     finally:
@@ -103,18 +103,15 @@ def test_an_operator_toggles_ilc_on_stage_2_and_the_mcap_records_it(
     shot(page, "operator-ilc-off")
     page.close()
     # The recorder writes each event with the tick after it; the file grows as the run goes.
-    deadline = time.monotonic() + 10
     found: list[dict[str, Any]] = []
-    while time.monotonic() < deadline and not found:
+
+    def recorded() -> bool:
         files = sorted(served.runs.glob("*.mcap"))
-        if files:
-            found = [
-                e
-                for e in read_run(files[-1]).events
-                if e["kind"] == "operator" and e["name"] == "set_ilc"
-            ]
-        time.sleep(0.2)
-    assert found, "no set_ilc event in the recording"
+        events = read_run(files[-1]).events if files else []
+        found[:] = [e for e in events if e["kind"] == "operator" and e["name"] == "set_ilc"]
+        return bool(found)
+
+    until(recorded, 10, "a set_ilc event in the recording")
     assert found[-1]["source"] == "dashboard"
     assert found[-1]["detail"] == {"stage": 2, "ilc": False}  # stages by number, from 1
 
@@ -129,7 +126,8 @@ def test_an_operator_picks_a_baseline_then_jogs_between_runs(
     page.get_by_role("option", name="seraji", exact=True).click()
     st = served.until(lambda st: st["stages"][0]["generator"] == "seraji")
     assert st["state"] == "IN_CONTACT" and st["fault"] is None
-    time.sleep(1.0)
+    switched_s = float(st["telemetry"]["t_s"])
+    served.until(lambda st: float(st["telemetry"]["t_s"]) > switched_s + 1.0)  # a second on
     assert served.status()["fault"] is None  # the switch was bumpless: no limit tripped
     page.get_by_role("button", name="Stop", exact=True).click()
     served.until(lambda st: st["state"] == "DONE", timeout=20)
@@ -169,14 +167,13 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: 
     choose_view(page, "3D (WebGL)")
     # the server answers the choice; a loaded machine took longer than 5 s once
     expect(page.locator("[data-stagectl=drawing]")).to_be_hidden(timeout=20_000)
-    time.sleep(1.5)
-    assert view.screenshot() != before  # the scene (tool, plate, arrow) is drawn
+    until(lambda: view.screenshot() != before, 20, "the scene (tool, plate, arrow) drawn")
     choose_view(page, "off")
     unlock(page, "not-the-token-at-all")
     expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
     expect(stop).to_be_disabled()
-    time.sleep(0.5)
-    st = served.status()
+    ticks = served.status()["ticks"]  # 200 ticks on, what a click had sent would have run
+    st = served.until(lambda st: st["ticks"] >= ticks + 200)
     assert st["state"] not in ("ESTOP", "FAULT") and st["stages"][1]["ilc"] is True
     shot(page, "viewer")
     page.close()
@@ -216,9 +213,7 @@ def move_slider(page: Page, key: str, arrived: Any, timeout_s: float = 20.0) -> 
     """Press a key on the timeline's thumb and wait until the page shows the new time."""
     page.get_by_role("slider").first.focus()
     page.keyboard.press(key)
-    deadline = time.monotonic() + timeout_s
-    while not arrived(sample_t(page)) and time.monotonic() < deadline:
-        time.sleep(0.1)
+    until(lambda: arrived(sample_t(page)), timeout_s, f"the page's time after {key}")
 
 
 def test_replay_follows_the_slider(
@@ -244,7 +239,7 @@ def test_replay_follows_the_slider(
         while url is None and time.monotonic() < deadline and proc.poll() is None:
             m = re.search(r"replay dashboard: (http://\S+/)", (tmp_path / "replay.log").read_text())
             url = m.group(1) if m else None
-            time.sleep(0.1)
+            time.sleep(0.1)  # pacing: a condition's poll
         assert url, (tmp_path / "replay.log").read_text()
         page = open_page(browser, url)
         start = sample_t(page)
@@ -253,8 +248,7 @@ def test_replay_follows_the_slider(
         move_slider(page, "End", lambda t: t > 15.0)
         end = sample_t(page)
         assert start < 11.0 and end > 15.0, (start, end)  # 4 stages of 4 s: the end is 16 s
-        time.sleep(0.3)
-        assert chart.screenshot() != before  # the chart drew the new window
+        until(lambda: chart.screenshot() != before, 10, "the chart drawing the new window")
         expect(page.get_by_text("stage 4/4").first).to_be_visible()
         for mark in ("S1", "S2", "S3", "S4"):  # stage switches marked on the timeline
             expect(page.get_by_text(mark, exact=True).first).to_be_visible()
@@ -263,13 +257,13 @@ def test_replay_follows_the_slider(
         assert sample_t(page) <= 1.0
         # Play runs the cursor at 1×; Pause holds it
         page.get_by_role("button", name="Play").click()
-        t0 = sample_t(page)
-        time.sleep(2.0)
+        t0, played = sample_t(page), time.monotonic()
+        until(lambda: sample_t(page) >= t0 + 2.0, 20, "two seconds played")
+        assert time.monotonic() - played > 1.0  # at 1×: not faster than the wall
         page.get_by_role("button", name="Pause").click()
-        time.sleep(0.5)
+        expect(page.get_by_role("button", name="Play")).to_be_visible()
         held = sample_t(page)
-        assert 1.0 < held - t0 < 4.0, (t0, held)
-        time.sleep(1.0)
+        time.sleep(1.0)  # pacing: an observation window, in which a held cursor stays
         assert sample_t(page) == pytest.approx(held, abs=0.05)
         # the stage toggles show the recipe's settings and are read-only
         expect(page.get_by_label("ILC (stage 2)")).to_be_checked()

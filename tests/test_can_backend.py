@@ -64,7 +64,7 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
         for _ in range(400):
             t += 2_000_000
             while time.monotonic_ns() < t:
-                time.sleep(0.0002)
+                time.sleep(0.0002)  # pacing: the host's 2 ms period
             r = driver.read(t)
             driver.write(t, StageCommand(goal, 1.0))
         true_force = driver._companion.snapshot()["contact_force_n"]

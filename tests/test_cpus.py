@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,7 +32,7 @@ def _pinned_realtime(cpu: int, busy: bool = False) -> Iterator[int]:
         + ("" if busy else "os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n")
         + "sys.stdout.write('ready\\n'); sys.stdout.flush()\n"
         + ("t = time.monotonic()\nwhile time.monotonic() - t < 30: pass\n" if busy else "")
-        + "time.sleep(30)\n"
+        + "time.sleep(30)\n"  # pacing: the child holds its CPU until it is killed
     )
     proc = subprocess.Popen([sys.executable, "-c", body], stdout=subprocess.PIPE, text=True)
     try:
@@ -115,5 +114,7 @@ def test_a_second_daemon_leaves_the_first_its_cpu(tmp_path: Path) -> None:
         assert second.proc.wait(30) == 1
         [line] = [x for x in second.output().splitlines() if x.strip()]
         assert "daemon.cpu = null" in line and "stagectl-loop" in line
-    time.sleep(6.0)
+    # six seconds of the first's own run beside the second
+    beside_s = float(first.until_run_time(0.0)["telemetry"]["t_s"])
+    first.until_run_time(beside_s + 6.0)
     assert "fault:" not in first.output(), first.output()

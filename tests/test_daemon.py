@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from conftest import free_ports, run_cli, write_toml
+from conftest import free_ports, run_cli, until, write_toml
 from daemon_process import Daemon
 from stage_support import demo, live_demo
 from stagectl.config import load_config
@@ -70,7 +70,7 @@ def test_serve_runs_the_recipe_in_real_time_and_accounts_for_every_period(
 def test_embedded_default_from_any_folder_and_sigint(tmp_path: Path) -> None:
     d = Daemon(tmp_path, "--port", "0", "--api-port", "0")  # beside a user's demo on 8080
     d.wait_for("run started")
-    time.sleep(1.5)
+    d.until_run_time(1.5)
     assert d.stop(signal.SIGINT) == 0
     out = d.output()
     assert "SIGINT: retracting" in out and re.search(r"run ended \((STOPPED|FAULT)", out)
@@ -126,7 +126,7 @@ def test_sigint_is_bounded_when_the_retract_cannot_finish(tmp_path: Path) -> Non
     )
     d = Daemon(tmp_path, "--config", str(cfg))
     d.wait_for("run started")
-    time.sleep(1.0)
+    d.until_run_time(1.0)
     asked = time.monotonic()
     rc = d.stop(signal.SIGINT, timeout=15.0)
     took_s = time.monotonic() - asked
@@ -146,7 +146,7 @@ def test_a_killed_control_process_leaves_a_recording_that_says_so(tmp_path: Path
     d = Daemon(tmp_path, "--config", str(cfg))
     control_pid = int(d.wait_for(r"control pid (\d+)").group(1))
     d.wait_for("run started")
-    time.sleep(2.0)
+    d.until_run_time(2.0)
     os.kill(control_pid, signal.SIGKILL)
     rc = d.proc.wait(20)
     d.fh.close()
@@ -165,21 +165,22 @@ def test_kill_9_loses_at_most_250_ms_and_recover_repairs_the_file(tmp_path: Path
     d = Daemon(tmp_path, "--config", str(cfg))
     control_pid = int(d.wait_for(r"control pid (\d+)").group(1))
     d.wait_for("run started")
-    time.sleep(3.0)
+    d.until_run_time(3.0)
     assert "run ended" not in d.output()  # still mid-run when killed
     killed_ns = time.monotonic_ns()
     d.proc.kill()
     d.proc.wait(10)
     d.fh.close()
+
     # the orphaned control process notices, retracts and exits by itself
-    for _ in range(100):
+    def gone() -> bool:
         try:
             os.kill(control_pid, 0)
         except ProcessLookupError:
-            break
-        time.sleep(0.05)
-    else:
-        pytest.fail("the control process outlived its parent")
+            return True
+        return False
+
+    until(gone, 5.0, "the orphaned control process's exit")
     orphan_said = d.log.read_text()  # the orphan inherited the log: it said nothing broken
     assert "Traceback" not in orphan_said and "BrokenPipeError" not in orphan_said
     cut = next((tmp_path / "runs").glob("*.mcap"))

@@ -9,8 +9,6 @@ a dashboard over a real daemon, before and after that client enters the token.
 from __future__ import annotations
 
 import contextlib
-import json
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,7 @@ from playwright.sync_api import sync_playwright
 from viser import GuiEvent
 
 from browser_support import launch_chromium
+from conftest import journal_until, until
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
@@ -35,13 +34,8 @@ def _click(handle: Any, client: Any) -> None:
 
 
 def _state(rt: DaemonRuntime, want: str, timeout_s: float = 10.0) -> str:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        state = str(rt.bridge.status()["state"])
-        if state == want:
-            break
-        time.sleep(0.05)
-    return state
+    until(lambda: rt.bridge.status()["state"] == want, timeout_s, f"state {want}")
+    return want
 
 
 @contextlib.contextmanager
@@ -55,9 +49,7 @@ def _one_browser(rt: DaemonRuntime, open_estop: bool = False) -> Iterator[tuple[
             page = browser.new_page()
             page.goto(f"http://127.0.0.1:{dash.port}/")
             page.wait_for_selector("text=E-STOP", timeout=60_000)
-            deadline = time.monotonic() + 10
-            while not dash.clients and time.monotonic() < deadline:
-                time.sleep(0.05)
+            until(lambda: dash.clients, 10, "the page's client")
             ((client_id, controls),) = dash.clients.items()
             yield controls, dash.server.get_clients()[client_id]
             browser.close()
@@ -76,7 +68,9 @@ def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None
         _click(controls.unlock, client)
         _click(controls.estop, client)
         assert "not authorised" in controls.message.content
-        time.sleep(0.5)
+        # 200 ticks on: a command the clicks had sent would have been applied by now
+        ticks = rt.bridge.status()["ticks"]
+        until(lambda: rt.bridge.status()["ticks"] >= ticks + 200, 10, "200 ticks")
         status = rt.bridge.status()
         assert status["state"] == "IN_CONTACT" and status["stages"][1]["ilc"] is True
         controls.token_input.value = TOKEN
@@ -88,20 +82,21 @@ def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None
 
 def test_wrong_tokens_make_a_guesser_wait_never_the_right_token(tmp_path: Path) -> None:
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=False))
-    with DaemonRuntime(cfg, lambda _m: None) as rt:
-        with _one_browser(rt) as (controls, client):
-            for _ in range(3):
-                controls.token_input.value = "a-wrong-token-long-enough"
-                _click(controls.unlock, client)
-            assert "wrong token" in controls.access.content
-            controls.token_input.value = "a-fourth-wrong-token-long"
+    with DaemonRuntime(cfg, lambda _m: None) as rt, _one_browser(rt) as (controls, client):
+        for _ in range(3):
+            controls.token_input.value = "a-wrong-token-long-enough"
             _click(controls.unlock, client)
-            assert "too many wrong tokens" in controls.access.content  # the guesser waits
-            controls.token_input.value = TOKEN  # the right one, at once: never refused
-            _click(controls.unlock, client)
-            assert controls.authorised
-        time.sleep(0.3)
-    lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
+        assert "wrong token" in controls.access.content
+        controls.token_input.value = "a-fourth-wrong-token-long"
+        _click(controls.unlock, client)
+        assert "too many wrong tokens" in controls.access.content  # the guesser waits
+        controls.token_input.value = TOKEN  # the right one, at once: never refused
+        _click(controls.unlock, client)
+        assert controls.authorised
+    # the runtime is closed: its recorder's last poll has written the whole journal
+    lines = journal_until(
+        rt.recorder.journal_path, lambda ls: sum(e["name"] == "token_refused" for e in ls) >= 3
+    )
     refused = [e for e in lines if e["name"] == "token_refused"]
     assert [e["source"] for e in refused] == ["dashboard"] * 3  # the one that waited: not
     assert refused[-1]["detail"]["in_a_row"] == 3
@@ -112,15 +107,16 @@ def test_a_viewer_presses_the_e_stop_on_a_daemon_only_this_machine_reaches(
 ) -> None:
     """No token in the browser: the E-STOP is enabled and stops the run; nothing else works."""
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=True))
-    with DaemonRuntime(cfg, lambda _m: None) as rt:
-        with _one_browser(rt, open_estop=True) as (controls, client):
-            assert _state(rt, "IN_CONTACT") == "IN_CONTACT"
-            assert not controls.authorised and not controls.estop.disabled
-            assert "E-STOP works" in controls.access.content
-            _click(controls.reset, client)  # a viewer's other controls do nothing
-            assert "not authorised" in controls.message.content
-            _click(controls.estop, client)
-            assert _state(rt, "ESTOP") == "ESTOP"
-        time.sleep(0.3)
-    log = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
+    with (
+        DaemonRuntime(cfg, lambda _m: None) as rt,
+        _one_browser(rt, open_estop=True) as (controls, client),
+    ):
+        assert _state(rt, "IN_CONTACT") == "IN_CONTACT"
+        assert not controls.authorised and not controls.estop.disabled
+        assert "E-STOP works" in controls.access.content
+        _click(controls.reset, client)  # a viewer's other controls do nothing
+        assert "not authorised" in controls.message.content
+        _click(controls.estop, client)
+        assert _state(rt, "ESTOP") == "ESTOP"
+    log = journal_until(rt.recorder.journal_path, lambda ls: any(e["name"] == "estop" for e in ls))
     assert ("estop", "dashboard") in [(e["name"], e["source"]) for e in log]

@@ -14,9 +14,18 @@ from typing import Any, NamedTuple
 
 import pytest
 from playwright.sync_api import Browser, Page, expect, sync_playwright
+from playwright.sync_api import Error as PlaywrightError
 
-from browser_fixtures import become_operator, drawn_pixels, page_at, shot
+from browser_fixtures import (
+    become_operator,
+    drawn_pixels,
+    next_frames,
+    page_at,
+    sample_t,
+    shot,
+)
 from browser_support import field, launch_chromium
+from conftest import until
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.events import Source
@@ -69,7 +78,7 @@ def _until(rt: DaemonRuntime, states: tuple[str, ...], timeout_s: float = 30.0) 
         state = _state(rt)
         if state in states:
             return state
-        time.sleep(0.05)
+        time.sleep(0.05)  # pacing: a condition's poll
     raise AssertionError(f"not {states} within {timeout_s} s: {rt.bridge.status()}")
 
 
@@ -85,12 +94,22 @@ def _at_rest(rt: DaemonRuntime) -> None:
     _until(rt, ("IDLE", "DONE"))
 
 
+def _run_time_s(rt: DaemonRuntime) -> float:
+    return float((rt.bridge.status()["telemetry"] or {}).get("t_s", 0.0))
+
+
+def _run_for(rt: DaemonRuntime, seconds: float) -> None:
+    """``seconds`` more of the run's own clock (a loaded machine's wall runs ahead)."""
+    start = _run_time_s(rt)
+    until(lambda: _run_time_s(rt) >= start + seconds, 30 + 3 * seconds, f"{seconds:g} s run")
+
+
 def _run_then(rt: DaemonRuntime, seconds: float, end: Callable[..., None], state: str) -> None:
     """A run from rest, ``seconds`` in contact, then ``end`` (a stop, an E-stop) to ``state``."""
     _at_rest(rt)
     rt.bridge.start(source=Source.CLI)
     _until(rt, ("IN_CONTACT",))
-    time.sleep(seconds)
+    _run_for(rt, seconds)
     end(source=Source.CLI)
     _until(rt, (state,))
 
@@ -109,6 +128,24 @@ def _z_chart(page: Page) -> dict[str, Any]:
         }"""
     )
     return found
+
+
+def _fault_marks(page: Page) -> list[float]:
+    """The times of the force chart's fault and E-stop marks."""
+    marks: list[float] = page.evaluate(
+        """() => { const c = Object.values(window.__viserTestpoints.uplots)
+            .find(u => u.chart.series.some(s => s.label === 'f (N)')).chart;
+          return Array.from(c.data[3]).flatMap((v, i) => isNaN(v) ? [] : [c.data[0][i]]); }"""
+    )
+    return marks
+
+
+def _z_chart_now(page: Page) -> dict[str, Any]:
+    """:func:`_z_chart`, or an empty one while the page has not made its charts yet."""
+    try:
+        return _z_chart(page)
+    except PlaywrightError:
+        return {"t": [], "x": []}
 
 
 def _z_canvas(page: Page) -> Any:
@@ -165,7 +202,9 @@ def test_the_z_chart_draws_a_run_from_its_approach(chromium: Browser, stage: Sta
     page = page_at(chromium, stage.url, (1280, 720))
     try:
         rt.bridge.start(source=Source.CLI)
-        time.sleep(3.0)
+        _until(rt, ("IN_CONTACT",))
+        touched = _run_time_s(rt)
+        until(lambda: sample_t(page) >= touched, 15, "the page showing the contact")
         z = _z_chart(page)
         assert z["xe_first"] is None, "x̂_e was a number before contact: nothing was tested"
         assert z["ymin"] is not None and z["ymax"] is not None, z  # a y range, not NaN
@@ -183,13 +222,19 @@ def test_jogs_between_runs_are_charted(chromium: Browser, stage: Stage) -> None:
     _run_then(rt, 1.0, rt.bridge.stop, "DONE")
     page = page_at(chromium, stage.url, (1280, 720))
     try:
-        time.sleep(1.5)
+        until(lambda: bool(_z_chart_now(page)["t"]), 15, "the Z chart's first samples")
         before = _z_chart(page)
         rt.bridge.jog("z", -1.0, source=Source.CLI)  # up, away from the plate
         _until(rt, ("IDLE", "DONE"))
         rt.bridge.jog("z", 1.0, source=Source.CLI)  # and back down to the safe height
         _until(rt, ("IDLE", "DONE"))
-        time.sleep(1.5)
+
+        def charted() -> bool:
+            z = _z_chart_now(page)
+            xs = [x for x in z["x"] if x is not None]
+            return bool(z["t"]) and z["t"][-1] > before["t"][-1] + 0.5 and min(xs) < -0.9
+
+        until(charted, 15, "the jogs charted")
         after = _z_chart(page)
         assert after["t"][-1] > before["t"][-1] + 0.5, (before["t"][-1], after["t"][-1])
         shot(page, "z-chart-jogs-between-runs")
@@ -223,7 +268,7 @@ def _open_viser_folders(page: Page) -> int:
     while closed.count() and opened < 30:
         closed.first.click()
         opened += 1
-        time.sleep(0.2)
+        next_frames(page)  # React has drawn the folder open before the next is looked for
     return opened
 
 
@@ -257,16 +302,16 @@ def test_the_e_stop_never_leaves_the_screen(
     try:
         estop = page.get_by_role("button", name="E-STOP")
         expect(estop).to_be_visible()
-        time.sleep(1.0)
+        until(lambda: all(n > 0 for n in _labelled(page)), 15, "both charts' labels")
         for chart in ("Force", "Z position"):
             _inside(page, page.locator(".uplot", has=page.get_by_text(chart, exact=True)))
         labelled = _labelled(page)
         assert _open_viser_folders(page) >= 3  # Jog, Fault injection, Events at least
         page.evaluate(OPEN_EVERYTHING)
-        time.sleep(0.5)
-        page.evaluate(SCROLL_EVERYTHING)
-        time.sleep(0.5)
         expect(page.get_by_role("button", name="Inject")).to_be_attached()  # folders open
+        next_frames(page)  # laid out, then scrolled to every end
+        page.evaluate(SCROLL_EVERYTHING)
+        next_frames(page)
         box = _inside(page, estop)
         assert box["height"] > 20
         # the charts kept their labels, before and after
@@ -295,20 +340,16 @@ def test_reset_says_what_it_clears(chromium: Browser, stage: Stage) -> None:
         _until(rt, ("IDLE", "DONE"))
         rt.bridge.start(source=Source.CLI)
         _until(rt, ("IN_CONTACT",))
-        time.sleep(1.0)
+        _run_for(rt, 1.0)
         rt.bridge.inject("sensor_dropout", source=Source.CLI, duration_s=1.0)
         _until(rt, ("FAULT",))
         expect(page.get_by_role("button", name="Reset fault")).to_be_enabled(timeout=10_000)
         assert page.get_by_role("button", name="Reset E-stop").count() == 0
         expect(page.locator("[data-stagectl=fault]")).to_contain_text("sensor_timeout")
-        time.sleep(1.0)
+        until(lambda: _fault_marks(page), 15, "the fault marked on the force chart")
         for chart in ("Force", "Z position"):
             _inside(page, page.locator(".uplot", has=page.get_by_text(chart, exact=True)))
-        marked = page.evaluate(
-            """() => { const c = Object.values(window.__viserTestpoints.uplots)
-                .find(u => u.chart.series.some(s => s.label === 'f (N)')).chart;
-              return Array.from(c.data[3]).flatMap((v, i) => isNaN(v) ? [] : [c.data[0][i]]); }"""
-        )
+        marked = _fault_marks(page)
         assert len(marked) == 1, marked  # the fault, and no E-stop of the run before
         shot(page, "reset-after-a-fault-1280x720")
         page.get_by_role("button", name="Reset fault").click()

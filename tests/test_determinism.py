@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 
 from conftest import config_dict, short
@@ -31,3 +34,29 @@ def test_compiled_and_interpreted_loops_agree_bit_for_bit() -> None:
     compiled = _run(5, seconds=0.25)
     interpreted = _run(5, seconds=0.25, compiled=False)
     assert compiled.tobytes() == interpreted.tobytes()
+
+
+def test_the_kernel_cache_is_keyed_on_every_source_a_kernel_reads(tmp_path: Path) -> None:
+    """A constant a kernel froze in from a module outside the numeric packages (the
+    settling band of report/metrics.py, the columns of recording/schema.py) changes
+    the cache's folder, so the next run compiles afresh; the web layer's does not."""
+    from stagectl import jit
+
+    root = Path(jit.__file__).parent
+    copy = tmp_path / "stagectl"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    read = {p.relative_to(copy).as_posix() for p in jit.kernel_sources(copy)}
+    assert {"headless/kernel.py", "recording/schema.py", "report/metrics.py"} <= read
+    assert not any(name.startswith("web/") for name in read)
+    assert jit._cache_dir(copy) == jit._cache_dir(root)  # the same sources, the same cache
+    metrics = copy / "report" / "metrics.py"
+    text = metrics.read_text()
+    assert "\nSETTLING_BAND = 0.02\n" in text
+    metrics.write_text(text.replace("\nSETTLING_BAND = 0.02\n", "\nSETTLING_BAND = 0.05\n"))
+    jit.source_digest.cache_clear()
+    changed = jit._cache_dir(copy)
+    assert changed != jit._cache_dir(root)
+    web = copy / "web" / "api.py"
+    web.write_text(web.read_text() + "\n# a change no kernel reads\n")
+    jit.source_digest.cache_clear()
+    assert jit._cache_dir(copy) == changed

@@ -19,7 +19,7 @@ import httpx
 import pytest
 
 from can_support import DRIVERS, can_demo
-from conftest import write_toml
+from conftest import until, write_toml
 from daemon_process import Daemon
 from stagectl.hardware import fault_codes as fc
 from stagectl.hardware.can import protocol as p
@@ -70,12 +70,16 @@ def test_killing_the_host_quick_stops_the_drive_within_its_consumer_time(
         started = httpx.post(f"{api}/api/start", headers={"Authorization": f"Bearer {TOKEN}"})
         assert started.is_success, started.text
         d.wait_for("run started")
-        time.sleep(4.0)  # in contact, pressing
+        d.until_run_time(4.0, poll_s=1.0)  # in contact, pressing (asked seldom: the rig's CPU)
         killed = time.monotonic()
         os.kill(control_pid, signal.SIGKILL)
         d.proc.kill()
         d.proc.wait(10)
-        time.sleep(consumer_ms / 1000 + 0.5)
+        until(
+            lambda: any(int.from_bytes(m[:2], "little") == fc.EMCY_HEARTBEAT for _, m in emcys),
+            consumer_ms / 1000 + 2.0,
+            "the drive's heartbeat EMCY",
+        )
     finally:
         if d.proc.poll() is None:
             d.proc.kill()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 from conftest import until
@@ -87,7 +86,9 @@ def test_an_injection_is_recorded_with_what_it_was(tmp_path: Path) -> None:
         until(lambda: b.status()["state"] == "IDLE")
         b.start(source=Source.API)
         until(lambda: b.status()["state"] == "IN_CONTACT", timeout=20)
-        time.sleep(2.0)  # the injection's time has passed; it must not come back
+        # two seconds more of this run: the injection's time has passed, it must not come back
+        t0 = float(b.status()["telemetry"]["t_s"])
+        until(lambda: float(b.status()["telemetry"]["t_s"]) >= t0 + 2.0, timeout=20)
         assert b.status()["fault"] is None
         b.stop(Source.API)
         until(lambda: rt.recorder.current is None and len(rt.recorder.paths) == 2, timeout=20)

@@ -25,12 +25,14 @@ from browser_fixtures import (
     Served,
     become_operator,
     drawn_pixels,
+    next_frames,
     page_at,
     sample_t,
     serving,
     shot,
 )
 from browser_support import choose_view, field
+from conftest import until
 from stage_support import live_demo, on_the_plate
 from stagectl.web.dashboard.app import WORK_PANEL_PX
 
@@ -44,7 +46,7 @@ def _box(locator: Any) -> Any:
         box = locator.bounding_box()
         if box is not None:
             return box
-        time.sleep(0.1)
+        time.sleep(0.1)  # pacing: a condition's poll
     return None
 
 
@@ -69,11 +71,13 @@ def test_the_essentials_are_on_screen_without_scrolling(
 ) -> None:
     page = page_at(chromium, served.dashboard, size)
     try:
-        time.sleep(2.0)
         state = page.get_by_text(re.compile(r"^(IN_CONTACT|APPROACH|ARMED)$")).first
         estop = page.get_by_role("button", name="E-STOP")
         table = page.get_by_text("1-fixed-still", exact=True).first
         force = page.locator(".uplot").first
+        for shown in (state, estop, force):
+            expect(shown).to_be_visible(timeout=20_000)
+        next_frames(page)
         for what, locator in (("state", state), ("E-STOP", estop), ("force chart", force)):
             assert _within_window(page, locator), what
         drawing = page.locator("[data-stagectl=drawing]:visible").first
@@ -109,6 +113,14 @@ def _grab(page: Page, locator: Any) -> bytes:
     return page.screenshot(clip=box)
 
 
+def _drawn_then_moving(page: Page, chart: Any) -> bytes:
+    """The chart once it draws a force line, after which it moves on (within 10 s)."""
+    until(lambda: drawn_pixels(_grab(page, chart), FORCE_BLUE) > 200, 20, "a force line")
+    before = _grab(page, chart)
+    until(lambda: _grab(page, chart) != before, 10, "the chart moving on")
+    return before
+
+
 def _burn() -> None:
     while True:
         pass
@@ -135,9 +147,7 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(
             page = page_at(chromium, served.dashboard)
             chart = page.locator(".uplot canvas").first
             expect(chart).to_be_visible(timeout=20_000)
-            time.sleep(3.0)
-            before = _grab(page, chart)
-            time.sleep(2.0)
+            before = _drawn_then_moving(page, chart)
             after = _grab(page, chart)
             shot(page, f"charts-under-load-{load + 1}")
             assert served.status()["run_active"], f"load {load + 1}: the run ended first"
@@ -167,10 +177,14 @@ def test_after_a_fault_the_chart_keeps_its_window_and_the_banner_explains(
     expect(banner).to_contain_text("sensor_timeout", timeout=10_000)
     expect(banner).to_contain_text("No fresh force sample arrived")
     expect(banner).to_contain_text("What to do")
-    time.sleep(2.0)  # the retract is over and the run has ended
+    # the retract is over, the run has ended, and the page has shown its last sample
+    ended = faulting.until(lambda st: not st["run_active"], timeout=30)
+    last_s = float(ended["telemetry"]["t_s"])
+    until(lambda: sample_t(page) >= last_s - 1e-6, 15, "the page's last sample of the run")
+    next_frames(page)
     chart = page.locator(".uplot canvas").first
     first = chart.screenshot()
-    time.sleep(2.0)
+    time.sleep(2.0)  # pacing: an observation window, in which the last window stays
     assert chart.screenshot() == first  # the last window stays: no collapse, no scrolling on
     assert drawn_pixels(first, FORCE_BLUE) > 200  # with the seconds before the fault drawn
     assert drawn_pixels(first, (0xC9, 0x2A, 0x2A), tolerance=30) > 30  # and the fault marked
@@ -213,7 +227,7 @@ def replayed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """`stagectl replay` of a run with a burst of operator actions and an E-stop: its URL."""
     tmp = tmp_path_factory.mktemp("replayed")
     with serving(tmp, live_demo(tmp / "runs", 3.0, autostart=True)) as s:
-        time.sleep(4.0)
+        s.until(lambda st: float((st["telemetry"] or {}).get("t_s", 0.0)) >= 4.0, timeout=30)
         auth = {"Authorization": f"Bearer {TOKEN}"}
         with httpx.Client(base_url=s.api.base_url, headers=auth) as client:
             for _ in range(4):  # a burst of actions, close together on the timeline
@@ -233,7 +247,7 @@ def replayed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         while url is None and time.monotonic() < deadline:
             m = re.search(r"replay dashboard: (http://\S+/)", log.read_text())
             url = m.group(1) if m else None
-            time.sleep(0.1)
+            time.sleep(0.1)  # pacing: a condition's poll
         assert url, log.read_text()
         yield url
     finally:
@@ -289,16 +303,12 @@ def test_each_browser_replays_with_a_cursor_of_its_own(chromium: Browser, replay
         end = sample_t(second)
         first.get_by_role("slider").first.focus()
         first.keyboard.press("Home")
-        deadline = time.monotonic() + 20
-        while sample_t(first) > 1.0 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert sample_t(first) <= 1.0
-        time.sleep(1.0)
+        until(lambda: sample_t(first) <= 1.0, 20, "the first browser's cursor at the start")
+        time.sleep(1.0)  # pacing: an observation window, in which the other cursor stays
         assert sample_t(second) == pytest.approx(end, abs=0.05)  # the other stayed
         first.get_by_role("button", name="Play").click()
         expect(first.get_by_role("button", name="Pause")).to_be_visible(timeout=10_000)
-        time.sleep(1.5)
-        assert sample_t(first) > 0.5
+        until(lambda: sample_t(first) > 0.5, 20, "the first browser playing")
         expect(second.get_by_role("button", name="Play")).to_be_visible()  # not playing
         assert sample_t(second) == pytest.approx(end, abs=0.05)
         first.get_by_role("button", name="Pause").click()
@@ -334,12 +344,11 @@ def test_a_page_opened_before_the_run_draws_the_run(chromium: Browser, idle: Ser
     page = page_at(chromium, idle.dashboard)
     chart = page.locator(".uplot canvas").first
     expect(chart).to_be_visible(timeout=20_000)
-    time.sleep(1.0)  # the page has drawn its empty charts
+    next_frames(page)  # the page has drawn its empty charts
     assert idle.api.post("/api/start", headers={"Authorization": f"Bearer {TOKEN}"}).is_success
     idle.until(lambda st: st["state"] == "IN_CONTACT", timeout=30)
-    time.sleep(2.0)
+    until(lambda: drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, 20, "the force line")
     shot(page, "opened-before-the-run")
-    assert drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, "no force line"
     page.context.close()
 
 
@@ -352,18 +361,22 @@ def test_a_chart_whose_window_was_lost_finds_its_data_again(
     page = page_at(chromium, served.dashboard)
     chart = page.locator(".uplot canvas").first
     expect(chart).to_be_visible(timeout=20_000)
-    time.sleep(2.0)
+    until(lambda: drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, 20, "the force line")
     page.evaluate(
         "() => { for (const e of Object.values(window.__viserTestpoints.uplots))"
         " e.chart.setScale('x', {min: -30, max: -29}); }"
     )
-    time.sleep(3.0)
-    window = page.evaluate(
-        "() => Object.values(window.__viserTestpoints.uplots).map(e =>"
-        " [e.chart.scales.x.min, e.chart.data[0][e.chart.data[0].length - 1]])"
-    )
-    assert all(lo > -1.0 for lo, _ in window), window  # back on the data (the run's time)
-    assert drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200
+
+    def window() -> list[list[float]]:
+        found: list[list[float]] = page.evaluate(
+            "() => Object.values(window.__viserTestpoints.uplots).map(e =>"
+            " [e.chart.scales.x.min, e.chart.data[0][e.chart.data[0].length - 1]])"
+        )
+        return found
+
+    # within a couple of seconds the window is back on the data (the run's time)
+    until(lambda: all(lo > -1.0 for lo, _ in window()), 3, "the window back on the data")
+    until(lambda: drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, 10, "the line drawn")
     page.context.close()
 
 

@@ -111,6 +111,6 @@ def test_the_probe_asks_at_its_rate_however_long_a_turn_takes() -> None:
     began = []
     for k in _paced(100.0, 0.5):
         began.append(time.monotonic() - start - k / 100.0)
-        time.sleep(0.005)  # the turn's own work
+        time.sleep(0.005)  # pacing: the turn's own work, which the pacer must absorb
     assert len(began) == 50  # a sleep of one period after each turn gave 33
     assert min(began) >= 0.0  # no turn before its time

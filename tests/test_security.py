@@ -8,10 +8,8 @@ claiming to be someone else.
 
 from __future__ import annotations
 
-import json
 import os
 import stat
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -22,7 +20,7 @@ import viser
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from conftest import free_ports, run_cli, write_toml
+from conftest import free_ports, journal_until, run_cli, write_toml
 from daemon_process import Daemon
 from stage_support import live_demo
 from stagectl.config import parse_config
@@ -241,13 +239,17 @@ def test_the_source_of_an_action_is_what_the_server_knows(served: Served) -> Non
     assert mode == 0o600 and stat.S_IMODE(credential.parent.stat().st_mode) == 0o700
     r = run_cli("ctl", "--url", served.api, "ilc", "2", "on")  # this user, this machine
     assert r.returncode == 0, r.stderr
-    time.sleep(0.3)
     [journal] = served.runs.glob("*.events.jsonl")
-    ops = [
-        (e["name"], e["source"])
-        for e in map(json.loads, journal.read_text().splitlines())
-        if e["kind"] == "operator" and e["name"] == "set_ilc"
-    ]
+
+    def set_ilc(lines: list[dict[str, Any]]) -> list[tuple[str, str]]:
+        return [
+            (e["name"], e["source"])
+            for e in lines
+            if e["kind"] == "operator" and e["name"] == "set_ilc"
+        ]
+
+    # the journal is written by the recorder's next poll: wait for the CLI's entry
+    ops = set_ilc(journal_until(journal, lambda ls: set_ilc(ls)[-1:] == [("set_ilc", "cli")]))
     assert ops[-2:] == [("set_ilc", "api"), ("set_ilc", "cli")]
 
 
@@ -285,10 +287,13 @@ def test_wrong_tokens_slow_only_the_guesser_never_the_right_token(tmp_path: Path
             cli = {"Authorization": f"Bearer {web.cli_token}"}
             assert httpx.post(f"{base}/api/estop", headers=cli).status_code == 200
             assert httpx.post(f"{base}/api/reset", headers=_auth()).status_code == 200
-            time.sleep(0.3)  # the journal is written by the recorder's next poll
+            # the journal is written by the recorder's next poll
+            lines = journal_until(
+                rt.recorder.journal_path,
+                lambda ls: any(e["kind"] == "operator" and e["name"] == "reset" for e in ls),
+            )
         finally:
             web.stop()
-    lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
     refused = [e for e in lines if e["kind"] == "access" and e["name"] == "token_refused"]
     assert [e["detail"]["in_a_row"] for e in refused] == [1, 2, 3]  # 429s are not journalled
     assert refused[0]["detail"]["client"] == "127.0.0.1" and refused[0]["source"] == "api"
@@ -349,10 +354,12 @@ def test_the_e_stop_needs_no_token_only_where_only_this_machine_reaches(tmp_path
             assert httpx.post(f"http://127.0.0.1:{proxied.port}/api/estop").status_code == 401
             r = httpx.post(f"http://127.0.0.1:{proxied.port}/api/estop", headers=_auth())
             assert r.status_code == 200
-            time.sleep(0.3)
+            lines = journal_until(
+                rt.recorder.journal_path,
+                lambda ls: sum(e["kind"] == "operator" and e["name"] == "estop" for e in ls) >= 2,
+            )
         finally:
             local.stop()
             proxied.stop()
-    lines = [json.loads(x) for x in rt.recorder.journal_path.read_text().splitlines()]
     estops = [e["source"] for e in lines if e["kind"] == "operator" and e["name"] == "estop"]
     assert estops == ["local", "api"]

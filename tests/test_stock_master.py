@@ -17,6 +17,7 @@ import canopen
 import pytest
 
 from can_support import DRIVERS
+from conftest import until
 
 #: the emulated rig's processes run real time: one such module at a time (conftest)
 pytestmark = pytest.mark.emulated_rig
@@ -101,8 +102,7 @@ def test_csp_following_and_a_following_error_in_time_with_its_emcy_and_reset(
     goal = here + round(0.002 * COUNTS_PER_MM)  # 2 µm: well inside the window
     _target(node).raw = goal
     node.rpdo[1].transmit()
-    time.sleep(0.3)
-    assert abs(int(node.sdo[0x6064].raw) - goal) < 0.001 * COUNTS_PER_MM  # followed
+    until(lambda: abs(int(node.sdo[0x6064].raw) - goal) < 0.001 * COUNTS_PER_MM, 5, "followed")
     # SYNC 5× slower than before: the timeout (0x6066, ms) must still hold in time
     network.sync.stop()
     network.sync.start(0.010)
@@ -119,9 +119,7 @@ def test_csp_following_and_a_following_error_in_time_with_its_emcy_and_reset(
     assert status & 0x08 and status & (1 << 13)  # fault, following error
     assert [e.code for e in node.emcy.active] == [0x8611]
     node.reset_from_fault()
-    deadline = time.monotonic() + 1.0
-    while node.emcy.active and time.monotonic() < deadline:
-        time.sleep(0.01)
+    until(lambda: node.emcy.active == [], 1.0, "the error reset's EMCY")
     assert node.emcy.active == []  # the drive said "error reset" (EMCY 0x0000)
     assert not int(node.sdo[0x6041].raw) & 0x08
 
@@ -145,11 +143,11 @@ def test_losing_the_masters_heartbeat_quick_stops_the_drive(
     node.sdo[0x1016][1].raw = (100 << 16) | 100  # watch node 100, 100 ms
     beating = network.send_periodic(0x700 + 100, [0x05], 0.02)  # the master's heartbeat
     _enable_csp(network, node, sync_s=0.002)
-    time.sleep(0.3)
+    time.sleep(0.3)  # pacing: an observation window of three consumer times, heard
     assert node.state == "OPERATION ENABLED"  # heard: nothing happens
     beating.stop()
     stopped = time.monotonic()
     emcy = node.emcy.wait(0x8130, timeout=1.0)
     assert emcy is not None and time.monotonic() - stopped < 0.1 + 0.05
-    time.sleep(0.05)  # a SYNC or two: the statusword TPDO after the stop
+    until(lambda: node.state == "QUICK STOP ACTIVE", 1.0, "QUICK STOP ACTIVE")
     assert node.state == "QUICK STOP ACTIVE"  # canopen's own reading of the statusword

@@ -162,9 +162,10 @@ def test_sigint_with_a_stalled_axis_exits_1_whatever_the_path(tmp_path: Path) ->
         tmp_path,
         sim={"faults": [{"at_s": 2.0, "kind": "axis_stall", "duration_s": 60.0}]},
         safety={"contact_lost_s": 60.0, "tracking_error_max_mm": 5.0},
+        web={"enabled": True, "port": 0, "api_port": 0},  # to read the run's clock
     )
     d.wait_for("run started")
-    time.sleep(3.0)  # the stall began at 2 s of the run
+    d.until_run_time(3.0, poll_s=0.5)  # the stall began at 2 s of the run
     asked = time.monotonic()
     rc = d.stop(signal.SIGINT)
     took_s = time.monotonic() - asked

@@ -11,9 +11,11 @@ is the baseline the benchmark compares against.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -99,18 +101,59 @@ def compile_loop(func: F) -> F:
     return compiled
 
 
-def _cache_dir() -> Path:
-    """A cache folder keyed by the hash of every numeric source file.
+def _cache_dir(root: Path = Path(__file__).parent) -> Path:
+    """A cache folder keyed by the hash of every source a compiled kernel reads.
 
     numba invalidates its cache only when the compiled function's own file
-    changes, not when a jitable function it calls (in another module) does.
-    Keying the folder on all of them makes a stale kernel impossible.
+    changes, not when a jitable function it calls (in another module) does, nor
+    when a module-level constant it froze in (a schema's column, a metric's band)
+    changes in a module of its own. Keying the folder on all of them makes a stale
+    kernel impossible.
     """
-    root = Path(__file__).parent
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return base / "stagectl" / "numba" / source_digest(root)[:16]
+
+
+def kernel_sources(root: Path) -> list[Path]:
+    """The numeric packages' modules and every stagectl module they import, at any
+    depth (a function's own imports too), read from the source: the files whose
+    change can change a compiled kernel. ``root`` is the package's folder."""
+    todo = [root / "jit.py", *[p for d in NUMERIC_PACKAGES for p in (root / d).rglob("*.py")]]
+    seen = set(todo)
+    while todo:
+        for found in _imported(root, todo.pop()):
+            if found not in seen:
+                seen.add(found)
+                todo.append(found)
+    return sorted(seen)
+
+
+@functools.cache
+def source_digest(root: Path) -> str:
     digest = hashlib.sha256()
-    numeric = [root / "jit.py", *[p for d in NUMERIC_PACKAGES for p in (root / d).rglob("*.py")]]
-    for path in sorted(numeric):
+    for path in kernel_sources(root):
         digest.update(path.relative_to(root).as_posix().encode())
         digest.update(path.read_bytes())
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    return base / "stagectl" / "numba" / digest.hexdigest()[:16]
+    return digest.hexdigest()
+
+
+#: ``from stagectl.x import a, b`` (parenthesised over lines too) and ``import stagectl.x``,
+#: wherever they stand (a function's own imports too)
+_FROM = re.compile(r"^\s*from\s+(stagectl(?:\.\w+)*)\s+import\s+(\([^)]*\)|[^\n]+)", re.M)
+_IMPORT = re.compile(r"^\s*import\s+(stagectl(?:\.\w+)*)", re.M)
+
+
+def _imported(root: Path, path: Path) -> set[Path]:
+    """The files of the stagectl modules ``path`` imports (and the packages named)."""
+    text = path.read_text()
+    names = [m.group(1) for m in _IMPORT.finditer(text)]
+    for m in _FROM.finditer(text):
+        module, listed = m.group(1), m.group(2).split("#")[0].strip("()")
+        names += [module, *(f"{module}.{n.split()[0]}" for n in listed.split(",") if n.strip())]
+    out: set[Path] = set()
+    for name in names:
+        module = root.joinpath(*name.split(".")[1:])
+        for candidate in (module.with_suffix(".py"), module / "__init__.py"):
+            if candidate.is_file():
+                out.add(candidate)
+    return out
