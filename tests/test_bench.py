@@ -115,3 +115,25 @@ def test_an_unknown_suite_is_one_line_and_exit_2() -> None:
     r = run_cli("bench", "nonesuch")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "standard" in r.stderr
+
+
+def test_the_rigid_suite_is_the_feeds_without_the_finishing_tool() -> None:
+    """`stagectl bench rigid`: the same plates and feeds as the standard suite's, with
+    the one difference that the tool is rigid (the standard feeds' tool is compliant)."""
+    from stagectl.study.bench_suite import suite
+
+    standard = {s.name: s.config for s in suite("standard")}
+    rigid = suite("rigid")
+    assert [s.name for s in rigid] == [
+        "feed-2-rigid",
+        "feed-10-rigid",
+        "feed-50-rigid",
+        "ramp-rigid",
+        "height-step-rigid",
+    ]
+    for scenario in rigid:
+        twin = standard[scenario.name.removesuffix("-rigid")]
+        assert "tool" in twin and "tool" not in scenario.config
+        assert {k: v for k, v in twin.items() if k not in ("tool", "run")} == {
+            k: v for k, v in scenario.config.items() if k != "run"
+        }
