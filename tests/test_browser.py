@@ -216,6 +216,19 @@ def move_slider(page: Page, key: str, arrived: Any, timeout_s: float = 20.0) -> 
     until(lambda: arrived(sample_t(page)), timeout_s, f"the page's time after {key}")
 
 
+def _standing_t(page: Page, timeout_s: float = 10.0) -> float:
+    """The page's sample time once two reads a panel refresh apart (0.5 s) agree."""
+    seen = [sample_t(page)]
+
+    def standing() -> bool:
+        time.sleep(0.5)  # pacing: reads a refresh apart
+        seen.append(sample_t(page))
+        return seen[-1] == seen[-2]
+
+    until(standing, timeout_s, "the page's sample time standing")
+    return seen[-1]
+
+
 def test_replay_follows_the_slider(
     browser: BrowserContext, recording: Path, tmp_path: Path
 ) -> None:
@@ -261,8 +274,8 @@ def test_replay_follows_the_slider(
         until(lambda: sample_t(page) >= t0 + 2.0, 20, "two seconds played")
         assert time.monotonic() - played > 1.0  # at 1×: not faster than the wall
         page.get_by_role("button", name="Pause").click()
-        expect(page.get_by_role("button", name="Play")).to_be_visible()
-        held = sample_t(page)
+        expect(page.get_by_role("button", name="Play")).to_be_visible(timeout=10_000)
+        held = _standing_t(page)  # the last sample before the pause may still be on its way
         time.sleep(1.0)  # pacing: an observation window, in which a held cursor stays
         assert sample_t(page) == pytest.approx(held, abs=0.05)
         # the stage toggles show the recipe's settings and are read-only

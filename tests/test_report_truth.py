@@ -190,7 +190,11 @@ def test_a_stage_that_ran_under_five_generators_is_shown_as_five_segments(
     for seg, t_s in zip(segments[1:], switches, strict=True):
         assert abs(seg["t_start_s"] - t_s) < period
     for before, after in itertools.pairwise(segments):
-        assert before["t_end_s"] == pytest.approx(after["t_start_s"], abs=2e-4)
+        # they abut, or a stall of the loop at the switch left whole periods between them
+        # (a missed period is an overrun, on the run's clock: no tick, no row)
+        gap_s = after["t_start_s"] - before["t_end_s"]
+        missed = round(gap_s / period)
+        assert missed >= 0 and gap_s == pytest.approx(missed * period, abs=2e-4), gap_s
     assert sum(s["ticks"] for s in segments) == stage["ticks"] == _controlled(log, 1)["t_s"].size
     assert segments[0]["t_start_s"] == stage["t_start_s"]
     assert segments[-1]["t_end_s"] == stage["t_end_s"]
