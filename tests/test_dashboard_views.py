@@ -167,6 +167,9 @@ def test_the_plant_s_truth_stands_beside_what_the_controller_reads() -> None:
     rows = {line.split("|")[1].strip(): line for line in estimator_panel(sim).splitlines()}
     assert rows["f (N)"].replace(" ", "") == "|f(N)|19.50|20.13|"
     assert "12625.0" in rows["k̂_e (N/mm)"]
+    drift = Frame(latest={"force_n": 19.5, "force_zero_drift_n": 0.4321})
+    rows = {line.split("|")[1].strip(): line for line in estimator_panel(drift).splitlines()}
+    assert rows["sensor zero drift (N)"].replace(" ", "") == "|sensorzerodrift(N)|0.432|—|"
     real = Frame(latest={"force_n": 19.5, "force_true_n": float("nan")})
     assert estimator_panel(real).splitlines()[2].replace(" ", "") == "|f(N)|19.50|—|"
 

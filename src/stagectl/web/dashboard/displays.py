@@ -328,6 +328,8 @@ def estimator_panel(frame: Frame) -> str:
             "| | estimate | true (sim) |",
             "|---|---|---|",
             f"| f (N) | {fmt(latest.get('force_n'), 2)} | {fmt(latest.get('force_true_n'), 2)} |",
+            # what the drift observer takes out of f ([drift]; 0 with it off)
+            f"| sensor zero drift (N) | {fmt(latest.get('force_zero_drift_n'), 3)} | — |",
             f"| k̂_e (N/mm) | {fmt(latest.get('stiffness_estimate_n_per_mm'), 1)} "
             f"| {fmt(latest.get('stiffness_true_n_per_mm'), 1)} |",
             f"| x̂_e (mm) | {fmt(latest.get('location_estimate_mm'), 5)} "
