@@ -62,6 +62,20 @@ def test_what_was_injected_does_not_outlive_a_reset() -> None:
     assert not any(math.isnan(f) for f in _ticks(d, 105, 5))
 
 
+def test_an_injection_acts_at_the_first_tick_at_or_after_its_time_whatever_the_rate() -> None:
+    """A window shorter than the ticks' spacing, off their grid, or jumped over by a
+    loop's missed periods still acts once: at the first tick at or after ``at_s``."""
+    d = _driver(sim={"faults": [{"at_s": 0.1003, "kind": "force_spike", "value": 150.0}]})
+    forces = _ticks(d, 0, 200)  # at_s lies between two ticks, the window is 0 s
+    assert forces.count(150.0) == 1 and forces.index(150.0) == 101
+    d.inject("force_spike", value=140.0, duration_s=0.002)
+    late = []
+    for i in (260, 261, 262):  # the loop missed 60 periods: 61 ms after the injection
+        late.append(d.read(i * PERIOD_NS).force_n)
+        d.write(i * PERIOD_NS, StageCommand(0.103, 0.0))
+    assert late[0] == 140.0 and late.count(140.0) == 1  # once, then its window is past
+
+
 def test_a_configured_fault_fires_once_and_not_again_after_a_reset() -> None:
     """The config's faults are at the stage's own clock: a Reset does not rewind it."""
     d = _driver(sim={"faults": [{"at_s": 0.1, "kind": "force_spike", "value": 150.0}]})

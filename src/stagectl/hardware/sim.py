@@ -76,6 +76,7 @@ class SimDriver(Driver):
         self._faults: list[FaultInjection] = list(cfg.sim.faults)
         self._injected: list[FaultInjection] = []
         self._stalled: set[int] = set()  # the loop stalls that have blocked, by id
+        self._acted: set[int] = set()  # the injections a tick has seen act, by id
         self._t0_ns: int | None = None
         self._last_ns = 0
         self._tick = 0
@@ -164,9 +165,16 @@ class SimDriver(Driver):
             self._last_ns = time_ns
         return (time_ns - self._t0_ns) / 1e9
 
-    def _active(self, kind: str, now_s: float) -> FaultInjection | None:
+    def _active(self, kind: str, now_s: float, tick: bool = True) -> FaultInjection | None:
+        """The injection of ``kind`` acting at ``now_s``: from the first tick at or
+        after its ``at_s`` to the end of its window, and on that first tick even when
+        the window is shorter than a tick or the loop's missed periods jumped past it."""
         for f in (*self._faults, *self._injected):
-            if f.kind == kind and f.at_s <= now_s <= f.at_s + max(f.duration_s, 0.0):
+            if f.kind != kind or now_s < f.at_s:
+                continue
+            if now_s <= f.at_s + max(f.duration_s, 0.0) or id(f) not in self._acted:
+                if tick:
+                    self._acted.add(id(f))
                 return f
         return None
 
@@ -241,7 +249,7 @@ class SimDriver(Driver):
             "drive_fault_code": float(self._drive_fault),
             "injections": float(len(self._faults) + len(self._injected)),
             **{
-                f"active_{kind}": 0.0 if self._active(kind, now_s) is None else 1.0
+                f"active_{kind}": 0.0 if self._active(kind, now_s, tick=False) is None else 1.0
                 for kind in INJECTION_KINDS
             },
         }
@@ -260,6 +268,7 @@ class SimDriver(Driver):
         """What was injected during a run ends with it (a stiffness step too)."""
         if any(f.kind == "stiffness_step" for f in self._injected):
             self._rig.params = self._configured_params
+        self._acted -= {id(f) for f in self._injected}  # an id outlives its object
         self._injected = []
 
     def _reset_fault(self) -> None:

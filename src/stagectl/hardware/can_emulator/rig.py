@@ -210,8 +210,11 @@ class EmulatedRig:
         sensor.silent = sensor.malformed = False  # both kinds have these three flags
         sensor.late_s = 0.0
         for i, f in enumerate(self.faults):
-            active = f.at_s <= now_s <= f.at_s + f.duration_s
-            first = active and i not in self._fired
+            # at the first tick at or after at_s, whatever the rate: a window
+            # shorter than the tick still acts once
+            due = f.at_s <= now_s
+            first = due and i not in self._fired
+            active = first or (due and now_s <= f.at_s + f.duration_s)
             if first:
                 self._fired.add(i)
             drive = self.z if f.axis == "z" else self.x
