@@ -58,7 +58,7 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
 
 @pytest.fixture
 def emulator(tmp_path: Path) -> Iterator[str]:
-    """`stagectl emulate` on the CAN demo, alone; yields its URL."""
+    """`stagectl emulate` on the CAN demo, alone; yields its wire's channel (a port)."""
     cfg = write_toml(tmp_path / "rig.toml", can_demo())
     proc = subprocess.Popen(
         [sys.executable, "-m", "stagectl", "emulate", str(cfg), "--port", "0"],
@@ -69,7 +69,7 @@ def emulator(tmp_path: Path) -> Iterator[str]:
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
-        found = re.search(r"emulator: (ws://127\.0\.0\.1:\d+/)", line)
+        found = re.search(r"emulator: stagectl-udp channel (\d+) ", line)
         assert found, line + (proc.stdout.read() if proc.poll() is not None else "")
         yield found.group(1)
     finally:
@@ -84,6 +84,7 @@ class CanRun(NamedTuple):
     events: np.ndarray
     health: dict[str, float]
     drive_states: dict[str, str]  # the emulated drives' 402 states before the shutdown path
+    drive_stored: dict[str, dict[str, int | None]]  # and the objects the rig reports
 
     def fault_events(self) -> list[Fault]:
         return [Fault(int(e[2])) for e in self.events if int(e[1]) == EventKind.FAULT]
@@ -139,7 +140,8 @@ def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
         companion = getattr(driver, "_companion", None)
         snap = companion.snapshot() if companion is not None else None
         states = {"z": snap["z"]["state"], "x": snap["x"]["state"]} if snap else {}
+        stored = {"z": snap["z"]["stored"], "x": snap["x"]["stored"]} if snap else {}
         rows, ev = rig.ring.read(0).rows, rig.events.read(0).rows
     finally:
         rig.close()
-    return CanRun(rig.sup, driver, rows, ev, health, states)
+    return CanRun(rig.sup, driver, rows, ev, health, states, stored)

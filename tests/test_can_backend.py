@@ -89,18 +89,30 @@ def test_a_recipe_runs_through_the_can_path() -> None:
     assert run.health["bus_load_pct"] == pytest.approx(41.8, abs=0.1)  # 830 bits + heartbeats
 
 
-def _faulted(kind: str, expect: Fault, **fault: float | str) -> CanRun:
-    run = run_can(can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}]), int(1.4 * RATE_HZ))
+def _faulted(kind: str, expect: Fault, quick_stop: str = "hold", **fault: float | str) -> CanRun:
+    data = can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}])
+    for axis in ("z", "x"):
+        data["can"][axis]["quick_stop"] = quick_stop
+    run = run_can(data, int(1.4 * RATE_HZ))
     assert run.sup.fault is expect, (run.sup.fault, run.fault_events())
     assert run.sup.state is RunState.FAULT
     assert run.fault_events()[0] is expect  # the event the recorder writes
     return run
 
 
-def test_heartbeat_loss_stops_the_stage_in_place() -> None:
-    run = _faulted("heartbeat_loss", Fault.HEARTBEAT_LOST)
+@pytest.mark.parametrize(
+    ("quick_stop", "option", "ends_in"),
+    [("hold", 6, "QUICK STOP ACTIVE"), ("disable", 2, "SWITCH ON DISABLED")],
+)
+def test_heartbeat_loss_stops_the_stage_in_place(
+    quick_stop: str, option: int, ends_in: str
+) -> None:
+    """The host's quick stop ends where ``can.z.quick_stop`` says, by the 0x605A the
+    host wrote at bring-up: held under power, or disabled."""
+    run = _faulted("heartbeat_loss", Fault.HEARTBEAT_LOST, quick_stop=quick_stop)
     assert run.driver.stopped
-    assert run.drive_states["z"] == "QUICK STOP ACTIVE"
+    assert run.drive_states["z"] == ends_in
+    assert run.drive_stored["z"]["605A:0"] == option
 
 
 def test_an_emcy_drive_fault_is_named_and_counted() -> None:

@@ -35,19 +35,17 @@ def test_killing_the_host_quick_stops_the_drive_within_its_consumer_time(
     tmp_path: Path, emulator: str
 ) -> None:
     data = can_demo(30.0)
-    data["can"].update(interface="remote", channel=emulator)
+    data["can"].update(interface="stagectl-udp", channel=emulator)
     data["can"]["emulator"] = {"enabled": False}
     # a hardware config: nothing moves without an operator's Start
     data["daemon"].update(autostart=False, runs_dir=str(tmp_path / "runs"))
     data["web"] = {"port": 0, "api_port": 0, "token": TOKEN}
     consumer_ms = data["can"]["z"].get("consumer_heartbeat_ms", 200)
     # The observer takes only what it reads (the drive's EMCY and SDO answers), as a CAN
-    # interface's hardware filter would: the emulator's server forwards to each client in
-    # Python, and every frame of a 500 Hz cycle sent to a second client took it past a
-    # core on this 2-CPU machine (its replies to the daemon then fell behind).
+    # interface's hardware filter would.
     watched = (EMCY_Z, 0x580 + 1)  # CiA 301: EMCY and SDO server-to-client of node 1
     observer = can.Bus(
-        interface="remote",
+        interface="stagectl-udp",
         channel=emulator,
         can_filters=[{"can_id": i, "can_mask": 0x7FF} for i in watched],
     )

@@ -10,16 +10,16 @@ import can
 import pytest
 
 from can_support import DRIVERS, can_demo
-from conftest import ROOT, run_cli, write_toml
+from conftest import ROOT, run_cli, until, write_toml
 
 #: the emulated rig's processes run real time: one such module at a time (conftest)
 pytestmark = pytest.mark.emulated_rig
 
 
-def _host_config(tmp_path: Path, url: str, **changes: object) -> Path:
-    """A host's config for a rig reached at ``url``: as for real hardware, no emulator."""
+def _host_config(tmp_path: Path, channel: str, **changes: object) -> Path:
+    """A host's config for a rig on the wire ``channel``: as for real hardware, no emulator."""
     data = can_demo()
-    data["can"].update(interface="remote", channel=url)
+    data["can"].update(interface="stagectl-udp", channel=channel)
     data["can"]["emulator"] = {"enabled": False}
     for key, value in changes.items():
         section, _, field = key.partition("__")
@@ -39,10 +39,11 @@ def test_probe_passes_on_the_emulated_config_from_a_fresh_clone() -> None:
 
 
 def test_a_master_of_ones_own_reaches_the_emulator(emulator: str) -> None:
-    """No stagectl host code: python-can's remote interface and a stock canopen node."""
+    """No stagectl host code: python-can opens the wire by its interface's name, and a
+    stock canopen node talks over it."""
     import canopen
 
-    network = canopen.Network(can.Bus(interface="remote", channel=emulator))
+    network = canopen.Network(can.Bus(interface="stagectl-udp", channel=emulator))
     network.connect()
     try:
         node = network.add_node(1, str(DRIVERS / "stagectl-cia402.eds"))
@@ -52,15 +53,42 @@ def test_a_master_of_ones_own_reaches_the_emulator(emulator: str) -> None:
         network.disconnect()
 
 
-def test_the_emulator_refuses_browsers(emulator: str) -> None:
-    import http.client
+def test_datagrams_that_are_no_frames_change_nothing_on_the_wire(emulator: str) -> None:
+    """A local process's stray or hostile datagrams on the wire's port: the rig and the
+    master drop each (none is a frame), and the drive answers as before."""
+    import math
+    import socket
+    import struct
 
-    host, port = emulator.removeprefix("ws://").rstrip("/").split(":")
-    for headers, status in (({}, 404), ({"Origin": "http://evil.example"}, 403)):
-        conn = http.client.HTTPConnection(host, int(port), timeout=5)
-        conn.request("GET", "/", headers={"Upgrade": "websocket", **headers} if headers else {})
-        assert conn.getresponse().status == status
-        conn.close()
+    import canopen
+
+    from stagectl.hardware.can_emulator.wire import GROUP
+
+    bus = can.Bus(interface="stagectl-udp", channel=emulator)
+    network = canopen.Network(bus)
+    network.connect()
+    head = struct.Struct("<4sQdIBB")
+    junk = [
+        b"",
+        b"GET / HTTP/1.1\r\nOrigin: http://evil.example\r\n\r\n",
+        head.pack(b"SCw1", 7, math.nan, 0x601, 0, 8) + bytes(8),  # no time
+        head.pack(b"SCw1", 7, 0.0, 0x601, 0, 12) + bytes(12),  # 12 bytes, not CAN FD
+        head.pack(b"SCw1", 7, 0.0, 0x901, 0, 8) + bytes(8),  # no 11-bit identifier
+        head.pack(b"SCw1", 7, 0.0, 0x601, 0, 8) + bytes(70),  # longer than any frame
+    ]
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        for datagram in junk * 50:
+            sock.sendto(datagram, (GROUP, int(emulator)))
+        node = network.add_node(1, str(DRIVERS / "stagectl-cia402.eds"))
+        assert node.sdo[0x1000].raw == 0x00020192  # the drive, unmoved by any of it
+        # each dropped and counted, none taken as a frame (the master's reader may still
+        # be on its way through them)
+        until(lambda: bus.dropped == len(junk) * 50, 5.0, "every datagram dropped")
+    finally:
+        sock.close()
+        network.disconnect()
 
 
 def test_probe_names_a_missing_node_a_wrong_identity_and_a_silent_sensor(
@@ -80,23 +108,23 @@ def test_probe_names_a_missing_node_a_wrong_identity_and_a_silent_sensor(
     assert "0x00000999" in row and "0x00000402" in row and row.rstrip().endswith("DIFFERS")
 
 
-def test_probe_that_cannot_reach_the_bus_says_so_in_one_line(tmp_path: Path) -> None:
-    cfg = _host_config(tmp_path, "ws://127.0.0.1:9/")  # nothing listens on the discard port
+def test_probe_that_cannot_open_the_bus_says_so_in_one_line(tmp_path: Path) -> None:
+    cfg = _host_config(tmp_path, "70000")  # no port has that number
     proc = run_cli("probe", "--config", str(cfg))
     assert proc.returncode == 2, proc.stdout + proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1 and "cannot open remote" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert "cannot open stagectl-udp channel '70000'" in proc.stderr, proc.stderr
 
 
 def test_a_second_emulator_on_a_taken_port_says_so_in_one_line(
     tmp_path: Path, emulator: str
 ) -> None:
-    port = emulator.rstrip("/").rsplit(":", 1)[1]
     cfg = write_toml(tmp_path / "again.toml", can_demo())
-    proc = run_cli("emulate", str(cfg), "--port", port)
+    proc = run_cli("emulate", str(cfg), "--port", emulator)
     assert proc.returncode == 2
     assert (
         proc.stderr.strip()
-        == f"error: emulator: cannot listen on 127.0.0.1:{port}: Address already in use"
+        == f"error: stagectl-udp: port {emulator} already has a rig on it (Address already in use)"
     )
 
 

@@ -1,5 +1,7 @@
 """The emulated drive as a stock CANopen master sees it: canopen's own BaseNode402 and
-standard objects only, no stagectl host code, over `stagectl emulate`'s bus.
+standard objects only, no stagectl host code, over `stagectl emulate`'s wire, its
+PDOs sent by canopen's own periodic task (``rpdo.start(period)``), as a stock master
+sends them.
 
 What a real drive does and the emulator must too: NMT reset and boot-up, the 402
 state machine to OPERATION ENABLED, CSP following, a following-error fault in
@@ -9,6 +11,7 @@ stop.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 
@@ -28,7 +31,7 @@ COUNTS_PER_MM = (1 << 20) / 10.0  # the demo's 20-bit encoder on a 10 mm lead
 
 @pytest.fixture
 def drive(emulator: str) -> Iterator[tuple[canopen.Network, canopen.BaseNode402]]:
-    network = canopen.Network(can.Bus(interface="remote", channel=emulator))
+    network = canopen.Network(can.Bus(interface="stagectl-udp", channel=emulator))
     network.connect()
     node = canopen.BaseNode402(1, EDS)
     network.add_node(node)
@@ -47,10 +50,9 @@ def _map_pdos(node: canopen.BaseNode402) -> None:
     """The usual CSP layout, mapped the way canopen's documentation maps PDOs."""
     node.tpdo.read()
     node.rpdo.read()
-    # The TPDO on every SYNC; the RPDO event-driven (255), so canopen sends it whenever
-    # its values change (python-can-remote's periodic tasks cannot change their data).
+    # Both synchronous (1): the drive takes the RPDO at each SYNC, and sends the TPDO.
     for pdo, entries, ttype in (
-        (node.rpdo[1], (0x6040, 0x607A), 255),
+        (node.rpdo[1], (0x6040, 0x607A), 1),
         (node.tpdo[1], (0x6041, 0x6064), 1),
     ):
         pdo.clear()
@@ -72,7 +74,7 @@ def _enable_csp(network: canopen.Network, node: canopen.BaseNode402, sync_s: flo
     assert node.sdo[0x6061].raw == 8
     here = int(node.sdo[0x6064].raw)
     _target(node).raw = here  # the target where the axis is, before enabling
-    node.rpdo[1].transmit()
+    node.rpdo[1].start(sync_s)  # from here on every value set rides canopen's periodic task
     node.state = "OPERATION ENABLED"
     assert node.state == "OPERATION ENABLED"
     return here
@@ -81,12 +83,18 @@ def _enable_csp(network: canopen.Network, node: canopen.BaseNode402, sync_s: flo
 def test_nmt_reset_boots_up_to_pre_operational(
     drive: tuple[canopen.Network, canopen.BaseNode402],
 ) -> None:
-    _, node = drive
+    network, node = drive
+    # heard from before the command on: canopen's wait_for_bootup starts listening
+    # only when called, and a boot-up that comes back within the call's first
+    # microseconds (as on a wire) is missed
+    booted = threading.Event()
+    network.subscribe(0x700 + 1, lambda _id, data, _t: booted.set() if data == b"\x00" else None)
     node.sdo[0x1017].raw = 50
     node.nmt.wait_for_heartbeat(2.0)
     for command in (0x82, 0x81):  # RESET COMMUNICATION, then RESET NODE
+        booted.clear()
         node.nmt.send_command(command)
-        node.nmt.wait_for_bootup(2.0)
+        assert booted.wait(2.0), "no boot-up message"
         # the reset put the heartbeat time back to the EDS's 0: set it, hear PRE-OPERATIONAL
         assert node.sdo[0x1017].raw == 0
         node.sdo[0x1017].raw = 50
@@ -101,7 +109,6 @@ def test_csp_following_and_a_following_error_in_time_with_its_emcy_and_reset(
     here = _enable_csp(network, node, sync_s=0.002)
     goal = here + round(0.002 * COUNTS_PER_MM)  # 2 µm: well inside the window
     _target(node).raw = goal
-    node.rpdo[1].transmit()
     until(lambda: abs(int(node.sdo[0x6064].raw) - goal) < 0.001 * COUNTS_PER_MM, 5, "followed")
     # SYNC 5× slower than before: the timeout (0x6066, ms) must still hold in time
     network.sync.stop()
@@ -109,7 +116,6 @@ def test_csp_following_and_a_following_error_in_time_with_its_emcy_and_reset(
     node.sdo[0x6066].raw = 20
     jumped = time.monotonic()
     _target(node).raw = goal + round(2.0 * COUNTS_PER_MM)  # 2 mm: far outside the window
-    node.rpdo[1].transmit()
     emcy = node.emcy.wait(0x8611, timeout=1.0)
     assert emcy is not None, "no following-error EMCY"
     # 0x6066's 20 ms, then the next SYNC (10 ms): a count of SYNCs at the
@@ -124,30 +130,69 @@ def test_csp_following_and_a_following_error_in_time_with_its_emcy_and_reset(
     assert not int(node.sdo[0x6041].raw) & 0x08
 
 
-def test_quick_stop_from_operation_enabled(
+def _states_over(node: canopen.BaseNode402, seconds: float) -> set[str]:
+    """Every 402 state canopen reads from the TPDOs over ``seconds``."""
+    seen, deadline = set(), time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        seen.add(node.state)
+        time.sleep(0.005)  # pacing: an observation window's sampling
+    return seen
+
+
+@pytest.mark.parametrize(
+    ("option", "stopped_in", "after_enable"),
+    [
+        (0, "SWITCH ON DISABLED", "SWITCH ON DISABLED"),  # the drive function off at once
+        (2, "SWITCH ON DISABLED", "SWITCH ON DISABLED"),  # the EDS's default: transition 12
+        (6, "QUICK STOP ACTIVE", "OPERATION ENABLED"),  # stays; transition 16 exists
+    ],
+)
+def test_a_quick_stop_ends_where_its_option_code_says(
     drive: tuple[canopen.Network, canopen.BaseNode402],
+    option: int,
+    stopped_in: str,
+    after_enable: str,
 ) -> None:
+    """CiA 402's 0x605A: 1-4 end in SWITCH ON DISABLED once stopped, 5-8 stay in QUICK
+    STOP ACTIVE, and only from there does "enable operation" lead back to OPERATION
+    ENABLED; the periodic RPDO carries each controlword on every cycle."""
     network, node = drive
+    node.sdo[0x605A].raw = option
     _enable_csp(network, node, sync_s=0.002)
-    node.state = "QUICK STOP ACTIVE"
-    assert node.state == "QUICK STOP ACTIVE"
-    node.state = "SWITCH ON DISABLED"
-    assert node.state == "SWITCH ON DISABLED"
+    node.controlword = 0x02  # quick stop
+    until(lambda: node.state == stopped_in, 1.0, stopped_in)
+    assert _states_over(node, 0.1) == {stopped_in}  # fifty RPDOs of "quick stop": it holds
+    node.controlword = 0x0F  # enable operation, on every RPDO from now on
+    until(lambda: node.state == after_enable, 1.0, after_enable)
+    assert _states_over(node, 0.1) == {after_enable}
 
 
-def test_losing_the_masters_heartbeat_quick_stops_the_drive(
+def test_a_quick_stop_option_code_the_drive_has_not_is_refused(
     drive: tuple[canopen.Network, canopen.BaseNode402],
 ) -> None:
+    _, node = drive
+    for code in (9, -1):  # reserved; manufacturer-specific, and this drive defines none
+        with pytest.raises(canopen.SdoAbortedError) as refused:
+            node.sdo[0x605A].raw = code
+        assert refused.value.code == 0x06090030  # value range of parameter exceeded
+    assert node.sdo[0x605A].raw == 2  # the EDS's default stands
+
+
+def test_losing_the_masters_heartbeat_quick_stops_the_drive_for_good(
+    drive: tuple[canopen.Network, canopen.BaseNode402],
+) -> None:
+    """0x6007 = 3 with 0x605A = 2 (the EDS's): the quick stop ends in SWITCH ON DISABLED,
+    and the master's periodic RPDO, still saying "enable operation" on every cycle,
+    cannot bring it back: that takes the enable sequence anew."""
     network, node = drive
     node.sdo[0x6007].raw = 3  # abort connection: quick stop
     node.sdo[0x1016][1].raw = (100 << 16) | 100  # watch node 100, 100 ms
     beating = network.send_periodic(0x700 + 100, [0x05], 0.02)  # the master's heartbeat
     _enable_csp(network, node, sync_s=0.002)
-    time.sleep(0.3)  # pacing: an observation window of three consumer times, heard
-    assert node.state == "OPERATION ENABLED"  # heard: nothing happens
+    assert _states_over(node, 0.3) == {"OPERATION ENABLED"}  # heard: nothing happens
     beating.stop()
     stopped = time.monotonic()
     emcy = node.emcy.wait(0x8130, timeout=1.0)
     assert emcy is not None and time.monotonic() - stopped < 0.1 + 0.05
-    until(lambda: node.state == "QUICK STOP ACTIVE", 1.0, "QUICK STOP ACTIVE")
-    assert node.state == "QUICK STOP ACTIVE"  # canopen's own reading of the statusword
+    until(lambda: node.state == "SWITCH ON DISABLED", 1.0, "SWITCH ON DISABLED")
+    assert _states_over(node, 0.3) == {"SWITCH ON DISABLED"}  # 150 RPDOs of 0x000F later

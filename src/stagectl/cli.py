@@ -149,8 +149,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     import threading
 
     from stagectl.config import load_config
-    from stagectl.config.web_schema import LOOPBACK_NAMES
-    from stagectl.hardware.can_emulator.server import serve_emulator
+    from stagectl.hardware.can_emulator.service import Emulator, serve_emulator
 
     cfg = load_config(args.config)
     if cfg.can is None:
@@ -160,21 +159,23 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if args.host not in LOOPBACK_NAMES:
-        print(f"warning: listening on {args.host}: whoever reaches it can put frames on the bus")
 
-    def ready(url: str) -> None:
+    def ready(emulator: Emulator) -> None:
+        interface, channel = emulator.endpoint
         nodes = f"drives {can_cfg.z.node_id} (z) and {can_cfg.x.node_id} (x)"
         sensor = (
             f"sensor node {can_cfg.sensor.node_id}"
             if can_cfg.sensor.kind == "canopen"
             else f"ATI sensor at 0x{can_cfg.sensor.base_id:02X}"
         )
-        print(f"emulator: {url} ({nodes}, {sensor})", flush=True)
-        print(f'connect: can.Bus(interface="remote", channel="{url}"); Ctrl-C stops', flush=True)
+        print(f"emulator: {interface} channel {channel} ({nodes}, {sensor})", flush=True)
+        print(
+            f'connect: can.Bus(interface="{interface}", channel="{channel}"); Ctrl-C stops',
+            flush=True,
+        )
 
     try:
-        serve_emulator(cfg, args.host, args.port, ready, lambda _e: stop.wait())
+        serve_emulator(cfg, args.port, ready, lambda _e: stop.wait())
     except OSError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -273,8 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
         "emulate", help="run a config's emulated CAN rig alone, for any CANopen master to use"
     )
     emu.add_argument("config", help="config (TOML) with a [can] section")
-    emu.add_argument("--host", default="127.0.0.1", help="address to listen on (default loopback)")
-    emu.add_argument("--port", type=int, default=54701, help="WebSocket port (0: any free)")
+    emu.add_argument(
+        "--port", type=int, default=54701, help="the wire's UDP port on this host (0: any free)"
+    )
     emu.set_defaults(func=cmd_emulate)
 
     eds = sub.add_parser("eds-check", help="does a drive's EDS/DCF hold what the CAN backend needs")

@@ -58,6 +58,11 @@ class CanAxisSection(Strict):
     # without 0x1016); then a host that hangs leaves it holding its last target.
     consumer_heartbeat_ms: Annotated[int, Field(ge=0, le=65535)] = 200
     abort_connection: Literal["quick_stop", "disable_voltage", "fault", "none"] = "quick_stop"
+    # Where a quick stop ends (0x605A, written where the EDS has it): "hold" (6) stays
+    # in QUICK STOP ACTIVE, the axis held under power where it stopped, for the host
+    # to lift the tool from there; "disable" (2) ends in SWITCH ON DISABLED, power
+    # off (an axis whose brake holds it). A Z axis without a brake drops when disabled.
+    quick_stop: Literal["hold", "disable"] = "hold"
     homing: CanHomingSection = CanHomingSection()
 
 

@@ -145,6 +145,8 @@ class Cia402Axis:
         self._wait_heartbeat()
         self._watch_host()
         self.write(p.MODES_OF_OPERATION, None, p.MODE_CSP, check=False)
+        if p.QUICK_STOP_OPTION in od:
+            self.write(p.QUICK_STOP_OPTION, None, p.QUICK_STOP_OPTIONS[self.section.quick_stop])
         period_us = round(self.period_s * 1e6)
         if p.INTERPOLATION_PERIOD in od:
             value, exponent = _interpolation_period(period_us)

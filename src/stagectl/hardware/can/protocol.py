@@ -41,6 +41,8 @@ HEARTBEAT_CONSUMER: Final = 0x1016  # sub n: producer node-ID << 16 | time in ms
 ABORT_CONNECTION: Final = 0x6007  # what a drive does when it loses its master
 #: 0x6007 codes (CiA 402): what the config's abort_connection names.
 ABORT_CODES: Final = {"none": 0, "fault": 1, "disable_voltage": 2, "quick_stop": 3}
+QUICK_STOP_OPTION: Final = 0x605A  # CiA 402: how a quick stop stops, and where it ends
+QUICK_STOP_OPTIONS: Final = {"hold": 6, "disable": 2}  # quick stop ramp, then stay / disable
 MODE_CSP: Final = 8
 MODE_HOMING: Final = 6
 HOME_OFFSET: Final = 0x607C  # what the axis reads where homing ends

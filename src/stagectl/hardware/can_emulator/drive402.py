@@ -3,7 +3,11 @@
 canopen's LocalNode gives the SDO server, NMT slave, heartbeat producer and
 EMCY producer; the 402 behaviour is ours, in its read/write callbacks:
 - the state machine follows the controlword (CiA 402 Fig. 5), including the
-  fault reset edge and quick stop;
+  fault reset edge and quick stop; the quick stop option code 0x605A decides
+  where a quick stop ends: 0 in SWITCH ON DISABLED at once, 1-4 there once the
+  axis has stopped (transition 12, at the next SYNC: this drive stops at once),
+  5-8 in QUICK STOP ACTIVE, the only options from which "enable operation"
+  returns to OPERATION ENABLED (transition 16);
 - in OPERATION ENABLED with mode 8 (CSP) the drive follows the target taken at
   SYNC; in any other state it holds the position it had when it stopped;
 - the following error (0x6065 window, 0x6066 time-out) latches a fault, and
@@ -31,6 +35,14 @@ ERROR_REGISTER = 0x1001
 #: Homing methods this drive knows (0x6098): the limit switches, and "here".
 HOMING_METHODS = frozenset({17, 18, 35, 37})
 ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
+#: 0x605A values this drive has (CiA 402: -32768..-1 manufacturer's, none here; 9.. reserved)
+QUICK_STOP_OPTIONS = range(0, 9)
+STAYS_IN_QUICK_STOP = range(5, 9)
+#: objects whose writes outside these values abort: (its format, the values)
+_RANGES: dict[int, tuple[str, range | frozenset[int]]] = {
+    p.HOMING_METHOD: ("<b", HOMING_METHODS),
+    p.QUICK_STOP_OPTION: ("<h", QUICK_STOP_OPTIONS),
+}
 
 
 class EmulatedDrive(EmulatedNode):
@@ -75,7 +87,9 @@ class EmulatedDrive(EmulatedNode):
             raise canopen.SdoAbortedError(0x08000020)  # data cannot be stored
         if index == p.CONTROLWORD:
             self._controlword(struct.unpack("<H", data)[0])
-        elif index == p.HOMING_METHOD and struct.unpack("<b", data)[0] not in HOMING_METHODS:
+        elif (
+            index in _RANGES and struct.unpack(_RANGES[index][0], data)[0] not in _RANGES[index][1]
+        ):
             raise canopen.SdoAbortedError(ABORT_VALUE_RANGE)
         elif index == p.MODES_OF_OPERATION:
             self.mode = struct.unpack("<b", data)[0]
@@ -114,15 +128,37 @@ class EmulatedDrive(EmulatedNode):
         if cw & 0x02 == 0:  # disable voltage
             self._enter("SWITCH ON DISABLED")
         elif cw & 0x06 == 0x02:  # quick stop
-            self._enter("QUICK STOP ACTIVE" if s == "OPERATION ENABLED" else "SWITCH ON DISABLED")
+            if s == "OPERATION ENABLED":
+                self._quick_stop()  # transition 11
+            elif s != "QUICK STOP ACTIVE":  # a quick stop under way goes on
+                self._enter("SWITCH ON DISABLED")  # transitions 7 and 10
         elif cw & 0x87 == 0x06:  # shutdown
             if s in ("SWITCH ON DISABLED", "SWITCHED ON", "OPERATION ENABLED"):
                 self._enter("READY TO SWITCH ON")
         elif cw & 0x8F == 0x07:  # switch on / disable operation
             if s in ("READY TO SWITCH ON", "OPERATION ENABLED"):
                 self._enter("SWITCHED ON")
-        elif cw & 0x8F == 0x0F and s in ("READY TO SWITCH ON", "SWITCHED ON", "QUICK STOP ACTIVE"):
+        elif cw & 0x8F == 0x0F and (
+            s in ("READY TO SWITCH ON", "SWITCHED ON")
+            or (s == "QUICK STOP ACTIVE" and self.quick_stop_option in STAYS_IN_QUICK_STOP)
+        ):
             self._enter("SWITCHED ON" if self.refuse_enable else "OPERATION ENABLED")
+
+    @property
+    def quick_stop_option(self) -> int:
+        """0x605A as stored (INTEGER16); the EDS's default until the master writes it."""
+        code = self.stored_or_none(p.QUICK_STOP_OPTION, 0)
+        if code is None:
+            return 2
+        return code - (1 << 16) if code >= 1 << 15 else code
+
+    def _quick_stop(self) -> None:
+        """From OPERATION ENABLED, as 0x605A says: option 0 disables the drive function
+        at once; any other enters QUICK STOP ACTIVE and stops the axis (at once here)."""
+        if self.quick_stop_option == 0:
+            self._enter("SWITCH ON DISABLED")
+        else:
+            self._enter("QUICK STOP ACTIVE")
 
     def _enter(self, state: str) -> None:
         if self.state == "OPERATION ENABLED" and state != self.state:
@@ -164,7 +200,8 @@ class EmulatedDrive(EmulatedNode):
         if self.state not in _POWERED:
             return
         if code == p.ABORT_CODES["quick_stop"]:
-            self._enter("QUICK STOP ACTIVE" if self.state == "OPERATION ENABLED" else self.state)
+            if self.state == "OPERATION ENABLED":
+                self._quick_stop()
         elif code == p.ABORT_CODES["disable_voltage"]:
             self._enter("SWITCH ON DISABLED")
 
@@ -186,6 +223,8 @@ class EmulatedDrive(EmulatedNode):
         than its own configured cycle still gets the fault on time.
         """
         self.apply_rpdos()
+        if self.state == "QUICK STOP ACTIVE" and self.quick_stop_option not in STAYS_IN_QUICK_STOP:
+            self._enter("SWITCH ON DISABLED")  # transition 12: the axis has stopped
         if self.state != "OPERATION ENABLED" or self.mode != p.MODE_CSP:
             self.following_since_ns = None
             return self.hold_counts

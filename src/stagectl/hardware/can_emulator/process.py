@@ -1,12 +1,12 @@
 """The emulator as the CAN backend's companion: a child process, started for one run
-of the daemon, its bus shared with the control process over loopback.
+of the daemon, on a wire the control process opens (wire.py).
 
 The child is spawned, not forked: it starts from a clean interpreter, with no
 copy of the control process's threads or locks. It ignores SIGINT, so Ctrl-C
 in the terminal reaches the daemon and the rig stays up while the daemon
 retracts the tool; it ends when the control process asks, or when its pipe
 closes because the control process died (an orphaned rig would hold the
-port). Injections travel over the same pipe and are answered, so a refused
+wire). Injections travel over the same pipe and are answered, so a refused
 injection is still refused where it was asked for.
 """
 
@@ -32,12 +32,12 @@ def _child(cfg: RunConfig, conn: Connection) -> None:
     from stagectl.logs import route_logs
 
     route_logs()
-    from stagectl.hardware.can_emulator.server import EmulatorServer, serve_emulator
+    from stagectl.hardware.can_emulator.service import Emulator, serve_emulator
 
-    def ready(url: str) -> None:
-        conn.send(("ready", url))
+    def ready(emulator: Emulator) -> None:
+        conn.send(("ready", emulator.endpoint))
 
-    def wait(emulator: EmulatorServer) -> None:
+    def wait(emulator: Emulator) -> None:
         while True:
             try:
                 if not conn.poll(0.2):
@@ -60,7 +60,7 @@ def _child(cfg: RunConfig, conn: Connection) -> None:
 
     assert cfg.can is not None
     try:
-        serve_emulator(cfg, "127.0.0.1", cfg.can.emulator.port, ready, wait)
+        serve_emulator(cfg, cfg.can.emulator.port, ready, wait)
     except Exception as exc:  # noqa: BLE001 - whatever it was, the parent says it in one line
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
@@ -72,7 +72,7 @@ class EmulatorProcess:
         self._cfg = cfg
         self._proc: Any = None
         self._conn: Connection | None = None
-        self.url: str | None = None
+        self._endpoint: tuple[str, str] | None = None
 
     def start(self) -> None:
         ctx = mp.get_context("spawn")
@@ -90,14 +90,14 @@ class EmulatorProcess:
         if kind != "ready":
             self.stop()
             raise DriverError(f"can: the emulator failed: {value}")
-        self.url = str(value)
-        log.info("emulator on %s (pid %s)", self.url, self._proc.pid)
+        self._endpoint = (str(value[0]), str(value[1]))
+        log.info("emulator on %s %s (pid %s)", *self._endpoint, self._proc.pid)
 
     def endpoint(self) -> tuple[str, str]:
         """The python-can interface and channel its bus is reached by."""
-        if self.url is None:
+        if self._endpoint is None:
             raise DriverError("can: the emulator is not running")
-        return "remote", self.url
+        return self._endpoint
 
     def _ask(self, *message: Any) -> tuple[str, Any]:
         """A request over the pipe and the child's answer, or a DriverError."""

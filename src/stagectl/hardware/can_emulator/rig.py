@@ -33,8 +33,8 @@ from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.can_emulator.ati import EmulatedAtiSensor
 from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
 from stagectl.hardware.can_emulator.force404 import EmulatedForceNode
-from stagectl.hardware.can_emulator.loopback import open_loopback
 from stagectl.hardware.can_emulator.node import EmulatedNode
+from stagectl.hardware.can_emulator.wire import open_wire
 from stagectl.sim.homing import HomingRun
 from stagectl.sim.rig import SimRig
 
@@ -51,11 +51,13 @@ def _scale(axis: CanAxisSection) -> AxisScale:
 
 
 class EmulatedRig:
-    def __init__(self, cfg: RunConfig) -> None:
+    def __init__(self, cfg: RunConfig, port: int = 0) -> None:
+        """The rig on the wire at ``port`` (0: a new wire on a free port, :attr:`port`)."""
         assert cfg.can is not None
         self.cfg = cfg
         c = cfg.can
-        self.bus = open_loopback(c.channel)
+        self.bus = open_wire(port)
+        self.port = self.bus.port
         self.network = canopen.Network(self.bus)
         self.period_s = 1.0 / cfg.run.rate_hz
         self.physics = SimRig(stage_params(cfg), cfg.run.start_position_mm, sensor_noise(cfg))
@@ -125,11 +127,11 @@ class EmulatedRig:
         """Heard when the frame reached this rig's bus, not when a thread got to it.
 
         A drive's CAN controller takes a heartbeat in hardware the moment it is on
-        the wire; here the frame may wait behind others in the bus queue while the
+        the wire; here the frame may wait in the socket behind others while the
         process is busy (a loaded machine), and counting it from then would make a
-        host look silent that was not (and a dead host's loss come late). The
-        loopback bus stamps each frame with the wall clock as it is queued; only
-        its age, a few milliseconds, is taken from that clock.
+        host look silent that was not (and a dead host's loss come late). The wire
+        stamps each frame with the wall clock as it is sent; only its age, a few
+        milliseconds, is taken from that clock.
         """
         if len(data) == 1:
             age_ns = max(0, round((time.time() - timestamp) * 1e9))
@@ -138,7 +140,7 @@ class EmulatedRig:
     def _watch(self) -> None:
         while self._watching.is_set():
             time.sleep(WATCH_PERIOD_S)
-            if not self.bus.queue.empty():
+            if self.bus.pending():
                 continue  # a heartbeat may be among the frames still waiting: judge after
             now = time.monotonic_ns()
             with self._lock:
@@ -158,7 +160,7 @@ class EmulatedRig:
     #: Objects whose stored values a snapshot reports, as "IIII:S".
     SNAPSHOT_OBJECTS = (
         (0x60C2, 1), (0x60C2, 2), (0x1006, 0), (0x1017, 0), (0x6065, 0), (0x6066, 0),
-        (0x6098, 0),
+        (0x6098, 0), (0x605A, 0),
     )  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:
