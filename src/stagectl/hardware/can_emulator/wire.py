@@ -114,8 +114,8 @@ def decode(datagram: bytes, channel: str) -> tuple[int, can.Message] | None:
     if magic != _MAGIC or not math.isfinite(wire_time):
         return None  # not ours, or a NaN time
     extended = bool(flags & _EXTENDED)
-    if can_id >= (1 << 29 if extended else 1 << 11):
-        return None
+    if can_id >= (1 << 29 if extended else 1 << 11) and not flags & _ERROR:
+        return None  # an error frame's identifier is its error class (SocketCAN's)
     fd = bool(flags & _FD)
     if not fd and len(data) > 8:
         return None
