@@ -145,21 +145,26 @@ def _frames(count: int) -> dict[str, float]:
     return {"send": sent, "raw": raw, "stack": stack}
 
 
+PHASE_NAMES = {(n, r) for n in ("sim", "can-ati", "can-cia404") for r in (500, 1000)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="per phase")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--frames", type=int, default=50_000)
+    parser.add_argument(
+        "--phases",
+        default="sim:1000,can-ati:1000,can-cia404:1000,sim:500,can-ati:500,can-cia404:500",
+        help="which, in order: NAME:RATE_HZ, comma-separated (each CAN rate needs its sim)",
+    )
     args = parser.parse_args()
 
-    phases = [
-        ("sim", 1000),
-        ("can-ati", 1000),
-        ("can-cia404", 1000),
-        ("sim", 500),
-        ("can-ati", 500),
-        ("can-cia404", 500),
-    ]
+    phases = [(n, int(r)) for n, _, r in (x.partition(":") for x in args.phases.split(","))]
+    if any((name, rate) not in PHASE_NAMES for name, rate in phases) or any(
+        name != "sim" and ("sim", rate) not in phases for name, rate in phases
+    ):
+        parser.error(f"--phases: each of {sorted(PHASE_NAMES)}, a CAN one beside its sim")
     results: dict[tuple[str, int], list[dict[str, Any]]] = {p: [] for p in phases}
     for r in range(args.rounds):
         for name, rate in phases:

@@ -12,6 +12,7 @@ import multiprocessing as mp
 import re
 import subprocess
 import sys
+import threading
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -58,7 +59,11 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
 
 @pytest.fixture
 def emulator(tmp_path: Path) -> Iterator[str]:
-    """`stagectl emulate` on the CAN demo, alone; yields its wire's channel (a port)."""
+    """`stagectl emulate` on the CAN demo, alone; yields its wire's channel (a port).
+
+    Its output is read all along (a pipe nobody reads fills, and the emulator would
+    block on its next log line) and printed at the end: pytest shows it with a
+    failure."""
     cfg = write_toml(tmp_path / "rig.toml", can_demo())
     proc = subprocess.Popen(
         [sys.executable, "-m", "stagectl", "emulate", str(cfg), "--port", "0"],
@@ -66,15 +71,20 @@ def emulator(tmp_path: Path) -> Iterator[str]:
         stderr=subprocess.STDOUT,
         text=True,
     )
+    said: list[str] = []
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
+        said.append(line)
         found = re.search(r"emulator: stagectl-udp channel (\d+) ", line)
         assert found, line + (proc.stdout.read() if proc.poll() is not None else "")
+        drain = threading.Thread(target=lambda: said.extend(proc.stdout or ()), daemon=True)
+        drain.start()
         yield found.group(1)
     finally:
         proc.terminate()
         assert proc.wait(10) == 0  # SIGTERM ends it cleanly
+        print("stagectl emulate said:\n" + "".join(said[-40:]))
 
 
 class CanRun(NamedTuple):

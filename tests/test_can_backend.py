@@ -113,6 +113,7 @@ def test_heartbeat_loss_stops_the_stage_in_place(
     assert run.driver.stopped
     assert run.drive_states["z"] == ends_in
     assert run.drive_stored["z"]["605A:0"] == option
+    assert run.drive_stored["z"]["605E:0"] == 2  # its own faults: the quick stop ramp
 
 
 def test_an_emcy_drive_fault_is_named_and_counted() -> None:

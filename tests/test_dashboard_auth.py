@@ -33,9 +33,9 @@ def _click(handle: Any, client: Any) -> None:
         cb(GuiEvent(client=client, client_id=client.client_id, target=handle))  # type: ignore[operator]
 
 
-def _state(rt: DaemonRuntime, want: str, timeout_s: float = 10.0) -> str:
+def _reach(rt: DaemonRuntime, want: str, timeout_s: float = 10.0) -> None:
+    """The daemon's state becomes ``want`` within ``timeout_s``, or the test fails."""
     until(lambda: rt.bridge.status()["state"] == want, timeout_s, f"state {want}")
-    return want
 
 
 @contextlib.contextmanager
@@ -60,7 +60,7 @@ def _one_browser(rt: DaemonRuntime, open_estop: bool = False) -> Iterator[tuple[
 def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None:
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=True))
     with DaemonRuntime(cfg, lambda _m: None) as rt, _one_browser(rt) as (controls, client):
-        assert _state(rt, "IN_CONTACT") == "IN_CONTACT"
+        _reach(rt, "IN_CONTACT")
         _click(controls.estop, client)
         controls.stages[1].ilc.value = False  # what the client's tick would set
         _click(controls.stages[1].ilc, client)
@@ -77,7 +77,7 @@ def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None
         _click(controls.unlock, client)
         assert controls.authorised and not controls.estop.disabled
         _click(controls.estop, client)
-        assert _state(rt, "ESTOP") == "ESTOP"
+        _reach(rt, "ESTOP")
 
 
 def test_wrong_tokens_make_a_guesser_wait_never_the_right_token(tmp_path: Path) -> None:
@@ -111,12 +111,12 @@ def test_a_viewer_presses_the_e_stop_on_a_daemon_only_this_machine_reaches(
         DaemonRuntime(cfg, lambda _m: None) as rt,
         _one_browser(rt, open_estop=True) as (controls, client),
     ):
-        assert _state(rt, "IN_CONTACT") == "IN_CONTACT"
+        _reach(rt, "IN_CONTACT")
         assert not controls.authorised and not controls.estop.disabled
         assert "E-STOP works" in controls.access.content
         _click(controls.reset, client)  # a viewer's other controls do nothing
         assert "not authorised" in controls.message.content
         _click(controls.estop, client)
-        assert _state(rt, "ESTOP") == "ESTOP"
+        _reach(rt, "ESTOP")
     log = journal_until(rt.recorder.journal_path, lambda ls: any(e["name"] == "estop" for e in ls))
     assert ("estop", "dashboard") in [(e["name"], e["source"]) for e in log]

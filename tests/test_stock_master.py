@@ -167,15 +167,18 @@ def test_a_quick_stop_ends_where_its_option_code_says(
     assert _states_over(node, 0.1) == {after_enable}
 
 
-def test_a_quick_stop_option_code_the_drive_has_not_is_refused(
-    drive: tuple[canopen.Network, canopen.BaseNode402],
+@pytest.mark.parametrize(("index", "refused_codes"), [(0x605A, (9, -1)), (0x605E, (5, -1))])
+def test_an_option_code_the_drive_has_not_is_refused(
+    drive: tuple[canopen.Network, canopen.BaseNode402], index: int, refused_codes: tuple[int, ...]
 ) -> None:
+    """Quick stop 0-8, fault reaction 0-4: beyond, reserved values, and the negative
+    manufacturer-specific ones, of which this drive defines none."""
     _, node = drive
-    for code in (9, -1):  # reserved; manufacturer-specific, and this drive defines none
+    for code in refused_codes:
         with pytest.raises(canopen.SdoAbortedError) as refused:
-            node.sdo[0x605A].raw = code
+            node.sdo[index].raw = code
         assert refused.value.code == 0x06090030  # value range of parameter exceeded
-    assert node.sdo[0x605A].raw == 2  # the EDS's default stands
+    assert node.sdo[index].raw == 2  # the EDS's default stands
 
 
 def test_losing_the_masters_heartbeat_quick_stops_the_drive_for_good(
@@ -196,3 +199,19 @@ def test_losing_the_masters_heartbeat_quick_stops_the_drive_for_good(
     assert emcy is not None and time.monotonic() - stopped < 0.1 + 0.05
     until(lambda: node.state == "SWITCH ON DISABLED", 1.0, "SWITCH ON DISABLED")
     assert _states_over(node, 0.3) == {"SWITCH ON DISABLED"}  # 150 RPDOs of 0x000F later
+
+
+def test_in_nmt_stopped_the_drive_serves_no_sdo_until_it_leaves_it(
+    drive: tuple[canopen.Network, canopen.BaseNode402],
+) -> None:
+    """CiA 301: a STOPPED node keeps only NMT and its heartbeat."""
+    _, node = drive
+    node.sdo[0x1017].raw = 50
+    node.nmt.state = "STOPPED"
+    until(lambda: node.nmt.wait_for_heartbeat(1.0) == "STOPPED", 3.0, "a STOPPED heartbeat")
+    node.sdo.RESPONSE_TIMEOUT = 0.3
+    with pytest.raises(canopen.SdoCommunicationError):
+        node.sdo[0x1000].raw  # noqa: B018 - the upload is the point
+    node.nmt.state = "PRE-OPERATIONAL"
+    until(lambda: node.nmt.wait_for_heartbeat(1.0) == "PRE-OPERATIONAL", 3.0, "PRE-OPERATIONAL")
+    assert node.sdo[0x1000].raw == 0x00020192  # it answers again

@@ -163,11 +163,16 @@ def _tool(rigid: bool) -> str:
     return "a rigid tool" if rigid else "a compliant finishing tool"
 
 
+def _named(base: str, rigid: bool) -> str:
+    """A feed's scenario name: the rigid suite's carry ``-rigid``."""
+    return f"{base}-rigid" if rigid else base
+
+
 def feed(speed_mm_per_s: float, rigid: bool = False) -> Scenario:
     travel = 150.0
     seconds = min(60.0, travel / speed_mm_per_s)
     return _scenario(
-        f"feed-{speed_mm_per_s:g}" + ("-rigid" if rigid else ""),
+        _named(f"feed-{speed_mm_per_s:g}", rigid),
         f"a straight feed at {speed_mm_per_s:g} mm/s over a rough steel plate (0.5 µm rms),"
         f" {_tool(rigid)}",
         [_stage("press", 4.0), _stage("feed", seconds, feed=speed_mm_per_s)],
@@ -182,7 +187,7 @@ def ramp(rigid: bool = False) -> Scenario:
         cfg["environment"]["surface_profile_mm"] = {"x_mm": [0, 20, 80], "value": [0, 0, -0.6]}
 
     return _scenario(
-        "ramp" + ("-rigid" if rigid else ""),
+        _named("ramp", rigid),
         f"a ramp under the feed at 10 mm/s: the plate rises 10 µm per mm (steel), {_tool(rigid)}",
         [_stage("press", 4.0), _stage("feed", 10.0, feed=10.0)],
         change,
@@ -211,7 +216,7 @@ def height_step(rigid: bool = False) -> Scenario:
         cfg["environment"]["surface_profile_mm"] = step_envelope(30.0, 0.02, tip)
 
     return _scenario(
-        "height-step" + ("-rigid" if rigid else ""),
+        _named("height-step", rigid),
         f"a 20 µm step up in the plate under the feed at 10 mm/s (steel), {_tool(rigid)}",
         [_stage("press", 4.0), _stage("feed", 8.0, feed=10.0)],
         change,

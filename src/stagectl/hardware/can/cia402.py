@@ -147,6 +147,10 @@ class Cia402Axis:
         self.write(p.MODES_OF_OPERATION, None, p.MODE_CSP, check=False)
         if p.QUICK_STOP_OPTION in od:
             self.write(p.QUICK_STOP_OPTION, None, p.QUICK_STOP_OPTIONS[self.section.quick_stop])
+        if p.FAULT_REACTION_OPTION in od:
+            # its own fault stops the axis on the quick stop ramp, not coasting (0 on
+            # some drives): a coasting Z under a pressing tool is not stopped
+            self.write(p.FAULT_REACTION_OPTION, None, p.FAULT_REACTION_QUICK_STOP)
         period_us = round(self.period_s * 1e6)
         if p.INTERPOLATION_PERIOD in od:
             value, exponent = _interpolation_period(period_us)

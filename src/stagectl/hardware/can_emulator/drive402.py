@@ -42,6 +42,9 @@ STAYS_IN_QUICK_STOP = range(5, 9)
 _RANGES: dict[int, tuple[str, range | frozenset[int]]] = {
     p.HOMING_METHOD: ("<b", HOMING_METHODS),
     p.QUICK_STOP_OPTION: ("<h", QUICK_STOP_OPTIONS),
+    # 0 coast, 1 slow-down ramp, 2 quick stop ramp, 3/4 current/voltage limit: each
+    # ends in FAULT; this drive's axis stops at once whichever (it has no load to coast)
+    p.FAULT_REACTION_OPTION: ("<h", range(0, 5)),
 }
 
 
@@ -170,7 +173,8 @@ class EmulatedDrive(EmulatedNode):
         """Latch a fault: FAULT REACTION ACTIVE → FAULT, EMCY out, hold position."""
         self._enter("FAULT REACTION ACTIVE")
         self.fault_code = code
-        self.node.emcy.send(code, 0x01)
+        if not self.stopped:  # CiA 301: no EMCY in NMT STOPPED; the fault stays latched
+            self.node.emcy.send(code, 0x01)
         self._enter("FAULT")
 
     # -- consumer heartbeat (CiA 301 0x1016) and abort connection (CiA 402 0x6007) --
@@ -196,7 +200,8 @@ class EmulatedDrive(EmulatedNode):
         if code == p.ABORT_CODES["fault"]:
             self.fault(fc.EMCY_HEARTBEAT)
             return
-        self.node.emcy.send(fc.EMCY_HEARTBEAT, 0x11)  # communication error (bit 4) + generic
+        if not self.stopped:  # communication error (bit 4) + generic
+            self.node.emcy.send(fc.EMCY_HEARTBEAT, 0x11)
         if self.state not in _POWERED:
             return
         if code == p.ABORT_CODES["quick_stop"]:

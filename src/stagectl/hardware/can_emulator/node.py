@@ -29,6 +29,10 @@ class EmulatedNode:
         self.id = node_id
         self.network = network
         network.add_node(self.node)
+        # CiA 301: in NMT STOPPED a node serves no SDO (only NMT and its heartbeat);
+        # canopen's LocalNode answers in every state, so its server sits behind a gate
+        network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        network.subscribe(self.node.sdo.rx_cobid, self._on_sdo_request)
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         network.subscribe(0, self._on_nmt)
@@ -46,6 +50,15 @@ class EmulatedNode:
 
     def stop_heartbeat(self) -> None:
         self.node.nmt.stop_heartbeat()
+
+    def _on_sdo_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if not self.stopped:
+            self.node.sdo.on_request(can_id, data, timestamp)
+
+    @property
+    def stopped(self) -> bool:
+        """NMT STOPPED: no SDO, no PDO, no EMCY (CiA 301); NMT and heartbeat only."""
+        return self.node.nmt.state == "STOPPED"
 
     @property
     def operational(self) -> bool:

@@ -160,7 +160,7 @@ class EmulatedRig:
     #: Objects whose stored values a snapshot reports, as "IIII:S".
     SNAPSHOT_OBJECTS = (
         (0x60C2, 1), (0x60C2, 2), (0x1006, 0), (0x1017, 0), (0x6065, 0), (0x6066, 0),
-        (0x6098, 0), (0x605A, 0),
+        (0x6098, 0), (0x605A, 0), (0x605E, 0),
     )  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:
