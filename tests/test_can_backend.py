@@ -145,11 +145,14 @@ def test_missing_late_or_malformed_sensor_frames_retract(
     run = _faulted(kind, Fault.SENSOR_TIMEOUT, value=value)
     h = run.health
     assert h[counter] > 0
-    # a sensor fault retracts (the drives are fine): Z is commanded up, not stopped
+    # a sensor fault retracts (the drives are fine): Z is commanded up from where it was
+    # when the fault came, not stopped. Judged from that tick: on a loaded machine the
+    # Python emulator has fallen behind for longer than the timeout before the
+    # injection, and the retract then began earlier (the counter above still shows the
+    # injected frames arriving and being counted).
     rows = run.rows
-    assert (
-        rows[-1, ROW["position_command_mm"]] < rows[int(0.6 * RATE_HZ), ROW["position_command_mm"]]
-    )
+    first = int(np.argmax(rows[:, ROW["fault"]] > 0))
+    assert rows[-1, ROW["position_command_mm"]] < rows[first, ROW["position_command_mm"]] - 0.05
 
 
 def test_random_frames_on_the_bus_are_counted_and_change_nothing() -> None:
