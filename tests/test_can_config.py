@@ -120,6 +120,26 @@ def test_a_consumer_heartbeat_shorter_than_two_host_periods_is_a_config_error(
     assert "z.consumer_heartbeat_ms 60 must be 0 or at least twice host_heartbeat_ms" in proc.stderr
 
 
+@pytest.mark.parametrize(
+    ("field", "value", "says"),
+    [
+        ("interface", "socketcan", 'emulator.enabled needs interface = "virtual"'),
+        ("z", {"quick_stop": "coast"}, "can.z.quick_stop"),
+    ],
+)
+def test_an_emulator_on_a_real_bus_or_an_unknown_quick_stop_is_a_config_error(
+    tmp_path: Path, field: str, value: object, says: str
+) -> None:
+    data = can_demo()
+    if isinstance(value, dict):
+        data["can"][field].update(value)
+    else:
+        data["can"][field] = value
+    proc = run_cli("sim", str(write_toml(tmp_path / "c.toml", data)))
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and says in proc.stderr, proc.stderr
+
+
 def test_a_drive_that_cannot_watch_the_host_is_refused_unless_the_config_says_so(
     tmp_path: Path,
 ) -> None:

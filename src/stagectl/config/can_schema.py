@@ -153,10 +153,10 @@ CAN_INJECTION_KINDS: tuple[str, ...] = get_args(CanFaultInjection.model_fields["
 class CanEmulatorSection(Strict):
     """The software rig: drives and sensor on the same bus, moved by the simulator's physics."""
 
-    # Start it with the daemon, in a process of its own: its devices on the virtual
-    # bus `channel` there, shared with the control process over loopback.
+    # Start it with the daemon, in a process of its own, on a wire of this machine
+    # (python-can interface stagectl-udp) that the control process opens.
     enabled: bool = False
-    port: Annotated[int, Field(ge=0, le=65535)] = 0  # its WebSocket port; 0: any free one
+    port: Annotated[int, Field(ge=0, le=65535)] = 0  # its wire's UDP port; 0: any free one
     gauge_offset_counts: Annotated[list[int], Field(min_length=6, max_length=6)] = [0] * 6
     faults: list[CanFaultInjection] = []
 
@@ -201,6 +201,6 @@ class CanSection(Strict):
         if self.emulator.enabled and self.interface != "virtual":
             raise ValueError(
                 'emulator.enabled needs interface = "virtual": the software rig\'s devices sit'
-                " on a virtual bus in its own process; on a real bus the devices are real"
+                " on a wire of their own, in its own process; on a real bus the devices are real"
             )
         return self
