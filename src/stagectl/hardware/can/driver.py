@@ -41,6 +41,11 @@ from stagectl.hardware.interface import (
     StageReading,
 )
 
+#: How long the host's heartbeat goes on from bring-up without a tick: the control
+#: process's start (its supervisor built, real-time set up, the parent told) takes
+#: well under a second; a start that hangs longer lets the drives stop.
+FIRST_TICK_BOUND_S = 10.0
+
 
 class Companion(Protocol):
     def start(self) -> None: ...
@@ -186,6 +191,7 @@ class CanDriver(Driver):
         self._network = network
         self._heartbeat = HostHeartbeat(network, c.host_node_id, c.host_heartbeat_ms)
         self._heartbeat.start()
+        self._heartbeat.starting(FIRST_TICK_BOUND_S)
         with self._heartbeat.holding():  # bring-up blocks: the loop is not ticking yet
             self._bring_up(network, ods)
 
