@@ -210,7 +210,12 @@ def test_the_z_chart_draws_a_run_from_its_approach(chromium: Browser, stage: Sta
         assert z["ymin"] is not None and z["ymax"] is not None, z  # a y range, not NaN
         assert z["ylabels"] > 0  # and its labels
         assert max(z["x"]) - min(z["x"]) > 0.05, "the descent is in the chart"
-        assert drawn_pixels(_grab(page, _z_canvas(page)), X_BLUE) > 200, "no x line"
+        # the samples are in the chart's data; its canvas paints them on a later frame
+        until(
+            lambda: drawn_pixels(_grab(page, _z_canvas(page)), X_BLUE) > 200,
+            10,
+            "the x line drawn",
+        )
         assert z["t"][0] < 0.05, "the chart begins with the run's first tick"
         shot(page, "z-chart-from-the-approach")
     finally:
