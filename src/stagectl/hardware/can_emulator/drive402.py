@@ -149,11 +149,10 @@ class EmulatedDrive(EmulatedNode):
 
     @property
     def quick_stop_option(self) -> int:
-        """0x605A as stored (INTEGER16); the EDS's default until the master writes it."""
-        code = self.stored_or_none(p.QUICK_STOP_OPTION, 0)
-        if code is None:
-            return 2
-        return code - (1 << 16) if code >= 1 << 15 else code
+        """0x605A as stored; the EDS's default until the master writes it."""
+        if p.QUICK_STOP_OPTION not in self.node.object_dictionary:
+            return 2  # CiA 402's default: the quick stop ramp, then disabled
+        return self.stored_signed(p.QUICK_STOP_OPTION, 0)
 
     def _quick_stop(self) -> None:
         """From OPERATION ENABLED, as 0x605A says: option 0 disables the drive function
@@ -195,8 +194,11 @@ class EmulatedDrive(EmulatedNode):
                 self._master_lost()
 
     def _master_lost(self) -> None:
-        code = self.stored_or_none(p.ABORT_CONNECTION, 0) or 0
-        code = code - (1 << 16) if code >= 1 << 15 else code  # INTEGER16
+        code = (
+            self.stored_signed(p.ABORT_CONNECTION, 0)
+            if p.ABORT_CONNECTION in self.node.object_dictionary
+            else 0
+        )
         if code == p.ABORT_CODES["fault"]:
             self.fault(fc.EMCY_HEARTBEAT)
             return

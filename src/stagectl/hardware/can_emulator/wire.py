@@ -31,6 +31,7 @@ import os
 import select
 import socket
 import struct
+import threading
 import time
 from typing import Any
 
@@ -90,6 +91,21 @@ def _deep_queue(sock: socket.socket) -> None:
         except OSError:
             pass
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_QUEUE_BYTES)
+
+
+def _deed(port: int) -> socket.socket:
+    """A wire's deed: its port on 127.0.0.1, bound without SO_REUSEADDR, which a second
+    owner cannot bind (the nodes' sockets, bound to the group's address with
+    SO_REUSEADDR, never stand in its way). Port 0: a free one."""
+    deed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+    try:
+        deed.bind((_LOCAL, port))
+    except OSError as exc:
+        deed.close()
+        raise can.CanInitializationError(
+            f"{INTERFACE}: port {port} already has a rig on it ({exc.strerror})"
+        ) from None
+    return deed
 
 
 def encode(sender: int, msg: can.Message, wire_time: float) -> bytes:
@@ -157,39 +173,21 @@ class UdpWireBus(can.BusABC):
             raise can.CanInterfaceNotImplementedError(
                 f"{INTERFACE}: a node does not hear its own frames"
             )
-        self._claim: socket.socket | None = None
-        self._sock = _socket(_port(channel))
-        self.port: int = self._sock.getsockname()[1]
-        if claim:
-            self._claim = self._take(self.port, asked=_port(channel))
+        port = _port(channel)
+        self._claim = _deed(port) if claim else None
+        if self._claim is not None:
+            port = self._claim.getsockname()[1]  # port 0: the free one the deed took
+        try:
+            self._sock = _socket(port)
+        except can.CanInitializationError:
+            if self._claim is not None:
+                self._claim.close()
+            raise
+        self.port: int = port
         self._sender = int.from_bytes(os.urandom(8), "little")
         self.channel_info = str(self.port)
         self.dropped = 0  # datagrams on the port that were no frame of this wire
         super().__init__(channel=self.channel_info, can_filters=can_filters, **kwargs)
-
-    def _take(self, port: int, asked: int) -> socket.socket:
-        """The wire's deed: its port on 127.0.0.1, bound without SO_REUSEADDR, which
-        a second owner cannot bind (the nodes' sockets, bound to the group's
-        address with SO_REUSEADDR, never stand in its way)."""
-        for _ in range(20):
-            deed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-            try:
-                deed.bind((_LOCAL, port))
-            except OSError as exc:
-                deed.close()
-                if asked:
-                    self._sock.close()
-                    raise can.CanInitializationError(
-                        f"{INTERFACE}: port {port} already has a rig on it ({exc.strerror})"
-                    ) from None
-                self._sock.close()  # a free port for the group, taken on 127.0.0.1: again
-                self._sock = _socket(0)
-                port = self._sock.getsockname()[1]
-                continue
-            self.port = port
-            return deed
-        self._sock.close()
-        raise can.CanInitializationError(f"{INTERFACE}: found no free port")
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if len(msg.data or b"") > (_MAX_DATA if msg.is_fd else 8):
@@ -227,7 +225,14 @@ class UdpWireBus(can.BusABC):
         return self._sock.fileno()
 
     def shutdown(self) -> None:
+        # python-can stops the periodic tasks without waiting for their threads; one
+        # still in its send would meet a closed socket (and end with a traceback)
+        tasks = list(self._periodic_tasks)
         super().shutdown()
+        for task in tasks:
+            thread = getattr(task, "thread", None)
+            if thread is not None and thread is not threading.current_thread():
+                thread.join(1.0)
         self._sock.close()
         if self._claim is not None:
             self._claim.close()
