@@ -62,7 +62,7 @@ def test_seraji_colbaugh_adaptation_laws_one_sample_by_hand() -> None:
         derivative_alpha=0.0,
     )
     p = BaselineParams(g, params().jung, 0.0, 0.01)
-    before = BaselineState(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # previous E = 1 N
+    before = BaselineState(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # previous E = 1 N
     after, r = seraji_step(p, before, 2.0)
     # Ė = (2 − 1)/0.01 = 100 N/s ; q = 1·2 + 0.5·100 = 52
     # ∫q = 0.52 ; ∫qE = 1.04 ; ∫qĖ = 52
@@ -83,7 +83,7 @@ def test_jung_sigma_bound_is_bt_over_m_plus_bt() -> None:
 
 def test_jung_phi_update_and_null_stiffness_filter_by_hand() -> None:
     p = params(sigma=0.01)
-    state = BaselineState(0.09, 0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # Δf(t − λ) = 3 N
+    state = BaselineState(0.09, 0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # Δf(t − λ) = 3 N
     new, imp = jung_step(p, state, ImpedanceState(0.0, 0.0), 4.0)
     phi = 0.01 * 3.0 / B  # Φ(t) = Φ(t − λ) + σ·Δf(t − λ)/b
     assert new.phi_mm_per_s == pytest.approx(phi)

@@ -155,6 +155,12 @@ CONTRADICTIONS: list[tuple[str, dict[str, Any], str, str]] = [
         "above the plate's stiffness",
     ),
     (
+        "scheduled's second integral at its crossover",
+        {"generator.scheduled.bandwidth_hz": 10.0, "generator.scheduled.rate_bandwidth_hz": 6.0},
+        "generator.scheduled.rate_bandwidth_hz",
+        "at most half of bandwidth_hz",
+    ),
+    (
         "feed beyond the X soft limit",
         {"safety.feed_position_max_mm": 100.0},
         "stages[#4].feed_velocity_mm_per_s",

@@ -208,6 +208,37 @@ def test_a_ball_tip_meets_a_step_on_its_arc() -> None:
     assert np.hypot(edge - x[1:-1], centre_z - h) == pytest.approx(r, abs=1e-12)
 
 
+def _force_per_height(wavelength_mm: float) -> float:
+    """N per mm of a waviness of ``wavelength_mm`` under the bench's finishing tool fed
+    at 50 mm/s, pressed by the paper's adaptive x_r (too slow to follow 50 Hz)."""
+    from stagectl.study.bench import run_one
+    from stagectl.study.bench_suite import suite
+    from stagectl.study.methods import METHODS
+
+    [scenario] = [s for s in suite("standard") if s.name == "feed-50"]
+    env = scenario.config["environment"]
+    del env["roughness"]
+    env["waviness_amplitude_mm"], env["waviness_wavelength_mm"] = 1e-4, wavelength_mm
+    [method] = [m for m in METHODS if m.name == "adaptive"]
+    trace = run_one(scenario, method).trace
+    assert trace is not None
+    on = trace.feeding & (trace.t_s > trace.t_s[trace.feeding][0] + 0.5)
+    t, f = trace.t_s[on], trace.force_n[on]
+    hz = 50.0 / wavelength_mm
+    return float(2 * abs(np.mean((f - f.mean()) * np.exp(-2j * np.pi * hz * t)))) / 1e-4
+
+
+def test_the_plate_moves_under_the_tool_continuously_within_a_tick() -> None:
+    # Held for a whole tick, the plate struck the tool a step each tick and the tool's
+    # contact resonance (1.6 kHz) rang at each: a force that grew with the height's
+    # rate, 2.5 N/µm at 50 Hz and 4.9 at 100 Hz. The springs in series set it at both.
+    tool = 1500.0  # N/mm: the finishing tool's mount
+    series = 1.0 / (1.0 / tool + 1.0 / hertz_tangent_n_per_mm(MATERIALS["steel"], 5.0, 20.0))
+    at_50, at_100 = _force_per_height(1.0), _force_per_height(0.5)
+    assert at_100 == pytest.approx(at_50, rel=0.2)
+    assert 0.6 * series < at_100 < 1.1 * series
+
+
 def test_backlash_loses_motion_on_a_reversal() -> None:
     """With 20 µm of play the tool's carriage stays put while the nut turns back 20 µm."""
     rig, _ = _rig(

@@ -12,9 +12,11 @@ import pytest
 from stagectl.core.drift import DriftParams, drift_step, initial_drift
 from stagectl.core.scheduled import (
     ScheduledGains,
+    approach_stiffness_n_per_mm,
     initial_loop_gain,
     loop_gain_step,
     scheduled_increment_mm,
+    scheduled_rate_mm_per_tick,
 )
 from stagectl.study.bench import run_one, with_method
 from stagectl.study.bench_suite import hold, suite
@@ -33,6 +35,11 @@ def gains(learn_ticks: int = 500) -> ScheduledGains:
         1.0e4,
         learn_ticks,
         math.exp(-T / 0.05),
+        0.0,
+        1.0 / 3.0,
+        20,
+        1.5,
+        0.75,
     )
 
 
@@ -42,11 +49,11 @@ def test_rls_finds_a_springs_stiffness_from_the_command_three_ticks_back() -> No
     k_true, x_e = 3000.0, 0.1
     commands = [0.1002 + 0.00002 * i for i in range(400)]  # 20 µm/s into the plate
     for x_c in commands[:3]:  # free space: only the command history moves along
-        s = loop_gain_step(g, s, x_c, 0.0, False, False)
+        s = loop_gain_step(g, s, x_c, 0.0, False, False, 20.0)
     for n, x_c in enumerate(commands):
         delayed = commands[max(0, n - 3)]
         f = k_true * (delayed - x_e) + rng.normal(0.0, 0.05)
-        s = loop_gain_step(g, s, x_c, f, True, n == 0)
+        s = loop_gain_step(g, s, x_c, f, True, n == 0, 20.0)
     assert s.stiffness_n_per_mm == pytest.approx(k_true, rel=0.03)
 
 
@@ -54,20 +61,20 @@ def test_a_still_contact_and_a_feed_teach_it_nothing_after_its_learning_window()
     g = gains(learn_ticks=10)
     s = initial_loop_gain(g)
     for n in range(50):  # in contact, f_d still: learns for 10 ticks, then holds
-        s = loop_gain_step(g, s, 0.1 + 1e-6 * n, 20.0, True, False)
+        s = loop_gain_step(g, s, 0.1 + 1e-6 * n, 20.0, True, False, 20.0)
     held = s.stiffness_n_per_mm
     for n in range(200):  # the plate falls away under a feed: x_c moves at one force
-        s = loop_gain_step(g, s, 0.1 + 1e-4 * n, 20.0, True, False)
+        s = loop_gain_step(g, s, 0.1 + 1e-4 * n, 20.0, True, False, 20.0)
     assert s.stiffness_n_per_mm == held
 
 
 def test_its_estimate_falls_no_faster_than_e_per_memory_time() -> None:
     """A screw's backlash: the command moves 1 µm and the force does not follow."""
     g = gains()
-    s = loop_gain_step(g, initial_loop_gain(g), 0.1, 2.0, True, True)
+    s = loop_gain_step(g, initial_loop_gain(g), 0.1, 2.0, True, True, 20.0)
     k0 = s.stiffness_n_per_mm
     for n in range(50):
-        s = loop_gain_step(g, s, 0.1 + 2e-5 * n, 2.0, True, True)
+        s = loop_gain_step(g, s, 0.1 + 2e-5 * n, 2.0, True, True, 20.0)
     assert s.stiffness_n_per_mm >= k0 * math.exp(-50 * T / 0.05) * (1 - 1e-9)
     assert s.stiffness_n_per_mm < k0  # it did learn that the plate is softer
 
@@ -79,7 +86,60 @@ def test_its_step_is_the_error_at_the_crossover_plus_f_d_s_feedforward() -> None
     assert scheduled_increment_mm(g, s, 0.0, 1.0) == pytest.approx(1.0 / 2000)
 
 
-@pytest.mark.parametrize("plate", ["sweep-polymer", "sweep-steel", "compliant-tool"])
+def test_the_approach_tells_a_soft_plates_stiffness_and_a_stiff_one_keeps_the_default() -> None:
+    g = gains()
+    # a Hertz plate, F = k·δ^1.5, of 16 N/mm tangent at 20 N, met at 0.05 mm/s
+    k_law = (16.0 / (1.5 * 20.0 ** (1 / 3))) ** 1.5
+    s = initial_loop_gain(g)
+    x_c, n = 0.0, 0
+    while True:
+        delayed = s.command_2_mm
+        force = k_law * max(delayed, 0.0) ** 1.5
+        if force > 1.0:  # the contact threshold f_on = 3 × touch_force_n
+            break
+        s = loop_gain_step(g, s, x_c, force, False, False, 20.0)
+        x_c, n = x_c + 0.05e-3, n + 1
+    first, floor = approach_stiffness_n_per_mm(g, s, delayed - s.touch_mm, force, 20.0)
+    assert s.touch_ticks > 1000  # the rise took seconds: it tells
+    # the first estimate above the truth (the safe side), the floor near it
+    assert 16.0 < first < 3 * 16.0 and 0.9 * 16.0 < floor < first
+    s = loop_gain_step(g, s, x_c, force, True, False, 20.0)
+    assert s.stiffness_n_per_mm == first and s.floor_n_per_mm == floor
+    # on steel the rise is a tick or two: no stiffness to tell, the configured one
+    quick = s._replace(touch_ticks=2)
+    first, floor = approach_stiffness_n_per_mm(g, quick, 0.0001, 1.0, 20.0)
+    assert (first, floor) == (g.stiffness_initial_n_per_mm, 0.0)
+
+
+def test_its_rate_is_learnt_only_while_it_feeds_in_contact_and_forgotten_at_once() -> None:
+    g = gains()._replace(rate_gain_per_tick=1.0 - math.exp(-2 * math.pi * 3 * T))
+    s = initial_loop_gain(g)._replace(stiffness_n_per_mm=2000.0)
+    rate = 0.0
+    for _ in range(100):
+        rate = scheduled_rate_mm_per_tick(g, s, rate, 1.0, True)
+    assert rate == pytest.approx(100 * g.rate_gain_per_tick * g.gain_per_tick / 2000)
+    assert scheduled_rate_mm_per_tick(g, s, rate, 1.0, False) == 0.0
+    assert scheduled_rate_mm_per_tick(gains(), s, rate, 1.0, True) == 0.0  # no corner: none
+
+
+def test_a_plate_rising_under_the_feed_leaves_no_steady_error_with_the_rate() -> None:
+    [scenario] = [s for s in suite("standard") if s.name == "ramp"]
+    [method] = [m for m in METHODS if m.name == "scheduled"]
+    f_d = scenario.config["stages"][-1]["force_desired_n"]
+    scores = run_one(scenario, method).scores
+    assert scores is not None and scores.path_mean_abs_error_n is not None
+    assert scores.path_mean_abs_error_n <= 0.01 * f_d
+    # without its second integral the loop lags the ramp by k·ḋ/ω_c
+    cfg = scenario.config
+    cfg["generator"]["scheduled"] = {"rate_bandwidth_hz": 0.0}
+    scores = run_one(scenario._replace(config=cfg), method).scores
+    assert scores is not None and scores.path_mean_abs_error_n is not None
+    assert scores.path_mean_abs_error_n > 0.02 * f_d
+
+
+@pytest.mark.parametrize(
+    "plate", ["sweep-elastomer", "sweep-polymer", "sweep-steel", "compliant-tool"]
+)
 def test_the_scheduled_loop_settles_within_0_3_s_of_contact_on_hertz_plates(plate: str) -> None:
     [scenario] = [s for s in suite("standard") if s.name == plate]
     [method] = [m for m in METHODS if m.name == "scheduled"]

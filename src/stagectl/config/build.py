@@ -96,6 +96,15 @@ def controller_params(cfg: RunConfig) -> ControllerParams:
     )
 
 
+#: the approach's rise must span this many ticks to tell a stiffness (core/scheduled.py)
+TOUCH_MIN_TICKS = 20
+#: its estimate is taken this many times over to start from (a noisy f_on/ℓ may undershoot)
+TOUCH_MARGIN = 1.5
+#: and k̂_c held above this fraction of it while it learns after contact (the RLS's
+#: transient undershoots, and on a damped plate a k̂_c near its static value rings)
+TOUCH_FLOOR = 0.75
+
+
 def scheduled_gains(cfg: RunConfig) -> ScheduledGains:
     sc, ts = cfg.generator.scheduled, period_s(cfg)
     return ScheduledGains(
@@ -107,6 +116,11 @@ def scheduled_gains(cfg: RunConfig) -> ScheduledGains:
         sc.covariance_max,
         max(1, round(sc.learn_s / ts)),
         math.exp(-ts / sc.fall_time_s),
+        1.0 - math.exp(-2.0 * math.pi * sc.rate_bandwidth_hz * ts),
+        cfg.run.contact_threshold_n / 3.0,
+        TOUCH_MIN_TICKS,
+        TOUCH_MARGIN,
+        TOUCH_FLOOR,
     )
 
 

@@ -59,9 +59,12 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RunConfig:
         first = exc.errors()[0]
         loc = tuple(p for p in first.get("loc", ()) if p not in ("function-after",))
         field, problem = _dotted(loc), _describe(dict(first))
-        named = _NAMED.match(problem) if not loc else None
-        if named:
+        named = _NAMED.match(problem)
+        if named and not loc:
             field, problem = named.groups()
+        elif named and "." not in named.group(1) and "[" not in named.group(1):
+            # a section's own rule names one of its keys: that key is the field
+            field, problem = f"{field}.{named.group(1)}", named.group(2)
         raise ConfigError(f"{source}: {field}: {problem}") from None
     try:
         controller_params(cfg)

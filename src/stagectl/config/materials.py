@@ -9,7 +9,7 @@ tangent stiffness at a load F is dF/dδ = (6·F·E*²·R)^(1/3). Hunt–Crossley
 (MatWeb / ASM for the metals and POM, the silicone's from its datasheets: a
 ~40 Shore A silicone rubber); e at 0.1 m/s is typical of Goldsmith's tables
 (*Impact*, 1960) and of the order that matters here, not a measurement.
-docs/plant.md lists them with the tangent stiffness each gives at 20 N.
+docs/bench.md lists them with the tangent stiffness each gives at 20 N.
 """
 
 from __future__ import annotations

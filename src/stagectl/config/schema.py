@@ -110,9 +110,15 @@ class ScheduledSection(Strict):
     # k̂_c falls at most by e per fall_time_s: an RLS transient undershoots, and a
     # screw's backlash fakes a soft plate over its play
     fall_time_s: Positive = 0.05
+    # the second integral's corner (0: none): a plate rising at a steady rate under the
+    # feed leaves no steady error; below the crossover, it costs the loop
+    # atan(rate/bandwidth) of phase margin
+    rate_bandwidth_hz: Annotated[float, Field(ge=0, le=100)] = 3.0
 
     @model_validator(mode="after")
     def _bounds(self) -> ScheduledSection:
+        if self.rate_bandwidth_hz > 0.5 * self.bandwidth_hz:
+            raise ValueError("rate_bandwidth_hz: must be at most half of bandwidth_hz")
         lo, hi = self.stiffness_min_n_per_mm, self.stiffness_max_n_per_mm
         if lo >= hi:
             raise ValueError("stiffness_min_n_per_mm must be below stiffness_max_n_per_mm")

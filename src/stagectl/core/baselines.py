@@ -96,6 +96,7 @@ class BaselineState(NamedTuple):
     seraji_kp_int: float  # ∫q·E dt
     seraji_kv_int: float  # ∫q·Ė dt
     phi_mm_per_s: float  # Jung's Φ
+    rate_mm_per_tick: float  # scheduled: x_r's learnt rate, its force loop's second integral
 
 
 def jung_sigma_bound(mass_n_s2_per_mm: float, damping_n_s_per_mm: float, period_s: float) -> float:
@@ -106,7 +107,7 @@ def jung_sigma_bound(mass_n_s2_per_mm: float, damping_n_s_per_mm: float, period_
 
 @jitable
 def initial_baseline(reference_mm: float) -> BaselineState:
-    return BaselineState(reference_mm, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return BaselineState(reference_mm, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @jitable
@@ -122,6 +123,7 @@ def integral_step(p: BaselineParams, s: BaselineState, force_error_n: float) -> 
         s.seraji_kp_int,
         s.seraji_kv_int,
         s.phi_mm_per_s,
+        s.rate_mm_per_tick,
     )
 
 
@@ -148,7 +150,9 @@ def seraji_step(
     kp = g.kp0_mm_per_n + g.alpha1_mm_per_n3_s * kp_int + g.alpha2_mm_per_n3 * q * e
     kv = g.kv0_mm_s_per_n + g.beta1_mm_s_per_n3 * kv_int + g.beta2_mm_s2_per_n3 * q * rate
     r = d + kp * e + kv * rate
-    new = BaselineState(s.base_mm, s.integral_mm, e, rate, d_int, kp_int, kv_int, s.phi_mm_per_s)
+    new = BaselineState(
+        s.base_mm, s.integral_mm, e, rate, d_int, kp_int, kv_int, s.phi_mm_per_s, s.rate_mm_per_tick
+    )
     return new, r
 
 
@@ -171,5 +175,6 @@ def jung_step(
         s.seraji_kp_int,
         s.seraji_kv_int,
         phi,
+        s.rate_mm_per_tick,
     )
     return new, impedance_step(j.null_filter, imp, drive_n)

@@ -83,6 +83,7 @@ from stagectl.core.scheduled import (
     initial_loop_gain,
     loop_gain_step,
     scheduled_increment_mm,
+    scheduled_rate_mm_per_tick,
 )
 from stagectl.jit import jitable, jitable_inline
 
@@ -180,9 +181,11 @@ def initial_controller(
 
 
 @jitable
-def _rebased(s: BaselineState, base_mm: float, integral_mm: float) -> BaselineState:
-    """``s`` with its reference base and integral set (field by field: numba has no
-    ``_replace``)."""
+def _rebased(
+    s: BaselineState, base_mm: float, integral_mm: float, rate_mm_per_tick: float
+) -> BaselineState:
+    """``s`` with its reference base, integral and rate set (field by field: numba has
+    no ``_replace``)."""
     return BaselineState(
         base_mm,
         integral_mm,
@@ -192,6 +195,7 @@ def _rebased(s: BaselineState, base_mm: float, integral_mm: float) -> BaselineSt
         s.seraji_kp_int,
         s.seraji_kv_int,
         s.phi_mm_per_s,
+        rate_mm_per_tick,
     )
 
 
@@ -249,7 +253,13 @@ def controller_step(
     est = estimator_step(params.adaptive, state.estimator, position_mm, force_n, in_contact)
     excited = f_d != state.force_desired_n  # a ramp or step of f_d moves x_c on purpose
     loop_gain = loop_gain_step(
-        params.scheduled, state.loop_gain, state.command_mm, force_n, in_contact, excited
+        params.scheduled,
+        state.loop_gain,
+        state.command_mm,
+        force_n,
+        in_contact,
+        excited,
+        settings.force_desired_n,
     )
 
     gen = settings.generator
@@ -282,10 +292,17 @@ def controller_step(
         base = integral_step(params.baselines, base, force_error_n)
         raw = integral_reference_mm(base)
     elif source == GENERATOR_SCHEDULED:
+        rate = scheduled_rate_mm_per_tick(
+            params.scheduled,
+            loop_gain,
+            base.rate_mm_per_tick,
+            force_error_n,
+            in_contact and settings.feeding,
+        )
         step = scheduled_increment_mm(
             params.scheduled, loop_gain, force_error_n, f_d - state.force_desired_n
         )
-        base = _rebased(base, base.base_mm, base.integral_mm + step)
+        base = _rebased(base, base.base_mm, base.integral_mm + step + rate, rate)
         raw = integral_reference_mm(base)
     elif source == GENERATOR_SERAJI:
         base, r = seraji_step(params.baselines, base, force_error_n)
@@ -307,7 +324,9 @@ def controller_step(
     if transfer or (handed_mm != 0.0 and source != SOURCE_APPROACH):
         if integrating:
             # its base takes x_r: the method continues from here with nothing to decay
-            base = _rebased(base, base.base_mm + held_mm - raw, base.integral_mm)
+            base = _rebased(
+                base, base.base_mm + held_mm - raw, base.integral_mm, base.rate_mm_per_tick
+            )
             raw = held_mm
         else:
             # fixed or adaptive x_r: the difference goes into e, for the loop to relax

@@ -162,8 +162,9 @@ def servo_substep(
     """One drive-loop period; returns the new axis state and the contact force there.
 
     ``contact_n`` is the contact force at the tool now: the previous substep's
-    result within a control period (the plate does not change inside one), so
-    each substep computes the contact once.
+    result (the plate moves from one substep to the next by a substep's share of a
+    period, so its previous height stands for now), so each substep computes the
+    contact once.
     """
     cmd = limited_command(p, axis.command_mm, goal_mm)
     x = axis.position_mm

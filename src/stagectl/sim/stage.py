@@ -26,6 +26,7 @@ import numpy as np
 
 from stagectl.jit import jitable, jitable_inline
 from stagectl.sim.environment import (
+    NO_SURFACE_MM,
     Environment,
     environment_at,
     hunt_crossley_n,
@@ -145,8 +146,18 @@ def stage_step(
     substep = st.substep
     size = ring.shape[0]
     slot = substep % size  # then counted along: one division a period, not one a substep
-    # the plate of this period, where the tool is
-    force = hunt_crossley_n(env, stiffness, location, z.tool_mm, z.tool_velocity_mm_per_s)
+    # The plate moves under the tool continuously: its height goes from the last
+    # period's to this one's over the drive's substeps. Held for a whole period, a feed
+    # over a rough plate would strike the tool a step each tick, and a stiff contact's
+    # resonance above the control rate rings at every step: a force proportional to the
+    # height's rate that no plate makes (5 N/µm at 100 Hz on steel under a 0.3 kg tool,
+    # against the 1.3 N/µm of its springs in series). Off the plate (or onto it) the
+    # surface is there or not: no height in between.
+    start_location = st.location_mm
+    if max(start_location, location) >= NO_SURFACE_MM:  # either is off the plate
+        start_location = location
+    rise = location - start_location
+    force = hunt_crossley_n(env, stiffness, start_location, z.tool_mm, z.tool_velocity_mm_per_s)
     if p.servo.tool_stiffness_n_per_mm == 0.0:
         z = AxisState(
             z.position_mm,
@@ -163,7 +174,8 @@ def stage_step(
     mu = env.friction_coefficient
     for j in range(n):
         goal = start + (target_mm - start) * (j + 1) / n
-        z, force = servo_substep(p.servo, z, goal, env, stiffness, location, force)
+        here = start_location + rise * (j + 1) / n
+        z, force = servo_substep(p.servo, z, goal, env, stiffness, here, force)
         if p.feed.dynamic:
             ref_j = st.feed_reference_mm + (reference - st.feed_reference_mm) * (j + 1) / n
             feed, v_feed = _feed_substep(p.feed, feed, v_feed, ref_j, v_ref, mu * force, dt)
