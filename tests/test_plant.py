@@ -255,6 +255,20 @@ def test_backlash_loses_motion_on_a_reversal() -> None:
     assert rig.state.z.carriage_mm == pytest.approx(0.17 + 0.01)
 
 
+def test_a_carriage_pressed_by_the_plate_follows_the_nut_back_at_once() -> None:
+    """Loaded, the carriage rides on the nut's pushing flank: no gap to cross."""
+    rig, _ = _rig(
+        servo={"ideal": True, "backlash_mm": 0.02},
+        environment={"stiffness_n_per_mm": 1000.0, "location_mm": 0.15},
+    )
+    rig.step(0.2, 0.0, 20)  # down from 0.103 into the plate
+    assert rig.state.z.carriage_mm == pytest.approx(0.2 - 0.01)
+    pressed = rig.state.contact_force_n
+    rig.step(0.19, 0.0, 20)  # back up 10 µm: the plate pushes the carriage after the nut
+    assert rig.state.z.carriage_mm == pytest.approx(0.19 - 0.01)
+    assert rig.state.contact_force_n == pytest.approx(pressed - 1000.0 * 0.01, rel=1e-6)
+
+
 def test_a_slow_feed_over_stribeck_friction_sticks_and_slips() -> None:
     feed = {
         "model": "dynamic",

@@ -40,6 +40,8 @@ def gains(learn_ticks: int = 500) -> ScheduledGains:
         20,
         1.5,
         0.75,
+        0.02,
+        300,
     )
 
 
@@ -135,6 +137,50 @@ def test_a_plate_rising_under_the_feed_leaves_no_steady_error_with_the_rate() ->
     scores = run_one(scenario._replace(config=cfg), method).scores
     assert scores is not None and scores.path_mean_abs_error_n is not None
     assert scores.path_mean_abs_error_n > 0.02 * f_d
+
+
+def test_settled_it_learns_nothing_from_a_hover_the_force_does_not_follow() -> None:
+    g = gains()
+    s = loop_gain_step(g, initial_loop_gain(g), 0.1, 2.0, True, True, 20.0)
+    for n in range(1, 200):  # pressed to f_d, the estimate learnt on the way
+        s = loop_gain_step(g, s, 0.1 + 2e-5 * n, 2.0 + 0.0899 * n, True, True, 20.0)
+    for _ in range(g.settle_ticks + 1):  # inside the band: settled
+        s = loop_gain_step(g, s, s.command_1_mm, 20.0, True, False, 20.0)
+    assert s.quiet_ticks > g.learn_ticks  # it has stopped learning
+    learnt = s.stiffness_n_per_mm
+    for _ in range(300):  # the command hovers through a play, the force stuck
+        s = loop_gain_step(g, s, s.command_1_mm - 1e-6, 20.0, True, False, 20.0)
+    assert s.stiffness_n_per_mm == learnt
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"generator": {"scheduled": {"bandwidth_hz": 34.0}}},
+        {"servo": {"backlash_mm": 0.002}},
+        {"servo": {"backlash_mm": 0.02}},
+    ],
+    ids=["34 Hz", "2 um of play", "20 um of play"],
+)
+def test_a_screw_that_sticks_and_plays_does_not_make_it_hammer_the_plate(
+    change: dict[str, Any],
+) -> None:
+    # learning on through the hover after contact, k̂_c fell through the stick band
+    # until the loop struck the plate at 9·f_d, and at 34 Hz with the standard play
+    [scenario] = [s for s in suite("standard") if s.name == "stick-slip"]
+    for section, values in change.items():
+        scenario.config.setdefault(section, {}).update(
+            {
+                k: ({**scenario.config[section].get(k, {}), **v} if isinstance(v, dict) else v)
+                for k, v in values.items()
+            }
+        )
+    [method] = [m for m in METHODS if m.name == "scheduled"]
+    scores = run_one(scenario, method).scores
+    f_d = scenario.config["stages"][-1]["force_desired_n"]
+    assert scores is not None and scores.contact_max_n is not None
+    assert scores.contact_max_n <= 1.2 * f_d and scores.contact_losses == 0
+    assert scores.path_std_error_n is not None and scores.path_std_error_n <= 0.02 * f_d
 
 
 @pytest.mark.parametrize(

@@ -103,6 +103,12 @@ TOUCH_MARGIN = 1.5
 #: and k̂_c held above this fraction of it while it learns after contact (the RLS's
 #: transient undershoots, and on a damped plate a k̂_c near its static value rings)
 TOUCH_FLOOR = 0.75
+#: f within ±2 % of f_d (the settling band) for 0.3 s: the loop is settled and its
+#: estimate stops learning until f_d moves (a hover teaches only a screw's play and
+#: stiction; 0.1 s was too short for the RLS on steel, whose drift observer then
+#: left 0.24 N on a 10-minute hold, against 0.04 N)
+SETTLED_BAND = 0.02
+SETTLED_S = 0.3
 
 
 def scheduled_gains(cfg: RunConfig) -> ScheduledGains:
@@ -121,6 +127,8 @@ def scheduled_gains(cfg: RunConfig) -> ScheduledGains:
         TOUCH_MIN_TICKS,
         TOUCH_MARGIN,
         TOUCH_FLOOR,
+        SETTLED_BAND,
+        max(1, round(SETTLED_S / ts)),
     )
 
 

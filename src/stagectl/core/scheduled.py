@@ -77,6 +77,8 @@ class ScheduledGains(NamedTuple):
     touch_min_ticks: int  # a rise over fewer ticks tells no stiffness
     touch_margin: float  # the first estimate: the approach's times this (overestimate)
     touch_floor: float  # and k̂_c stays above the approach's times this while it learns
+    settle_band: float  # |f − f_d| within this fraction of f_d is settled
+    settle_ticks: int  # settled this long, it stops learning until f_d moves again
 
 
 class LoopGainState(NamedTuple):
@@ -96,20 +98,27 @@ class LoopGainState(NamedTuple):
     touch_mm: float  # before contact: x_c three ticks back when the force last lay below f_on/3
     touch_ticks: int  # ticks since then
     floor_n_per_mm: float  # in the learning after first contact, k̂_c stays above this
+    settled_ticks: int  # ticks in a row with f within the settling band of f_d
 
 
 def initial_loop_gain(gains: ScheduledGains) -> LoopGainState:
     k = gains.stiffness_initial_n_per_mm
     return LoopGainState(
-        k, k * LENGTH_UNIT_MM, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, math.nan, 0, 0.0
+        k, k * LENGTH_UNIT_MM, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, math.nan, 0, 0.0, 0
     )
 
 
 @jitable
 def _moved_on(
-    s: LoopGainState, command_mm: float, quiet_ticks: int, touch_mm: float, touch_ticks: int
+    s: LoopGainState,
+    command_mm: float,
+    quiet_ticks: int,
+    touch_mm: float,
+    touch_ticks: int,
+    settled_ticks: int = -1,
 ) -> LoopGainState:
-    """``s`` with the command history one tick on and nothing learnt."""
+    """``s`` with the command history one tick on and nothing learnt (``settled_ticks``
+    its own unless given)."""
     return LoopGainState(
         s.stiffness_n_per_mm,
         s.theta_k,
@@ -125,6 +134,7 @@ def _moved_on(
         touch_mm,
         touch_ticks,
         s.floor_n_per_mm,
+        s.settled_ticks if settled_ticks < 0 else settled_ticks,
     )
 
 
@@ -188,9 +198,18 @@ def loop_gain_step(
             s.touch_mm,
             s.touch_ticks,
             floor,
+            0,
         )
+    # Settled, the loop has nothing left to teach: its command hovers by noise, and
+    # where a screw has play or sticks the force does not follow a hover at all,
+    # which a regression reads as a plate of no stiffness. Learning on, k̂_c fell
+    # through 2 µm of backlash until the loop hammered the plate at 9·f_d.
+    inside = abs(force_n - force_desired_n) <= gains.settle_band * force_desired_n
+    settled = s.settled_ticks + 1 if inside and not excited else 0
+    if settled >= gains.settle_ticks:
+        quiet = max(quiet, gains.learn_ticks + 1)
     if quiet > gains.learn_ticks:
-        return _moved_on(s, command_mm, quiet, s.touch_mm, s.touch_ticks)
+        return _moved_on(s, command_mm, quiet, s.touch_mm, s.touch_ticks, settled)
     phi1 = (delayed - s.anchor_mm) / LENGTH_UNIT_MM
     phi2 = -1.0
     err = force_n - (s.theta_k * phi1 + s.theta_c * phi2)
@@ -208,13 +227,12 @@ def loop_gain_step(
         lam = gains.forgetting
         p11, p12, p22 = p11 / lam, p12 / lam, p22 / lam
     if not (math.isfinite(tk) and math.isfinite(tc) and math.isfinite(p11 + p12 + p22)):
-        return _moved_on(s, command_mm, quiet, s.touch_mm, s.touch_ticks)
+        return _moved_on(s, command_mm, quiet, s.touch_mm, s.touch_ticks, settled)
     k = min(max(tk / LENGTH_UNIT_MM, gains.stiffness_min_n_per_mm), gains.stiffness_max_n_per_mm)
     # Down is the unsafe direction (the loop's gain grows as k̂_c falls) and what a
     # screw's backlash or a stick fakes: the command moves, the force does not yet.
     k = max(k, s.stiffness_n_per_mm * gains.fall_per_tick)
-    if quiet <= gains.learn_ticks:
-        k = max(k, s.floor_n_per_mm)
+    k = max(k, s.floor_n_per_mm)
     return LoopGainState(
         k,
         tk,
@@ -230,6 +248,7 @@ def loop_gain_step(
         s.touch_mm,
         s.touch_ticks,
         s.floor_n_per_mm,
+        settled,
     )
 
 

@@ -15,8 +15,11 @@ optionally what a real screw axis adds:
   force on it is below the static friction F_s. LuGre's bristles would add a
   stiff state that needs a far shorter step for the same physics here.
 * Backlash in the screw: the carriage follows the nut within a play of b (a
-  play operator: on a reversal the nut travels b before the carriage moves).
-  The encoder is on the motor, so the controller reads the nut's position.
+  play operator: on a reversal the nut travels b before the carriage moves)
+  while nothing loads it; pressed by the plate it rides on the nut's pushing
+  flank, b/2 behind it, so the play is felt where the load reverses (a contact
+  made or lost), as on a Z axis that presses. The encoder is on the motor, so
+  the controller reads the nut's position.
 * A compliant sensor and tool: a second mass m_t on a spring k_s and damper c_s
   below the carriage. The contact force acts on the tool's tip; the carriage
   feels the spring; the force sensor reads its spring's force, k_s·(x_c − x_t),
@@ -193,7 +196,16 @@ def servo_substep(
             # out of the loop (it was a tenth of a tick on the critical path)
             v = v + (drive - load - p.friction_n_s_per_mm * v) * (p.dt_s / p.mass_n_s2_per_mm)
         x = x + p.dt_s * v
-    carriage = x if p.backlash_mm == 0.0 else play(axis.carriage_mm, x, p.backlash_mm)
+    carriage = x
+    if p.backlash_mm != 0.0:
+        carriage = play(axis.carriage_mm, x, p.backlash_mm)
+        if load > 0.0:
+            # Pressed by the plate (or the tool's spring) the carriage rides on the
+            # flank that pushes it: a nut turning back lets it follow at once. Only
+            # an unloaded carriage waits in the gap (off the plate, or on a reversal
+            # of the load); kept waiting under load, the loop would integrate the
+            # nut through the whole play with the force stuck and strike the plate.
+            carriage = x - 0.5 * p.backlash_mm
     if not compliant:
         # the tool is the carriage: the contact's rate is the carriage's (α needs it)
         rate = (carriage - axis.carriage_mm) / p.dt_s
