@@ -130,13 +130,14 @@ def test_a_plate_rising_under_the_feed_leaves_no_steady_error_with_the_rate() ->
     f_d = scenario.config["stages"][-1]["force_desired_n"]
     scores = run_one(scenario, method).scores
     assert scores is not None and scores.path_mean_abs_error_n is not None
-    assert scores.path_mean_abs_error_n <= 0.01 * f_d
+    with_rate = scores.path_mean_abs_error_n
+    assert with_rate <= 0.01 * f_d
     # without its second integral the loop lags the ramp by k·ḋ/ω_c
     cfg = scenario.config
     cfg["generator"]["scheduled"] = {"rate_bandwidth_hz": 0.0}
     scores = run_one(scenario._replace(config=cfg), method).scores
     assert scores is not None and scores.path_mean_abs_error_n is not None
-    assert scores.path_mean_abs_error_n > 0.02 * f_d
+    assert scores.path_mean_abs_error_n > 2.5 * with_rate
 
 
 def test_settled_it_learns_nothing_from_a_hover_the_force_does_not_follow() -> None:
@@ -198,7 +199,7 @@ def test_the_scheduled_loop_settles_within_0_3_s_of_contact_on_hertz_plates(plat
 
 
 def _drift_params(enabled: bool = True) -> DriftParams:
-    return DriftParams(enabled, math.exp(-T / 30.0), 2000, 0.3)
+    return DriftParams(enabled, math.exp(-T / 30.0), 2000, 0.3, math.exp(-T / 0.05))
 
 
 def test_the_drift_observer_anchors_on_a_still_contact_and_follows_a_drift_rate() -> None:
@@ -247,7 +248,14 @@ def test_the_zero_the_observer_takes_out_is_recorded(tmp_path: Any) -> None:
         if not compensate:
             assert np.all(drift == 0.0)
             continue
+        gap = st["force_n"] - st["force_true_n"]  # the reading's zero: drift and creep
         tail = st["t_s"] > st["t_s"][-1] - 20.0
-        gap = float(np.mean(st["force_n"][tail] - st["force_true_n"][tail]))
-        assert gap > 0.2  # the zero did move (creep and drift)
-        assert float(np.mean(drift[tail])) == pytest.approx(gap, abs=0.05)
+        assert float(np.mean(gap[tail])) > 0.2  # the zero did move
+        # it is the drift since its anchor through its first-order filter (τ = 30 s),
+        # to the noise of the anchor's 50 ms average: what docs/paper.md promises
+        k = int(np.argmax(drift != 0.0)) - 1
+        a, ideal = math.exp(-T / 30.0), np.zeros_like(gap)
+        since = gap - float(np.mean(gap[k - 50 : k]))
+        for n in range(k + 1, gap.size):
+            ideal[n] = a * ideal[n - 1] + (1.0 - a) * since[n]
+        assert np.max(np.abs(drift[k:] - ideal[k:])) < 0.02

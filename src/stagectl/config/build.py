@@ -92,6 +92,7 @@ def controller_params(cfg: RunConfig) -> ControllerParams:
             math.exp(-ts / cfg.drift.time_constant_s),
             max(1, round(cfg.drift.settle_s / ts)),
             cfg.drift.jump_n,
+            math.exp(-ts / DRIFT_AVERAGING_S),
         ),
     )
 
@@ -109,6 +110,9 @@ TOUCH_FLOOR = 0.75
 #: left 0.24 N on a 10-minute hold, against 0.04 N)
 SETTLED_BAND = 0.02
 SETTLED_S = 0.3
+#: the drift observer compares the force and the command averaged this long
+#: (core/drift.py): a sample's noise would stay in its anchor
+DRIFT_AVERAGING_S = 0.05
 
 
 def scheduled_gains(cfg: RunConfig) -> ScheduledGains:

@@ -97,8 +97,8 @@ class ScheduledSection(Strict):
     """Stiffness-scheduled integral force control (core/scheduled.py)."""
 
     # the force loop's crossover; its phase margin is 90° − ω_c·τ with τ the loop's
-    # delay (about 3 ms at 1 kHz: 58° at 30 Hz)
-    bandwidth_hz: Annotated[float, Field(gt=0, le=100)] = 30.0
+    # delay (about 3 ms at 1 kHz: 47° at 40 Hz, less the second integral's 4°)
+    bandwidth_hz: Annotated[float, Field(gt=0, le=100)] = 40.0
     # overestimate first: a k̂_c too high only slows the loop until it has learnt
     stiffness_initial_n_per_mm: Positive = 20000.0
     stiffness_min_n_per_mm: Positive = 1.0

@@ -39,6 +39,7 @@ class DriftParams(NamedTuple):
     smoothing: float  # α = exp(−T/τ)
     settle_ticks: int  # still this long before it anchors
     jump_n: float  # a change of the contact faster than drift: it re-anchors there
+    averaging: float  # β = exp(−T/τ_avg): the force and command it compares, averaged
 
 
 class DriftState(NamedTuple):
@@ -47,10 +48,12 @@ class DriftState(NamedTuple):
     anchor_force_n: float  # f_0 (the compensated force at the anchor)
     anchor_command_mm: float  # x_0
     still_ticks: int
+    force_n: float  # the measured force, averaged over the still contact
+    command_mm: float  # the command it answers, averaged alike
 
 
 def initial_drift() -> DriftState:
-    return DriftState(0.0, False, 0.0, 0.0, 0)
+    return DriftState(0.0, False, 0.0, 0.0, 0, 0.0, 0.0)
 
 
 @jitable
@@ -63,21 +66,33 @@ def drift_step(
     still: bool,
 ) -> DriftState:
     """One sample: ``force_n`` measured, ``command_mm`` the command it answers
-    (three ticks back), ``stiffness_n_per_mm`` the loop's k̂_c."""
+    (three ticks back), ``stiffness_n_per_mm`` the loop's k̂_c.
+
+    It compares the force and the command averaged over ``averaging`` (50 ms), not
+    single samples: an anchor taken on one sample carries that sample's noise into
+    f_0 for as long as it holds (σ 0.05 N here), and a jump is by construction an
+    outlier, so a re-anchor on the sample that tripped it took the outlier for the
+    contact (at a 40 Hz crossover the 10-minute hold ended 0.3 N off)."""
     if not p.enabled:
         return s
     if not still:
-        return DriftState(s.offset_n, False, 0.0, 0.0, 0)
+        return DriftState(s.offset_n, False, 0.0, 0.0, 0, 0.0, 0.0)
     ticks = s.still_ticks + 1
+    if ticks == 1:
+        f_avg, x_avg = force_n, command_mm
+    else:
+        b = p.averaging
+        f_avg = b * s.force_n + (1.0 - b) * force_n
+        x_avg = b * s.command_mm + (1.0 - b) * command_mm
     if not s.anchored:
         if ticks < p.settle_ticks:
-            return DriftState(s.offset_n, False, 0.0, 0.0, ticks)
-        return DriftState(s.offset_n, True, force_n - s.offset_n, command_mm, ticks)
-    implied_n = s.anchor_force_n + stiffness_n_per_mm * (command_mm - s.anchor_command_mm)
-    seen = force_n - implied_n
+            return DriftState(s.offset_n, False, 0.0, 0.0, ticks, f_avg, x_avg)
+        return DriftState(s.offset_n, True, f_avg - s.offset_n, x_avg, ticks, f_avg, x_avg)
+    implied_n = s.anchor_force_n + stiffness_n_per_mm * (x_avg - s.anchor_command_mm)
+    seen = f_avg - implied_n
     if abs(seen - s.offset_n) > p.jump_n:
         # faster than any drift: the contact changed (a stiffer spot, the plate moved),
         # and what the command implies holds from here
-        return DriftState(s.offset_n, True, force_n - s.offset_n, command_mm, ticks)
+        return DriftState(s.offset_n, True, f_avg - s.offset_n, x_avg, ticks, f_avg, x_avg)
     offset = p.smoothing * s.offset_n + (1.0 - p.smoothing) * seen
-    return DriftState(offset, True, s.anchor_force_n, s.anchor_command_mm, ticks)
+    return DriftState(offset, True, s.anchor_force_n, s.anchor_command_mm, ticks, f_avg, x_avg)

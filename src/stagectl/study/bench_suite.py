@@ -147,7 +147,7 @@ ROUGHNESS = {
 #: 356 Hz free). Force-controlled finishing puts compliance between the axis and the
 #: plate because a stiff one cannot follow a plate: on steel under a rigid tool 1 µm
 #: of height is 8.6 N (the plate's 20 kN/mm in series with the servo's 15 kN/mm),
-#: and a loop whose delay bounds its crossover near 30 Hz leaves most of a 10–100 Hz
+#: and a loop whose delay bounds its crossover near 40 Hz leaves most of a 10–100 Hz
 #: disturbance. The ``rigid`` suite runs the same feeds with a rigid tool, to show it.
 FINISHING_TOOL = {"mass_kg": 0.3, "stiffness_n_per_mm": 1500.0, "damping_n_s_per_mm": 0.05}
 
