@@ -46,6 +46,10 @@ def demo(seconds_per_stage: float = 2.0, **sections: dict[str, Any]) -> dict[str
 
     text = resources.files("stagectl.defaults").joinpath("sim.toml").read_text()
     data = short(tomllib.loads(text), seconds_per_stage)
+    # The tests' daemons run unpinned unless a test is about pinning (test_cpus): with a
+    # worker per core, two workers' pinned loops would hold every CPU, and the next
+    # daemon must then refuse to start, as a user's third one does.
+    data["daemon"]["cpu"] = "none"
     for name, values in sections.items():
         target = data.setdefault(name, {})
         target.update(copy.deepcopy(values))

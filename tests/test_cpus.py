@@ -15,7 +15,7 @@ import pytest
 from conftest import write_toml
 from daemon_process import Daemon
 from stage_support import live_demo
-from stagectl.config import parse_config
+from stagectl.config import ConfigError, parse_config
 from stagectl.daemon import cpus
 from stagectl.daemon.resources import ResourceBusy, claim
 
@@ -77,10 +77,16 @@ def test_a_daemon_takes_another_cpu_than_a_pinned_real_time_loop(tmp_path: Path)
             with pytest.raises(ResourceBusy) as refused:
                 claim(_cfg(tmp_path))
             text = str(refused.value)
-            assert "every CPU" in text and "daemon.cpu = null" in text and "\n" not in text
+            assert "every CPU" in text and 'daemon.cpu = "none"' in text and "\n" not in text
         finally:
             for ctx in others:
                 ctx.__exit__(None, None, None)
+
+
+def test_none_is_the_word_for_unpinned_and_nonsense_is_refused(tmp_path: Path) -> None:
+    assert _cfg(tmp_path, cpu="none").daemon.cpu is None  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"daemon\.cpu"):
+        _cfg(tmp_path, cpu="nope")  # type: ignore[arg-type]
 
 
 def test_what_ran_on_the_loops_cpu_is_named() -> None:
@@ -100,6 +106,7 @@ def test_a_second_daemon_leaves_the_first_its_cpu(tmp_path: Path) -> None:
         folder.mkdir()
         data = live_demo(folder / "runs", 20.0, autostart=True)
         data["safety"]["overrun_streak_max"] = 100  # the embedded default's
+        data["daemon"]["cpu"] = -1  # pinned, as the embedded default is
         cfg = write_toml(folder / "serve.toml", data)
         env = {**os.environ, "STAGECTL_LOCK_DIR": str(folder / "locks")}
         runs.append(Daemon(folder, "--config", str(cfg), env=env))
@@ -113,7 +120,7 @@ def test_a_second_daemon_leaves_the_first_its_cpu(tmp_path: Path) -> None:
     else:
         assert second.proc.wait(30) == 1
         [line] = [x for x in second.output().splitlines() if x.strip()]
-        assert "daemon.cpu = null" in line and "stagectl-loop" in line
+        assert 'daemon.cpu = "none"' in line and "stagectl-loop" in line
     # six seconds of the first's own run beside the second
     beside_s = float(first.until_run_time(0.0)["telemetry"]["t_s"])
     first.until_run_time(beside_s + 6.0)

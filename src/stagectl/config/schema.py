@@ -5,7 +5,7 @@ from __future__ import annotations
 from itertools import pairwise
 from typing import Annotated, Literal, get_args
 
-from pydantic import Field, model_validator
+from pydantic import BeforeValidator, Field, model_validator
 
 from stagectl.config.can_schema import CanSection
 from stagectl.config.strict import (
@@ -469,11 +469,17 @@ class MotionSection(Strict):
     timeout_margin_s: Annotated[float, Field(gt=0, le=600)] = 2.0
 
 
+def _none_word(value: object) -> object:
+    return None if value == "none" else value
+
+
 class DaemonSection(Strict):
     runs_dir: str = "runs"
     autostart: bool = False  # start the recipe at once (only allowed on the simulator)
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 50  # SCHED_FIFO; 0 = do not ask
-    cpu: int | None = -1  # pin the control process: a core index, -1 = the last, None = no
+    # pin the control process: a core index, -1 = the last free one, "none" = unpinned
+    # (TOML has no null)
+    cpu: Annotated[int | None, BeforeValidator(_none_word)] = -1
     flush_interval_s: Annotated[float, Field(gt=0, le=0.25)] = 0.1
     # SIGINT/SIGTERM: the retract gets this long, then the stage stops where it is
     stop_timeout_s: Annotated[float, Field(ge=1, le=30)] = 6.0

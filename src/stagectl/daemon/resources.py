@@ -159,7 +159,7 @@ def _no_cpu(wanted: int, allowed: list[int], holders: dict[int, list[cpus.Task]]
     return (
         "every CPU this daemon may use already runs a real-time loop pinned to it ("
         + "; ".join(who(c) for c in allowed)
-        + "): two loops on one CPU miss their deadlines; stop one, or set daemon.cpu = null"
+        + '): two loops on one CPU miss their deadlines; stop one, or set daemon.cpu = "none"'
         " to run unpinned"
     )
 
