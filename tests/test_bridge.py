@@ -89,9 +89,12 @@ def test_the_runtime_gives_the_cpu_back_when_it_stops(tmp_path: Path) -> None:
     """
     before = os.sched_getaffinity(0)
     data = live_demo(tmp_path / "runs", 1.0, autostart=False)
+    # pinned by number: -1 would take the last free CPU, and another worker's loop may
+    # hold it (then the runtime runs unpinned, which is right, but not this test)
+    data["daemon"]["cpu"] = 0
     with DaemonRuntime(parse_config(data), lambda _m: None):
         during = os.sched_getaffinity(0)
-    assert during < before or len(before) == 1  # this machine pins the loop (2 cores)
+    assert during == before - {sorted(before)[0]} or len(before) == 1
     assert os.sched_getaffinity(0) == before
 
 
