@@ -53,11 +53,23 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     fixtures (a Chromium, a daemon) are made once. The modules marked emulated_rig share
     one worker: each runs a real-time loop and a Python emulator beside it (SCHED_FIFO
     where allowed), and two such pairs on two cores would leave the emulators no core
-    of their own, while these tests judge the emulated drives' timing."""
+    of their own, while these tests judge the emulated drives' timing. The modules that
+    drive a Chromium share one too: two browsers, each beside its daemon, on two cores
+    made a page's controls take longer than their 60 s deadline."""
     for item in items:
-        rig = item.get_closest_marker("emulated_rig") is not None
-        group = "emulated-rig" if rig else item.nodeid.split("::", 1)[0]
+        if item.get_closest_marker("emulated_rig") is not None:
+            group = "emulated-rig"
+        elif "chromium" in getattr(item, "fixturenames", ()) or _launches_chromium(item):
+            group = "chromium"
+        else:
+            group = item.nodeid.split("::", 1)[0]
         item.add_marker(pytest.mark.xdist_group(group))
+
+
+def _launches_chromium(item: pytest.Item) -> bool:
+    """A module that starts its own Chromium (browser_support.launch_chromium)."""
+    module = getattr(item, "module", None)
+    return module is not None and "launch_chromium" in vars(module)
 
 
 def config_dict(name: str) -> dict[str, Any]:
