@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from conftest import with_value
 from stagectl.core.drift import DriftParams, drift_step, initial_drift
 from stagectl.core.scheduled import (
     ScheduledGains,
@@ -16,6 +17,7 @@ from stagectl.core.scheduled import (
     initial_loop_gain,
     loop_gain_step,
     scheduled_increment_mm,
+    scheduled_integral_mm,
     scheduled_rate_mm_per_tick,
 )
 from stagectl.study.bench import run_one, with_method
@@ -116,12 +118,12 @@ def test_the_approach_tells_a_soft_plates_stiffness_and_a_stiff_one_keeps_the_de
 def test_its_rate_is_learnt_only_while_it_feeds_in_contact_and_forgotten_at_once() -> None:
     g = gains()._replace(rate_gain_per_tick=1.0 - math.exp(-2 * math.pi * 3 * T))
     s = initial_loop_gain(g)._replace(stiffness_n_per_mm=2000.0)
-    rate = 0.0
+    rate, move = 0.0, scheduled_integral_mm(g, s, 1.0)
     for _ in range(100):
-        rate = scheduled_rate_mm_per_tick(g, s, rate, 1.0, True)
+        rate = scheduled_rate_mm_per_tick(g, rate, move, True)
     assert rate == pytest.approx(100 * g.rate_gain_per_tick * g.gain_per_tick / 2000)
-    assert scheduled_rate_mm_per_tick(g, s, rate, 1.0, False) == 0.0
-    assert scheduled_rate_mm_per_tick(gains(), s, rate, 1.0, True) == 0.0  # no corner: none
+    assert scheduled_rate_mm_per_tick(g, rate, move, False) == 0.0
+    assert scheduled_rate_mm_per_tick(gains(), rate, move, True) == 0.0  # no corner: none
 
 
 def test_a_plate_rising_under_the_feed_leaves_no_steady_error_with_the_rate() -> None:
@@ -155,27 +157,21 @@ def test_settled_it_learns_nothing_from_a_hover_the_force_does_not_follow() -> N
 
 
 @pytest.mark.parametrize(
-    "change",
+    ("path", "value"),
     [
-        {"generator": {"scheduled": {"bandwidth_hz": 34.0}}},
-        {"servo": {"backlash_mm": 0.002}},
-        {"servo": {"backlash_mm": 0.02}},
+        ("generator.scheduled.bandwidth_hz", 34.0),
+        ("servo.backlash_mm", 0.002),
+        ("servo.backlash_mm", 0.02),
     ],
     ids=["34 Hz", "2 um of play", "20 um of play"],
 )
 def test_a_screw_that_sticks_and_plays_does_not_make_it_hammer_the_plate(
-    change: dict[str, Any],
+    path: str, value: float
 ) -> None:
     # learning on through the hover after contact, k̂_c fell through the stick band
     # until the loop struck the plate at 9·f_d, and at 34 Hz with the standard play
     [scenario] = [s for s in suite("standard") if s.name == "stick-slip"]
-    for section, values in change.items():
-        scenario.config.setdefault(section, {}).update(
-            {
-                k: ({**scenario.config[section].get(k, {}), **v} if isinstance(v, dict) else v)
-                for k, v in values.items()
-            }
-        )
+    scenario = scenario._replace(config=with_value(scenario.config, path, value))
     [method] = [m for m in METHODS if m.name == "scheduled"]
     scores = run_one(scenario, method).scores
     f_d = scenario.config["stages"][-1]["force_desired_n"]

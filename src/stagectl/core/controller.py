@@ -83,6 +83,7 @@ from stagectl.core.scheduled import (
     initial_loop_gain,
     loop_gain_step,
     scheduled_increment_mm,
+    scheduled_integral_mm,
     scheduled_rate_mm_per_tick,
 )
 from stagectl.jit import jitable, jitable_inline
@@ -294,9 +295,8 @@ def controller_step(
     elif source == GENERATOR_SCHEDULED:
         rate = scheduled_rate_mm_per_tick(
             params.scheduled,
-            loop_gain,
             base.rate_mm_per_tick,
-            force_error_n,
+            scheduled_integral_mm(params.scheduled, loop_gain, force_error_n),
             in_contact and settings.feeding,
         )
         step = scheduled_increment_mm(

@@ -253,6 +253,12 @@ def loop_gain_step(
 
 
 @jitable
+def scheduled_integral_mm(gains: ScheduledGains, est: LoopGainState, force_error_n: float) -> float:
+    """The integral's move this tick: Δf at the set crossover, g·Δf/k̂_c."""
+    return gains.gain_per_tick * force_error_n / est.stiffness_n_per_mm
+
+
+@jitable
 def scheduled_increment_mm(
     gains: ScheduledGains,
     est: LoopGainState,
@@ -260,18 +266,16 @@ def scheduled_increment_mm(
     force_desired_step_n: float,
 ) -> float:
     """x_r's move this tick: the integral of Δf at the set crossover, and f_d's step."""
-    return (gains.gain_per_tick * force_error_n + force_desired_step_n) / est.stiffness_n_per_mm
+    feedforward = force_desired_step_n / est.stiffness_n_per_mm
+    return scheduled_integral_mm(gains, est, force_error_n) + feedforward
 
 
 @jitable
 def scheduled_rate_mm_per_tick(
-    gains: ScheduledGains,
-    est: LoopGainState,
-    rate_mm_per_tick: float,
-    force_error_n: float,
-    learning: bool,
+    gains: ScheduledGains, rate_mm_per_tick: float, integral_mm: float, learning: bool
 ) -> float:
-    """x_r's learnt rate: the integral of the integral's own move, so that a plate
+    """x_r's learnt rate: the integral of the integral's own move (``integral_mm``,
+    scheduled_integral_mm), so that a plate
     that rises or falls at a steady rate under the feed leaves no steady error.
 
     ``learning`` is a feed in contact: only a moving plate has a rate to learn,
@@ -281,5 +285,4 @@ def scheduled_rate_mm_per_tick(
     rang at 5 N rms in the stick-slip scenario."""
     if not learning or gains.rate_gain_per_tick == 0.0:
         return 0.0
-    move = gains.gain_per_tick * force_error_n / est.stiffness_n_per_mm
-    return rate_mm_per_tick + gains.rate_gain_per_tick * move
+    return rate_mm_per_tick + gains.rate_gain_per_tick * integral_mm

@@ -197,15 +197,15 @@ def servo_substep(
             v = v + (drive - load - p.friction_n_s_per_mm * v) * (p.dt_s / p.mass_n_s2_per_mm)
         x = x + p.dt_s * v
     carriage = x
-    if p.backlash_mm != 0.0:
+    if p.backlash_mm != 0.0 and load > 0.0:
+        # Pressed by the plate (or the tool's spring) the carriage rides on the flank
+        # that pushes it: a nut turning back lets it follow at once. Only an unloaded
+        # carriage waits in the gap (off the plate, or on a reversal of the load);
+        # kept waiting under load, the loop would integrate the nut through the
+        # whole play with the force stuck and strike the plate.
+        carriage = x - 0.5 * p.backlash_mm
+    elif p.backlash_mm != 0.0:
         carriage = play(axis.carriage_mm, x, p.backlash_mm)
-        if load > 0.0:
-            # Pressed by the plate (or the tool's spring) the carriage rides on the
-            # flank that pushes it: a nut turning back lets it follow at once. Only
-            # an unloaded carriage waits in the gap (off the plate, or on a reversal
-            # of the load); kept waiting under load, the loop would integrate the
-            # nut through the whole play with the force stuck and strike the plate.
-            carriage = x - 0.5 * p.backlash_mm
     if not compliant:
         # the tool is the carriage: the contact's rate is the carriage's (α needs it)
         rate = (carriage - axis.carriage_mm) / p.dt_s

@@ -150,9 +150,8 @@ class EmulatedDrive(EmulatedNode):
     @property
     def quick_stop_option(self) -> int:
         """0x605A as stored; the EDS's default until the master writes it."""
-        if p.QUICK_STOP_OPTION not in self.node.object_dictionary:
-            return 2  # CiA 402's default: the quick stop ramp, then disabled
-        return self.stored_signed(p.QUICK_STOP_OPTION, 0)
+        # without the object, CiA 402's default 2: the quick stop ramp, then disabled
+        return self.stored_signed_or(p.QUICK_STOP_OPTION, 0, 2)
 
     def _quick_stop(self) -> None:
         """From OPERATION ENABLED, as 0x605A says: option 0 disables the drive function
@@ -194,11 +193,7 @@ class EmulatedDrive(EmulatedNode):
                 self._master_lost()
 
     def _master_lost(self) -> None:
-        code = (
-            self.stored_signed(p.ABORT_CONNECTION, 0)
-            if p.ABORT_CONNECTION in self.node.object_dictionary
-            else 0
-        )
+        code = self.stored_signed_or(p.ABORT_CONNECTION, 0, 0)
         if code == p.ABORT_CODES["fault"]:
             self.fault(fc.EMCY_HEARTBEAT)
             return

@@ -72,6 +72,12 @@ class EmulatedNode:
         """A signed object's value (INTEGER8/16/32: 0x6098, 0x607C)."""
         return int.from_bytes(self.node.get_data(index, sub), "little", signed=True)
 
+    def stored_signed_or(self, index: int, sub: int, default: int) -> int:
+        """A signed object's value, or ``default`` where the EDS has no such object."""
+        if index not in self.node.object_dictionary:
+            return default
+        return self.stored_signed(index, sub)
+
     def stored_or_none(self, index: int, sub: int) -> int | None:
         try:
             return self.stored(index, sub)
