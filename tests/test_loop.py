@@ -17,6 +17,7 @@ from stagectl.daemon.loop import Shutdown, run_loop
 from stagectl.daemon.supervisor import Supervisor
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import MONOTONIC, Overruns, SimulatedClock, make_realtime
+from stagectl.hardware.interface import DriverError, StageReading
 from stagectl.hardware.sim import SimDriver
 
 
@@ -32,11 +33,19 @@ def rings():  # type: ignore[no-untyped-def]
         r.unlink()
 
 
-def _loop(data: dict, ticks: int, rings, clock=MONOTONIC, prepare=None) -> tuple:  # type: ignore[no-untyped-def, type-arg]
+def _loop(  # type: ignore[no-untyped-def]
+    data: dict,  # type: ignore[type-arg]
+    ticks: int,
+    rings,
+    clock=MONOTONIC,
+    prepare=None,
+    driver_type=SimDriver,
+    notes=None,
+) -> tuple:  # type: ignore[type-arg]
     cfg = parse_config(data)
     ring, events = rings
     status = StatusBlock(None, len(cfg.stages), create=True)
-    driver = SimDriver(cfg)
+    driver = driver_type(cfg)
     driver.configure()
     driver.activate()
     sup = Supervisor(cfg)
@@ -45,7 +54,7 @@ def _loop(data: dict, ticks: int, rings, clock=MONOTONIC, prepare=None) -> tuple
     sup.submit(Command(Op.START, Source.CLI))
     recv, _send = mp.Pipe(duplex=False)
     try:
-        run_loop(cfg, driver, sup, ring, events, status, recv, None, ticks, clock=clock)
+        run_loop(cfg, driver, sup, ring, events, status, recv, None, ticks, notes, clock)
     finally:
         status.close()
         status.unlink()
@@ -208,3 +217,67 @@ def test_a_run_as_its_recipe_says_records_no_settings_and_one_changed_records_on
         assert start[4] == len(settings) == (1 if changed else 0)
         if changed:
             assert settings[0][3] == 1 and settings[0][4] == 23.0  # stage index 1, the value
+
+
+class _ReadFailsOnce(SimDriver):
+    """A backend whose 300th read raises, as a bus that drops one transfer."""
+
+    reads = 0
+
+    def _read(self, time_ns: int) -> StageReading:
+        self.reads += 1
+        if self.reads == 300:
+            raise DriverError("the bus dropped a transfer")
+        return super()._read(time_ns)
+
+
+def test_one_driver_error_is_one_fault(rings) -> None:  # type: ignore[no-untyped-def]
+    """A read that raised is a driver_error, and nothing else: the loop's stand-in for
+    the reading it did not get claims no drive fault and no sensor failure."""
+    notes_recv, notes_send = mp.Pipe(duplex=False)
+    sup, _, _, ev = _loop(demo(1.0), 900, rings, SimulatedClock(), None, _ReadFailsOnce, notes_send)
+    assert sup.faults_seen == [Fault.DRIVER_ERROR]
+    faults = ev[ev[:, 1].astype(int) == EventKind.FAULT]
+    assert [Fault(int(code)) for code in faults[:, 2]] == [Fault.DRIVER_ERROR]
+    assert "driver read: DriverError: the bus dropped a transfer" in notes_recv.recv()[1]
+
+
+def test_a_stop_the_drives_do_not_take_is_a_fault_and_the_way_down_says_so(rings) -> None:  # type: ignore[no-untyped-def]
+    """A drive fault asks the backend's stop; the simulated drives ignore it: the stop's
+    failure is stop_failed (the latched name: the axes may still move), in the events and
+    in the log once, and the shutdown's own stop reports it again instead of losing it."""
+    sim = {
+        "faults": [
+            {"at_s": 0.0, "kind": "stop_ignored", "duration_s": 60.0},
+            {"at_s": 5.0, "kind": "drive_fault"},
+        ]
+    }  # in stage 3, which feeds
+    notes_recv, notes_send = mp.Pipe(duplex=False)
+    data = demo(2.0, sim=sim)
+    sup, driver, rows, ev = _loop(data, 6500, rings, SimulatedClock(), None, SimDriver, notes_send)
+    assert sup.faults_seen == [Fault.DRIVE_FAULT, Fault.STOP_FAILED]
+    assert sup.fault is Fault.STOP_FAILED and sup.state is RunState.FAULT
+    faults = ev[ev[:, 1].astype(int) == EventKind.FAULT]
+    assert [Fault(int(code)) for code in faults[:, 2]] == [Fault.DRIVE_FAULT, Fault.STOP_FAILED]
+    said = []
+    while notes_recv.poll(0):
+        said.append(notes_recv.recv()[1])
+    stop = "DriverError: the simulated drives did not take the stop (stop_ignored)"
+    assert said == [f"driver stop: {stop}"]
+    x = rows[:, ROW["feed_position_mm"]]
+    assert x[-1] > x[-500] + 0.5  # and they did go on: X still feeds (2 mm/s)
+    down = Shutdown(driver)
+    down()
+    assert down.stop_problem is not None and "stop_ignored" in down.stop_problem
+    assert down.errors == [f"safe_stop: {down.stop_problem}"]
+
+
+def test_a_stop_that_went_out_reports_nothing() -> None:
+    cfg = parse_config(demo(0.5))
+    driver = SimDriver(cfg)
+    driver.configure()
+    driver.activate()
+    assert driver.safe_stop() is None and driver.safe_stop() is None
+    down = Shutdown(driver)
+    down()
+    assert down.stop_problem is None and down.errors == []

@@ -172,3 +172,28 @@ def test_sigint_with_a_stalled_axis_exits_1_whatever_the_path(tmp_path: Path) ->
     out = d.output()
     assert rc == 1 and "did not reach its safe state" in out, out
     assert took_s < 6.0 + 2.0 + 2.0  # the stop timeout, the exit grace, a loaded machine
+
+
+def test_a_stop_the_drives_do_not_take_exits_1_and_is_recorded(tmp_path: Path) -> None:
+    """A drive fault asks the drives to stop and they do not (a dead bus): the fault is
+    stop_failed, on the terminal and in the recording, the shutdown's stop fails again,
+    and the daemon exits 1 saying the axes may still move."""
+    sim = {
+        "faults": [
+            {"at_s": 0.0, "kind": "stop_ignored", "duration_s": 600.0},
+            {"at_s": 1.0, "kind": "drive_fault"},
+        ]
+    }
+    d = _serve(tmp_path, sim=sim)
+    d.wait_for("fault: stop_failed", timeout=30)
+    rc = d.stop(signal.SIGINT)
+    out = d.output()
+    assert rc == 1, out
+    assert "error: shutdown: safe_stop: DriverError: the simulated drives did not take" in out
+    assert "error: the stage did not reach its safe state: the axes' stop failed" in out
+    assert "they may still move" in out and "Traceback" not in out
+    [run] = (tmp_path / "runs").glob("*.mcap")
+    log = read_run(run)
+    faults = [e["name"] for e in log.events if e["kind"] == "fault"]
+    assert faults == ["drive_fault", "stop_failed"]
+    assert log.complete

@@ -504,6 +504,7 @@ class FaultInjection(Strict):
         "stiffness_step",
         "loop_stall",
         "axis_stall",  # the Z drive stops following its target (a jammed axis)
+        "stop_ignored",  # the drives do not take a stop: they go on as they were
     ]
     duration_s: NonNegativeSeconds = 0.0
     value: Annotated[float, Field(ge=-1.0e6, le=1.0e6)] = 0.0  # spike force in N, stiffness factor

@@ -106,6 +106,12 @@ FAULT_HELP: dict[str, FaultHelp] = {
         "Look at the stage: free or repair the Z axis, then Reset (the tool lifts clear) or"
         " lift it by hand before working at the stage.",
     ),
+    "stop_failed": FaultHelp(
+        "The backend's own stop (a CiA 402 quick stop on a drive) failed (the daemon's log"
+        " says how): the axes may still be moving, and nothing here can stop them.",
+        "Stop the stage by its hardware E-stop or its drives' power now; then find why the"
+        " stop failed (the bus, a drive) before the next start.",
+    ),
     "stop_timeout": FaultHelp(
         "On shutdown the retract did not finish within daemon.stop_timeout_s; the stage stopped"
         " where it is.",

@@ -41,12 +41,13 @@ class Fault(_Labelled):
     CONTROL_LOST = 21  # the control process ended without ending the run (main process)
     HOMING_FAILED = 22  # homing did not finish: no home found in time, or a drive refused
     RETRACT_FAILED = 23  # a lift to the safe height did not arrive in time: stopped in place
+    STOP_FAILED = 24  # the backend's own stop (a quick stop) failed: the axes may still move
 
 
 #: Faults that say the stage could not reach its safe state. They take over the
 #: latched name (the status, the banner, the exit message): what the operator must
 #: act on now is the tool left below the safe height, not what made it retract.
-UNSAFE_END = frozenset({Fault.RETRACT_FAILED, Fault.STOP_TIMEOUT})
+UNSAFE_END = frozenset({Fault.RETRACT_FAILED, Fault.STOP_TIMEOUT, Fault.STOP_FAILED})
 
 
 #: Faults after which the axis cannot be trusted to move: stop where it is. Every

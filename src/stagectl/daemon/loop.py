@@ -39,7 +39,7 @@ from stagectl.daemon.timing import (
     make_realtime,
     realtime_helpers,
 )
-from stagectl.hardware.interface import Driver, DriverError, StageReading
+from stagectl.hardware.interface import Driver, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.logs import route_logs
 
@@ -55,31 +55,35 @@ class Shutdown:
         self.driver = driver
         self.done = False
         self.errors: list[str] = []
+        self.stop_problem: str | None = None  # why the driver's stop failed, if it did
 
     def __call__(self) -> None:
         if self.done:
             return
         self.done = True
-        for step in (self.driver.safe_stop, self.driver.close):
-            try:
-                step()
-            except Exception as exc:  # noqa: BLE001 - keep going down
-                self.errors.append(f"{step.__name__}: {exc}")
+        self.stop_problem = self.driver.safe_stop()
+        if self.stop_problem is not None:
+            self.errors.append(f"safe_stop: {self.stop_problem}")
+        try:
+            self.driver.close()
+        except Exception as exc:  # noqa: BLE001 - keep going down
+            self.errors.append(f"close: {exc}")
 
 
-def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> None:
-    """What the supervisor asked of the driver this tick, in order."""
+def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> str | None:
+    """What the supervisor asked of the driver this tick, in order; returns why the
+    driver's stop failed, if a stop was asked and did not go out."""
     if out.reactivate:
         driver.reset_fault()
         driver.deactivate()
         driver.activate()
-    if out.safe_stop:
-        driver.safe_stop()
+    stop_problem = driver.safe_stop() if out.safe_stop else None
     driver.write(time_ns, out.command)
     if out.home:
         driver.home()
     if out.run_ended:
         driver.end_run()
+    return stop_problem
 
 
 def _status(
@@ -135,13 +139,17 @@ def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
             sup.raise_fault(fault)
 
 
-def _note(notes: Connection | None, time_ns: int, step: str, exc: Exception) -> None:
+def _why(exc: Exception) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _note(notes: Connection | None, time_ns: int, step: str, why: str) -> None:
     """Say why the driver failed, for the log (off the normal path: only on a failure)."""
     if notes is None:
         return
     # if the parent is gone, the fault itself is still in the events
     with contextlib.suppress(OSError, ValueError):
-        notes.send((time_ns, f"driver {step}: {type(exc).__name__}: {exc}"))
+        notes.send((time_ns, f"driver {step}: {why}"))
 
 
 def _reply(replies: Connection, message: FromControl) -> None:
@@ -170,6 +178,8 @@ def run_loop(
     nan = math.nan
     _health(status, driver)  # the status has the backend's figures before the first tick
     last_fault = sup.fault
+    stop_reported = False
+    last_read: StageReading | None = None
     while True:
         woke = clock.wait_until(deadline)
         lateness = woke - deadline
@@ -183,24 +193,38 @@ def run_loop(
             except (EOFError, OSError):
                 sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
                 break
+        judge = True
         try:
-            reading = driver.read(deadline)
+            reading = last_read = driver.read(deadline)
         except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
             sup.raise_fault(Fault.DRIVER_ERROR)
-            _note(notes, deadline, "read", exc)
-            reading = StageReading(deadline, nan, -1, nan, nan, 1)
-        out = sup.step(reading, overruns.streak)
+            _note(notes, deadline, "read", _why(exc))
+            # Nothing was read: the last reading stands in (where the axes were, for
+            # holding them), and is not judged, so one error is one fault.
+            judge = False
+            reading = (
+                StageReading(deadline, nan, -1, nan, nan, 0)
+                if last_read is None
+                else last_read._replace(time_ns=deadline)
+            )
+        out = sup.step(reading, overruns.streak, judge)
         try:
-            apply_output(driver, out, deadline)
+            stop_problem = apply_output(driver, out, deadline)
         except Exception as exc:  # noqa: BLE001
             sup.raise_fault(Fault.DRIVER_ERROR)
-            _note(notes, deadline, "write", exc)
-            driver.safe_stop()
+            _note(notes, deadline, "write", _why(exc))
+            stop_problem = driver.safe_stop()
+        if out.reactivate:
+            stop_reported = False  # enabled again: a stop that fails now is news again
+        if stop_problem is not None and not stop_reported:
+            stop_reported = True  # the driver says it again each tick it is asked
+            sup.raise_fault(Fault.STOP_FAILED)
+            _note(notes, deadline, "stop", stop_problem)
         if sup.fault is not last_fault:
             last_fault = sup.fault
             if sup.fault is Fault.HOMING_FAILED:
                 why = driver.homing_problem() or "homing was stopped before it finished"
-                _note(notes, deadline, "homing", DriverError(why))
+                _note(notes, deadline, "homing", f"DriverError: {why}")
             _health(status, driver)  # the counters at the fault, before the recorder sees it
         # A tick's events go out before its row (the recorder relies on that order).
         for e in sup.events:
@@ -248,6 +272,16 @@ def run_loop(
             if parent_pid is not None and os.getppid() != parent_pid:
                 sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))  # orphaned: retract and stop
         deadline += period_ns
+
+
+def _record_stop_failed(sup: Supervisor, events: Ring) -> None:
+    """A stop that failed on the way down, after the last tick: into the recording too
+    (the recorder reads the events until this process has gone)."""
+    if Fault.STOP_FAILED not in sup.faults_seen:
+        sup.raise_fault(Fault.STOP_FAILED)
+    for e in sup.events:
+        events.push(e)
+    sup.events.clear()
 
 
 def control_main(
@@ -301,9 +335,14 @@ def control_main(
     finally:
         if shutdown is not None:
             shutdown()
+        if shutdown is not None and shutdown.stop_problem is not None and sup is not None:
+            _record_stop_failed(sup, events)
         # after the way down, so that its errors go with it
         seen = [] if sup is None else [f.label for f in sup.faults_seen]
         unsafe = None if sup is None else sup.unsafe_reason()
+        if shutdown is not None and shutdown.stop_problem is not None:
+            failed = f"the axes' stop failed ({shutdown.stop_problem}): they may still move"
+            unsafe = failed if unsafe is None else f"{failed}; {unsafe}"
         _reply(replies, Finished(seen, [] if shutdown is None else shutdown.errors, unsafe))
         ring.close()
         events.close()

@@ -437,12 +437,15 @@ class Supervisor:
         return Fault.NONE
 
     # -- the tick ----------------------------------------------------------
-    def step(self, r: StageReading, overrun_streak: int = 0) -> TickOutput:
+    def step(self, r: StageReading, overrun_streak: int = 0, judge: bool = True) -> TickOutput:
+        """One tick on reading ``r``. ``judge=False``: the backend failed to read and
+        ``r`` stands in for the reading (the last one, at this tick's time); the loop has
+        raised driver_error for it, so it is not judged again as a sensor's failure."""
         self._time_ns = r.time_ns
         self._reading = r
         self.homed = r.homing == Homing.HOMED
         self._ended_now = False
-        out = self._step(r, overrun_streak)
+        out = self._step(r, overrun_streak, judge)
         if self._ended_now:
             out = out._replace(run_ended=True)  # once a run, not on every tick
         self._home_request = False  # sent with this tick's output, or dropped with its state
@@ -450,7 +453,7 @@ class Supervisor:
         self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
         return out
 
-    def _step(self, r: StageReading, overrun_streak: int) -> TickOutput:
+    def _step(self, r: StageReading, overrun_streak: int, judge: bool) -> TickOutput:
         if self._hold_mm is None:
             self._hold_mm = r.position_mm
             self._command_mm = r.position_mm
@@ -459,7 +462,9 @@ class Supervisor:
         self.pending.clear()
         if r.homing == Homing.HOMING and self.state is not RunState.HOMING:
             self.raise_fault(Fault.HOMING_FAILED)  # drives homing unwatched: stop them
-        if self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
+        if not judge:
+            pass  # nothing was read: no finding, and the sensor watchdog counts no tick
+        elif self.state not in (RunState.IDLE, RunState.DONE, RunState.ESTOP):
             found = self._check(r, overrun_streak)
             if found in _BACKEND_FAULT_SET and self._reactivate:
                 # A Reset applied this tick enables the drives only after it (apply_output):

@@ -4,7 +4,8 @@ Lifecycle (as ros2_control's hardware components): configure → activate →
 per tick read(t) then write(t, command) → deactivate → close. ``safe_stop()``
 can be called at any time, any number of times, from any state: it brings the
 axes to rest by the backend's own means (a CiA 402 quick stop on a drive,
-freezing the target in the simulator) and never raises.
+freezing the target in the simulator) and never raises; it returns why the stop
+failed, if it did, so that a stop that did not happen is reported, not lost.
 
 Backends subclass :class:`Driver` and implement the underscore hooks; the
 public methods add the state checks and idempotence once, for all of them.
@@ -12,7 +13,6 @@ public methods add the state checks and idempotence once, for all of them.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from abc import ABC, abstractmethod
 from enum import Enum, IntEnum
@@ -72,6 +72,7 @@ class Driver(ABC):
     def __init__(self) -> None:
         self._lifecycle = Lifecycle.NEW
         self._stopped = False
+        self._stop_problem: str | None = None
 
     @property
     def lifecycle(self) -> Lifecycle:
@@ -87,6 +88,7 @@ class Driver(ABC):
         """Enable the axes, holding their present position."""
         self._require(Lifecycle.CONFIGURED, Lifecycle.INACTIVE)
         self._stopped = False
+        self._stop_problem = None
         self._activate()
         self._lifecycle = Lifecycle.ACTIVE
 
@@ -106,20 +108,26 @@ class Driver(ABC):
         """Release everything. Safe to call twice and from any state."""
         if self._lifecycle is Lifecycle.CLOSED:
             return
-        self.safe_stop()
+        self.safe_stop()  # a failed stop is the caller's to report (it asked safe_stop first)
         try:
             self.deactivate()
         finally:
             self._close()
             self._lifecycle = Lifecycle.CLOSED
 
-    def safe_stop(self) -> None:
-        """Bring the axes to rest now. Idempotent; never raises."""
+    def safe_stop(self) -> str | None:
+        """Bring the axes to rest now. Idempotent; never raises (a stop must not throw
+        on the way down). Returns why the backend's stop failed, in which case the axes
+        may still move, and says so again at every later call until the next activate;
+        None when the stop went out."""
         if self._stopped:
-            return
+            return self._stop_problem
         self._stopped = True
-        with contextlib.suppress(Exception):  # a stop must not throw on the way down
+        try:
             self._safe_stop()
+        except Exception as exc:  # noqa: BLE001 - reported by the return value, not raised
+            self._stop_problem = f"{type(exc).__name__}: {exc}"
+        return self._stop_problem
 
     @property
     def stopped(self) -> bool:

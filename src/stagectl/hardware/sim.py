@@ -29,6 +29,7 @@ from stagectl.config.schema import INJECTION_KINDS, FaultInjection, RunConfig
 from stagectl.hardware.fault_codes import EMCY_POSITION_FEEDBACK
 from stagectl.hardware.interface import (
     Driver,
+    DriverError,
     Homing,
     StageCommand,
     StageReading,
@@ -79,6 +80,7 @@ class SimDriver(Driver):
         self._acted: set[int] = set()  # the injections a tick has seen act, by id
         self._t0_ns: int | None = None
         self._last_ns = 0
+        self._now_s = 0.0  # the stage's time at the last read
         self._tick = 0
         self._target_mm = cfg.run.start_position_mm
         self._feed_mm_per_s = 0.0
@@ -118,6 +120,9 @@ class SimDriver(Driver):
         pass
 
     def _safe_stop(self) -> None:
+        if self._active("stop_ignored", self._now_s) is not None:
+            # as a dead bus or a drive that ignores its controlword: it goes on as it was
+            raise DriverError("the simulated drives did not take the stop (stop_ignored)")
         # The drive holds where it is; the feed stops. Physics keeps running.
         self._target_mm = float(self._rig.state.z.position_mm)
         self._feed_mm_per_s = 0.0
@@ -185,7 +190,7 @@ class SimDriver(Driver):
         self._last_ns += periods * self._period_ns
 
     def _read(self, time_ns: int) -> StageReading:
-        now_s = self._run_time_s(time_ns)
+        now_s = self._now_s = self._run_time_s(time_ns)
         for f in (*self._faults, *self._injected):
             if f.kind == "loop_stall" and id(f) not in self._stalled and now_s >= f.at_s:
                 self._stalled.add(id(f))
