@@ -17,6 +17,7 @@ from conftest import journal_until, run_cli, until
 from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.daemon.status import Status
 from stagectl.recording.reader import read_run
 from stagectl.web.server import WebServer
 
@@ -67,7 +68,14 @@ def test_reads_writes_refusals_and_the_recorded_actions(api) -> None:  # type: i
     assert client.get("/api/status").json()["state"] == "IDLE"
     assert client.get("/api/config").json()["run"]["name"] == "demo"
     assert client.get("/api/recipes").json()[0]["name"] == "demo"
-    assert client.get("/openapi.json").json()["info"]["title"] == "stagectl"
+    schema = client.get("/openapi.json").json()
+    assert schema["info"]["title"] == "stagectl"
+    # the status's model is the API's: a client generates its types from the schema
+    ok = schema["paths"]["/api/status"]["get"]["responses"]["200"]["content"]
+    assert ok["application/json"]["schema"] == {"$ref": "#/components/schemas/Status"}
+    parts = schema["components"]["schemas"]
+    assert {"number", "index", "generator"} <= set(parts["StageStatus"]["properties"])
+    assert Status.model_validate(client.get("/api/status").json()).stages[0].number == 1
     r = client.post("/api/start")
     assert r.status_code == 401 and "Bearer" in r.json()["detail"]
     assert client.post("/api/start", headers={"Authorization": "Bearer wrong"}).status_code == 401

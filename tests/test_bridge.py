@@ -22,10 +22,10 @@ def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None
     messages: list[str] = []
     with DaemonRuntime(cfg, messages.append) as rt:
         b = rt.bridge
-        until(lambda: b.status()["ticks"] > 10)
+        until(lambda: b.status().ticks > 10)
         st = b.status()
-        assert st["state"] == "IDLE" and st["fault"] is None and not st["run_active"]
-        assert [s["name"] for s in st["stages"]] == [s.name for s in cfg.stages]
+        assert st.state == "IDLE" and st.fault is None and not st.run_active
+        assert [s.name for s in st.stages] == [s.name for s in cfg.stages]
         with pytest.raises(CommandRejected, match="nothing to pause"):
             b.pause()
         with pytest.raises(CommandRejected, match="does not exist"):
@@ -33,33 +33,33 @@ def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None
         with pytest.raises(CommandRejected, match="generator must be"):
             b.set_generator(1, "magic")
         b.set_ilc(0, True, Source.API)  # before the run: kept for it
-        until(lambda: b.status()["stages"][0]["ilc"])
+        until(lambda: b.status().stages[0].ilc)
         b.start(source=Source.CLI)
-        until(lambda: b.status()["state"] == "IN_CONTACT")
+        until(lambda: b.status().state == "IN_CONTACT")
         b.set_generator(1, "fixed", Source.DASHBOARD)
         b.set_force(1, 25.0, Source.DASHBOARD)
-        until(lambda: b.status()["stages"][1]["force_desired_n"] == 25.0)
-        assert b.status()["stages"][1]["generator"] == "fixed"
-        telemetry = b.status()["telemetry"]
+        until(lambda: b.status().stages[1].force_desired_n == 25.0)
+        assert b.status().stages[1].generator == "fixed"
+        telemetry = b.status().telemetry
         assert telemetry["force_n"] > 1.0 and telemetry["run_state"] == 3
-        assert b.status()["loop"]["ticks"] > 100
+        assert b.status().loop.ticks > 100
         b.estop(Source.DASHBOARD)
-        until(lambda: b.status()["state"] == "ESTOP")
+        until(lambda: b.status().state == "ESTOP")
         with pytest.raises(CommandRejected, match="during ESTOP"):
             b.set_ilc(1, False)
         b.reset_fault(Source.API)
-        until(lambda: b.status()["state"] == "IDLE")
+        until(lambda: b.status().state == "IDLE")
         # a second run, ended by an injected force spike
         b.start()
-        until(lambda: b.status()["state"] == "IN_CONTACT")
+        until(lambda: b.status().state == "IN_CONTACT")
         with pytest.raises(CommandRejected, match="unknown fault"):
             b.inject("gremlins")
         with pytest.raises(CommandRejected, match="duration_s"):
             b.inject("force_spike", Source.API, value=150.0, duration_s=-1.0)
         b.inject("force_spike", Source.DASHBOARD, value=150.0, duration_s=0.002)
-        until(lambda: b.status()["fault"] == "force_limit")
-        assert b.status()["state"] == "FAULT"
-        until(lambda: not b.status()["run_active"])
+        until(lambda: b.status().fault == "force_limit")
+        assert b.status().state == "FAULT"
+        until(lambda: not b.status().run_active)
         until(lambda: rt.recorder.current is None)
         files = list(rt.recorder.paths)
     assert len(files) == 2
@@ -110,17 +110,17 @@ def test_each_baseline_is_selectable_mid_run_through_the_bridge(
     data = live_demo(tmp_path / "runs", 6.0, autostart=False)
     with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
         b = rt.bridge
-        until(lambda: b.status()["ticks"] > 10)
+        until(lambda: b.status().ticks > 10)
         b.start()
-        until(lambda: b.status()["state"] == "IN_CONTACT", timeout=15)
-        until(lambda: b.status()["telemetry"]["t_s"] > 2.0, timeout=15)
+        until(lambda: b.status().state == "IN_CONTACT", timeout=15)
+        until(lambda: b.status().telemetry["t_s"] > 2.0, timeout=15)
         seen = b.ring.written
         b.set_generator(0, method, Source.CLI)  # stage 1, which runs now
-        until(lambda: b.status()["stages"][0]["generator"] == method)
-        until(lambda: b.status()["telemetry"]["t_s"] > 5.5, timeout=15)
+        until(lambda: b.status().stages[0].generator == method)
+        until(lambda: b.status().telemetry["t_s"] > 5.5, timeout=15)
         rows = b.telemetry(seen).rows
         st = b.status()
-    assert st["state"] == "IN_CONTACT" and st["fault"] is None
+    assert st.state == "IN_CONTACT" and st.fault is None
     command = rows[:, ROW["position_command_mm"]]
     assert np.max(np.abs(np.diff(command))) < 5e-4  # no step in x_c at the switch
     force = rows[-1000:, ROW["force_n"]]
@@ -137,7 +137,7 @@ def test_actions_after_the_last_run_are_in_the_journal(tmp_path: Path) -> None:
     data = live_demo(tmp_path / "runs", 0.5, autostart=True)
     with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
         b = rt.bridge
-        until(lambda: b.status()["state"] == "DONE", timeout=30)
+        until(lambda: b.status().state == "DONE", timeout=30)
         b.set_force(1, 22.0, Source.API)
         b.set_ilc(0, True, Source.DASHBOARD)
         with pytest.raises(CommandRejected, match="contact_threshold_n"):
@@ -145,9 +145,9 @@ def test_actions_after_the_last_run_are_in_the_journal(tmp_path: Path) -> None:
         with pytest.raises(CommandRejected, match="force_max_n"):
             b.set_force(1, 150.0)
         b.estop(Source.CLI)
-        until(lambda: b.status()["state"] == "ESTOP")
+        until(lambda: b.status().state == "ESTOP")
         b.reset_fault(Source.DASHBOARD)
-        until(lambda: b.status()["state"] == "IDLE")
+        until(lambda: b.status().state == "IDLE")
     journal = [json.loads(line) for line in rt.recorder.journal_path.read_text().splitlines()]
     ops = [(e["name"], e["source"]) for e in journal if e["kind"] == "operator"]
     assert ops[-5:] == [

@@ -32,27 +32,27 @@ def test_a_drive_fault_is_named_logged_with_its_emcy_code_and_can_be_reset(tmp_p
     said: list[str] = []
     with DaemonRuntime(cfg, said.append) as rt:
         b = rt.bridge
-        hello_health = b.status()["backend_health"]
+        hello_health = b.status().backend_health
         assert hello_health["bus_load_pct"] > 40  # the bus load is in the status API
-        _until(lambda: b.status()["fault"] is not None, timeout=30.0)
+        _until(lambda: b.status().fault is not None, timeout=30.0)
         st = b.status()
-        assert st["fault"] == "drive_fault", (st["fault"], said)
-        assert st["state"] == "FAULT"
-        _until(lambda: b.status()["backend_health"]["last_emcy_code"] == 0x2310)  # 10 Hz
-        _until(lambda: not b.status()["run_active"])  # a fault in place ends the run
+        assert st.fault == "drive_fault", (st.fault, said)
+        assert st.state == "FAULT"
+        _until(lambda: b.status().backend_health["last_emcy_code"] == 0x2310)  # 10 Hz
+        _until(lambda: not b.status().run_active)  # a fault in place ends the run
         _until(lambda: rt.recorder.current is None)
         b.reset_fault(Source.API)  # fault reset edge on the drive, then enable again
-        _until(lambda: b.status()["state"] == "IDLE")
-        _until(lambda: int(b.status()["backend_health"]["z_statusword"]) & 0x6F == 0x27)
-        telemetry = b.status()["telemetry"]
+        _until(lambda: b.status().state == "IDLE")
+        _until(lambda: int(b.status().backend_health["z_statusword"]) & 0x6F == 0x27)
+        telemetry = b.status().telemetry
         assert telemetry["force_n"] < 1.0  # the reset lifted the tool clear of the plate
         b.jog("x", 1.5, Source.API)  # X over the bus, at the safe height
-        _until(lambda: b.status()["state"] == "MOVING")
-        _until(lambda: b.status()["state"] == "IDLE")
+        _until(lambda: b.status().state == "MOVING")
+        _until(lambda: b.status().state == "IDLE")
         # X is velocity-commanded and coasts to rest: judged by the tolerance the daemon
         # allows an axis at its target (an emulator behind on a loaded machine hears the
         # stop a cycle or two late)
-        assert abs(b.status()["telemetry"]["feed_position_mm"] - 1.5) < ARRIVED_TOLERANCE_MM
+        assert abs(b.status().telemetry["feed_position_mm"] - 1.5) < ARRIVED_TOLERANCE_MM
         [path] = rt.recorder.paths
     log = read_run(path)
     [fault] = [e for e in log.events if e["kind"] == "fault"]
@@ -71,11 +71,11 @@ def test_a_driver_error_says_why_in_the_mcap(tmp_path: Path) -> None:
         b = rt.bridge
         # the injected drive fault, or (on a loaded machine) whatever stopped the run
         # first: what matters here is the reset after it
-        _until(lambda: b.status()["fault"] is not None, timeout=30.0)
+        _until(lambda: b.status().fault is not None, timeout=30.0)
         _until(lambda: rt.recorder.current is None)
         b.inject("refuse_enable", Source.API)  # the z drive will not enable again
         b.reset_fault(Source.API)
-        _until(lambda: b.status()["fault"] == "driver_error")
+        _until(lambda: b.status().fault == "driver_error")
         _until(lambda: bool(rt.recorder.notes))
         notes = list(rt.recorder.notes)
     assert any("refused ENABLE OPERATION" in n for n in notes), notes

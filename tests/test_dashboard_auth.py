@@ -35,7 +35,7 @@ def _click(handle: Any, client: Any) -> None:
 
 def _reach(rt: DaemonRuntime, want: str, timeout_s: float = 10.0) -> None:
     """The daemon's state becomes ``want`` within ``timeout_s``, or the test fails."""
-    until(lambda: rt.bridge.status()["state"] == want, timeout_s, f"state {want}")
+    until(lambda: rt.bridge.status().state == want, timeout_s, f"state {want}")
 
 
 @contextlib.contextmanager
@@ -69,10 +69,10 @@ def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None
         _click(controls.estop, client)
         assert "not authorised" in controls.message.content
         # 200 ticks on: a command the clicks had sent would have been applied by now
-        ticks = rt.bridge.status()["ticks"]
-        until(lambda: rt.bridge.status()["ticks"] >= ticks + 200, 10, "200 ticks")
+        ticks = rt.bridge.status().ticks
+        until(lambda: rt.bridge.status().ticks >= ticks + 200, 10, "200 ticks")
         status = rt.bridge.status()
-        assert status["state"] == "IN_CONTACT" and status["stages"][1]["ilc"] is True
+        assert status.state == "IN_CONTACT" and status.stages[1].ilc is True
         controls.token_input.value = TOKEN
         _click(controls.unlock, client)
         assert controls.authorised and not controls.estop.disabled

@@ -69,7 +69,7 @@ def chromium(stage: Stage) -> Iterator[Browser]:
 
 
 def _state(rt: DaemonRuntime) -> str:
-    return str(rt.bridge.status()["state"])
+    return str(rt.bridge.status().state)
 
 
 def _until(rt: DaemonRuntime, states: tuple[str, ...], timeout_s: float = 30.0) -> str:
@@ -95,7 +95,7 @@ def _at_rest(rt: DaemonRuntime) -> None:
 
 
 def _run_time_s(rt: DaemonRuntime) -> float:
-    return float((rt.bridge.status()["telemetry"] or {}).get("t_s", 0.0))
+    return float((rt.bridge.status().telemetry or {}).get("t_s", 0.0))
 
 
 def _run_for(rt: DaemonRuntime, seconds: float) -> None:
@@ -417,6 +417,6 @@ def test_the_fixed_reference_says_where_it_settles(chromium: Browser, stage: Sta
         for other in ("adaptive", "seraji", "integral"):
             _pick(page, "generator (stage 2)", other)
             expect(_note_of(page, 2)).to_have_count(0, timeout=10_000)
-        assert rt.bridge.status()["stages"][1]["generator"] == "integral"
+        assert rt.bridge.status().stages[1].generator == "integral"
     finally:
         page.context.close()

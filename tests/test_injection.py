@@ -92,18 +92,18 @@ def test_an_injection_is_recorded_with_what_it_was(tmp_path: Path) -> None:
     with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
         b = rt.bridge
         b.start(source=Source.API)
-        until(lambda: b.status()["state"] == "IN_CONTACT", timeout=20)
+        until(lambda: b.status().state == "IN_CONTACT", timeout=20)
         b.inject("force_spike", Source.DASHBOARD, value=150.0, duration_s=0.002)
-        until(lambda: b.status()["fault"] == "force_limit")
-        until(lambda: not b.status()["run_active"])
+        until(lambda: b.status().fault == "force_limit")
+        until(lambda: not b.status().run_active)
         b.reset_fault(Source.API)
-        until(lambda: b.status()["state"] == "IDLE")
+        until(lambda: b.status().state == "IDLE")
         b.start(source=Source.API)
-        until(lambda: b.status()["state"] == "IN_CONTACT", timeout=20)
+        until(lambda: b.status().state == "IN_CONTACT", timeout=20)
         # two seconds more of this run: the injection's time has passed, it must not come back
-        t0 = float(b.status()["telemetry"]["t_s"])
-        until(lambda: float(b.status()["telemetry"]["t_s"]) >= t0 + 2.0, timeout=20)
-        assert b.status()["fault"] is None
+        t0 = float(b.status().telemetry["t_s"])
+        until(lambda: float(b.status().telemetry["t_s"]) >= t0 + 2.0, timeout=20)
+        assert b.status().fault is None
         b.stop(Source.API)
         until(lambda: rt.recorder.current is None and len(rt.recorder.paths) == 2, timeout=20)
         first = read_run(rt.recorder.paths[0])

@@ -239,7 +239,7 @@ def test_one_driver_error_is_one_fault(rings) -> None:  # type: ignore[no-untype
     assert sup.faults_seen == [Fault.DRIVER_ERROR]
     faults = ev[ev[:, 1].astype(int) == EventKind.FAULT]
     assert [Fault(int(code)) for code in faults[:, 2]] == [Fault.DRIVER_ERROR]
-    assert "driver read: DriverError: the bus dropped a transfer" in notes_recv.recv()[1]
+    assert notes_recv.recv().text == "driver read: DriverError: the bus dropped a transfer"
 
 
 def test_a_stop_the_drives_do_not_take_is_a_fault_and_the_way_down_says_so(rings) -> None:  # type: ignore[no-untyped-def]
@@ -261,7 +261,7 @@ def test_a_stop_the_drives_do_not_take_is_a_fault_and_the_way_down_says_so(rings
     assert [Fault(int(code)) for code in faults[:, 2]] == [Fault.DRIVE_FAULT, Fault.STOP_FAILED]
     said = []
     while notes_recv.poll(0):
-        said.append(notes_recv.recv()[1])
+        said.append(notes_recv.recv().text)
     stop = "DriverError: the simulated drives did not take the stop (stop_ignored)"
     assert said == [f"driver stop: {stop}"]
     x = rows[:, ROW["feed_position_mm"]]

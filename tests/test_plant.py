@@ -307,9 +307,9 @@ def test_a_plant_the_estimator_does_not_assume_runs_on_the_daemon(tmp_path: Any)
     with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
         b = rt.bridge
         b.start(source=Source.API)
-        until(lambda: b.status()["state"] == "IN_CONTACT", timeout=30)
-        until(lambda: b.status()["run_active"] is False, timeout=30)
-        assert b.status()["fault"] is None
+        until(lambda: b.status().state == "IN_CONTACT", timeout=30)
+        until(lambda: b.status().run_active is False, timeout=30)
+        assert b.status().fault is None
         until(lambda: rt.recorder.current is None, timeout=10)
         [path] = rt.recorder.paths
     log = read_run(path)

@@ -67,13 +67,13 @@ def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
     with DaemonRuntime(cfg, lambda _m: None) as rt:
         b = rt.bridge
         b.start(source=Source.API)
-        _until(lambda: b.status()["state"] == "IN_CONTACT")
+        _until(lambda: b.status().state == "IN_CONTACT")
         b.set_ilc(0, False, Source.API)  # applied
         with pytest.raises(CommandRejected):
             b.resume(Source.DASHBOARD)  # refused: nothing is paused
         with pytest.raises(CommandRejected):
             b.set_force(1, 1e6, Source.CLI)  # refused: above force_max
-        _until(lambda: b.status()["fault"] == "sensor_timeout")
+        _until(lambda: b.status().fault == "sensor_timeout")
         _until(lambda: rt.recorder.current is None)
         [path] = rt.recorder.paths
         return DaemonRun(path, rt.recorder.journal_path)

@@ -46,27 +46,27 @@ def record_session(runs_dir: Path) -> dict[str, Path]:
         b = rt.bridge
 
         def state_is(name: str) -> None:
-            until(lambda: b.status()["state"] == name, timeout=20, what=name)
+            until(lambda: b.status().state == name, timeout=20, what=name)
 
         def stage_is(index: int) -> None:
-            until(lambda: b.status()["stage"] == index, timeout=20, what=f"stage {index + 1}")
+            until(lambda: b.status().stage_index == index, timeout=20, what=f"stage {index + 1}")
 
         def run_time_passes(dt_s: float) -> None:
             """``dt_s`` of the run's clock from now (a stage lasts its ticks, which a
             loaded machine stretches: stages are waited for by their number)."""
-            t0 = b.status()["telemetry"]["t_s"]
-            until(lambda: b.status()["telemetry"]["t_s"] > t0 + dt_s, timeout=20, what="time")
+            t0 = b.status().telemetry["t_s"]
+            until(lambda: b.status().telemetry["t_s"] > t0 + dt_s, timeout=20, what="time")
 
         def run_over(files: int) -> None:
             """The run has ended and its file, the session's ``files``-th, is closed."""
-            until(lambda: not b.status()["run_active"], timeout=20, what="run end")
+            until(lambda: not b.status().run_active, timeout=20, what="run end")
             until(
                 lambda: len(rt.recorder.paths) == files and rt.recorder.current is None,
                 timeout=20,
                 what="file closed",
             )
 
-        until(lambda: b.status()["ticks"] > 10)
+        until(lambda: b.status().ticks > 10)
         b.set_force(0, 25.0)
         b.set_ilc(0, True)
         b.start()

@@ -33,6 +33,13 @@ from stagectl.daemon.events import Event, EventKind, Fault, Op, Refusal, Source
 from stagectl.daemon.messages import Inject, RaiseFault
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
+from stagectl.daemon.status import (
+    FaultHelpStatus,
+    LoopStatus,
+    RecordingStatus,
+    StageStatus,
+    Status,
+)
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS, Block, Ring, StatusBlock
 
 GeneratorChoice = GeneratorName
@@ -306,7 +313,7 @@ class StageBridge:
             )
         return out
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> Status:
         sb = self.status_block
         state = RunState(int(sb.field("run_state")))
         fault = Fault(int(sb.field("fault")))
@@ -316,54 +323,57 @@ class StageBridge:
         stats: dict[str, Any] = (
             lateness_stats(recent[:, ROW["lateness_ns"]]) if recent.size else {"ticks": 0}
         )
-        stats["overruns"] = int(sb.field("overruns"))
-        stats["overrun_streak_max"] = int(sb.field("overrun_streak_max"))
-        stats["rate_hz_configured"] = self.cfg.run.rate_hz
-        out: dict[str, Any] = {
-            "recipe": self.cfg.run.name,
-            "backend": self.cfg.driver.backend,
-            "state": state.name,
-            "fault": None if fault is Fault.NONE else fault.label,
-            "fault_help": _as_dict(fault_help(None if fault is Fault.NONE else fault.label)),
-            "stage": int(sb.field("stage")),
-            "run_active": bool(sb.field("run_active")),
-            "homed": bool(sb.field("homed")),
-            "ticks": int(sb.field("ticks")),
-            "stages": [
-                {
-                    "index": i,
-                    "name": st.name,
-                    "duration_s": st.duration_s,
-                    "force_desired_n": float(table[0, i]),
-                    "generator": GENERATOR_NAMES[int(table[1, i])],
-                    "ilc": bool(table[2, i]),
-                    "feed_velocity_mm_per_s": float(table[3, i]),
-                }
+        found = fault_help(None if fault is Fault.NONE else fault.label)
+        stage = int(sb.field("stage"))
+        recording = None
+        if self.recorder is not None:
+            recording = RecordingStatus(
+                current=None if self.recorder.current is None else str(self.recorder.current),
+                runs=[str(p) for p in self.recorder.paths],
+                error=self.recorder.error,
+                lost_rows=self.recorder.lost_rows,
+            )
+        return Status(
+            recipe=self.cfg.run.name,
+            backend=self.cfg.driver.backend,
+            state=state.name,
+            fault=None if fault is Fault.NONE else fault.label,
+            fault_help=None if found is None else FaultHelpStatus(**found._asdict()),
+            stage=stage + 1,
+            stage_index=stage,
+            run_active=bool(sb.field("run_active")),
+            homed=bool(sb.field("homed")),
+            ticks=int(sb.field("ticks")),
+            stages=[
+                StageStatus(
+                    index=i,
+                    number=i + 1,
+                    name=st.name,
+                    duration_s=st.duration_s,
+                    force_desired_n=float(table[0, i]),
+                    generator=GENERATOR_NAMES[int(table[1, i])],
+                    ilc=bool(table[2, i]),
+                    feed_velocity_mm_per_s=float(table[3, i]),
+                )
                 for i, st in enumerate(self.cfg.stages)
             ],
-            "loop": stats,
-            "backend_health": {
+            loop=LoopStatus(
+                **stats,
+                overruns=int(sb.field("overruns")),
+                overrun_streak_max=int(sb.field("overrun_streak_max")),
+                rate_hz_configured=self.cfg.run.rate_hz,
+            ),
+            backend_health={
                 name: _plain(v)
                 for name, v in zip(
                     self.health_fields, sb.health(len(self.health_fields)), strict=True
                 )
             },
-            "telemetry": None
+            telemetry=None
             if latest is None
             else {name: _plain(latest[i]) for i, name in enumerate(ROW_FIELDS)},
-        }
-        if self.recorder is not None:
-            out["recording"] = {
-                "current": None if self.recorder.current is None else str(self.recorder.current),
-                "runs": [str(p) for p in self.recorder.paths],
-                "error": self.recorder.error,
-                "lost_rows": self.recorder.lost_rows,
-            }
-        return out
-
-
-def _as_dict(found: FaultHelp | None) -> dict[str, str] | None:
-    return None if found is None else found._asdict()
+            recording=recording,
+        )
 
 
 def _axis_op(axis: str, relative: bool) -> Op:

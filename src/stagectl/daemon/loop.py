@@ -29,7 +29,15 @@ from stagectl.config.schema import RunConfig
 from stagectl.core.run_state import CONTROLLING
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Fault, Op, Source
-from stagectl.daemon.messages import Failed, Finished, FromControl, Inject, RaiseFault, Ready
+from stagectl.daemon.messages import (
+    DriverNote,
+    Failed,
+    Finished,
+    FromControl,
+    Inject,
+    RaiseFault,
+    Ready,
+)
 from stagectl.daemon.supervisor import Supervisor, TickOutput
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock, TickRow
 from stagectl.daemon.timing import (
@@ -149,7 +157,7 @@ def _note(notes: Connection | None, time_ns: int, step: str, why: str) -> None:
         return
     # if the parent is gone, the fault itself is still in the events
     with contextlib.suppress(OSError, ValueError):
-        notes.send((time_ns, f"driver {step}: {why}"))
+        notes.send(DriverNote(time_ns, f"driver {step}: {why}"))
 
 
 def _reply(replies: Connection, message: FromControl) -> None:

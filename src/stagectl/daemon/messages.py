@@ -60,3 +60,10 @@ class Finished(NamedTuple):
 
 
 FromControl = Ready | Failed | Finished
+
+
+class DriverNote(NamedTuple):
+    """Why the driver failed at a tick, for the log and the recording (the notes pipe)."""
+
+    time_ns: int  # the tick's loop time
+    text: str  # "driver <step>: <error>"

@@ -39,6 +39,7 @@ from stagectl import __version__
 from stagectl.config.schema import RunConfig
 from stagectl.config.secrets import public_config
 from stagectl.daemon.events import Fault
+from stagectl.daemon.messages import DriverNote
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
 from stagectl.recording.schema import (
@@ -100,9 +101,9 @@ class Recorder(threading.Thread):
         self.health = health  # the backend's counters, so a fault's circumstances are logged
         self._stats_written = 0
         self._last_stats = (0, 0.0)
-        self.notes_in = notes  # (time_ns, text) from the control process: why a driver failed
+        self.notes_in = notes  # DriverNote from the control process: why a driver failed
         self.notes: list[str] = []
-        self._pending_notes: list[tuple[int, str]] = []
+        self._pending_notes: list[DriverNote] = []
         self._outside: queue.SimpleQueue[tuple[int, str, str, str, dict[str, Any]]] = (
             queue.SimpleQueue()
         )  # events for the journal that do not come through the event ring
@@ -229,11 +230,14 @@ class Recorder(threading.Thread):
             return
         with contextlib.suppress(EOFError, OSError):
             while self.notes_in.poll(0):
-                time_ns, text = self.notes_in.recv()
-                self._pending_notes.append((int(time_ns), str(text)))
-                self.journal("note", "driver_error", "daemon", {"message": str(text)}, time_ns)
+                note = self.notes_in.recv()
+                if not isinstance(note, DriverNote):
+                    continue  # nothing else is sent on this pipe
+                self._pending_notes.append(note)
+                detail = {"message": note.text}
+                self.journal("note", "driver_error", "daemon", detail, note.time_ns)
                 if len(self.notes) < 100:
-                    self.notes.append(str(text))
+                    self.notes.append(note.text)
 
     def _fail(self, exc: OSError) -> None:
         where = self._writer.path if self._writer is not None else self.runs_dir
@@ -306,16 +310,16 @@ class Recorder(threading.Thread):
             else:
                 keep.append(row)
         self._pending_events = keep
-        later: list[tuple[int, str]] = []
-        for time_ns, text in self._pending_notes:
-            if time_ns <= upto_ns:
-                t_s = (time_ns - self._run_start_ns) / 1e9
-                detail = {"message": text}
+        later: list[DriverNote] = []
+        for note in self._pending_notes:
+            if note.time_ns <= upto_ns:
+                t_s = (note.time_ns - self._run_start_ns) / 1e9
+                detail = {"message": note.text}
                 self._writer.write_event(
-                    time_ns, "note", "driver_error", source="daemon", detail=detail, t_s=t_s
+                    note.time_ns, "note", "driver_error", source="daemon", detail=detail, t_s=t_s
                 )
             else:
-                later.append((time_ns, text))
+                later.append(note)
         self._pending_notes = later
 
     def _stats(self, part: np.ndarray) -> None:

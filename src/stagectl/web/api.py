@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import functools
 import hmac
-import json
 import math
 import os
 import re
@@ -50,6 +49,7 @@ from stagectl.daemon.bridge import (
     StageBridge,
 )
 from stagectl.daemon.events import Source
+from stagectl.daemon.status import Status
 from stagectl.web.access import HostPolicy, Throttle, client_key, retry_after_s
 from stagectl.web.asgi_guard import HostAndOriginGuard, validation_error
 from stagectl.web.fanout import STALLED_S, Fanout
@@ -159,7 +159,7 @@ class StatusCache:
         with self._lock:
             now, commands = time.monotonic(), self.bridge.commands_sent
             if now - self._at > self.max_age_s or commands != self._commands:
-                self._body = json.dumps(for_clients(self.bridge.status())).encode()
+                self._body = self.bridge.status().model_dump_json().encode()
                 self._at, self._commands = now, commands
             return self._body
 
@@ -175,16 +175,6 @@ async def estop_authorised(request: Request) -> Source:
     if access.open_estop:
         return Source.LOCAL
     return await authorised(request)
-
-
-def for_clients(status: dict[str, Any]) -> dict[str, Any]:
-    """The status as a person or a client reads it: stages by their number, from 1
-    (``stage``, each stage's ``number``), beside the index the paths take (from 0)."""
-    out = dict(status)
-    out["stage_index"] = status["stage"]
-    out["stage"] = status["stage"] + 1
-    out["stages"] = [{**s, "number": s["index"] + 1} for s in status["stages"]]
-    return out
 
 
 #: The source of a command: the token's, so no header can claim another.
@@ -246,7 +236,7 @@ def create_app(
 
     status_cache = StatusCache(bridge)
 
-    @app.get("/api/status", response_model=dict[str, Any])
+    @app.get("/api/status", response_model=Status)
     async def status() -> Response:
         """The stage now: state, fault, stages, loop timing, the latest tick. Stages are
         numbered from 1: ``stage`` is the running stage's number and each stage has its
@@ -262,7 +252,8 @@ def create_app(
 
     @app.get("/api/recipes")
     def recipes() -> list[dict[str, Any]]:
-        return [{"name": bridge.cfg.run.name, "stages": for_clients(bridge.status())["stages"]}]
+        stages = [s.model_dump() for s in bridge.status().stages]
+        return [{"name": bridge.cfg.run.name, "stages": stages}]
 
     def recording(run_id: str) -> Path | None:
         """The run's file, if ``run_id`` names a regular file inside runs/ (else None)."""

@@ -18,6 +18,7 @@ import urllib.request
 from typing import Any
 
 from stagectl.daemon.bridge import GENERATOR_NAMES
+from stagectl.daemon.status import Status
 from stagectl.web import cli_credential
 
 DEFAULT_URL = "http://127.0.0.1:8081"
@@ -81,10 +82,9 @@ def _stage_count(url: str) -> int | None:
     """How many stages the daemon's recipe has (None if it does not say)."""
     try:
         with urllib.request.urlopen(url + "/api/status", timeout=10.0) as r:
-            stages = json.loads(r.read()).get("stages")
-    except (OSError, ValueError, AttributeError):
+            return len(Status.model_validate_json(r.read()).stages)
+    except (OSError, ValueError):  # pydantic's ValidationError is a ValueError
         return None
-    return len(stages) if isinstance(stages, list) else None
 
 
 def daemon_url(given: str | None) -> str:
@@ -150,6 +150,11 @@ def request(args: argparse.Namespace) -> dict[str, Any]:
         raise CtlError(_refused_token(args.token, credential, args.url))
     if status >= 400:
         raise CtlError(f"refused ({status}): {_detail(answer)}")
+    if args.action == "status":
+        try:  # read by its model: a daemon that says something else is named, not printed
+            return Status.model_validate(answer).model_dump(mode="json")
+        except ValueError as exc:
+            raise CtlError(f"the answer at {args.url} is no stagectl status: {exc}") from None
     return answer
 
 

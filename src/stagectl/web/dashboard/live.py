@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from stagectl.daemon.bridge import StageBridge
+from stagectl.daemon.status import Status
 from stagectl.daemon.telemetry import ROW, ROW_FIELDS
 from stagectl.recording.index import run_state_name
 from stagectl.web.dashboard.frame import (
@@ -130,39 +131,32 @@ class LiveFeed:
         if latest_row is not None:
             offset_ns = time.time_ns() - time.monotonic_ns()
             wall_ms = (latest["time_ns"] + offset_ns) / 1e6
-        loop = dict(status["loop"])
+        loop = status.loop.model_dump()
         loop["rate_hz"] = self._rate(latest, status)
         return Frame(
-            state=status["state"],
-            homed=status["homed"],
-            fault=status["fault"],
-            stage=status["stage"],
+            state=status.state,
+            homed=status.homed,
+            fault=status.fault,
+            stage=status.stage_index,
             stages=[
-                StageRow(
-                    s["index"],
-                    s["name"],
-                    s["duration_s"],
-                    s["force_desired_n"],
-                    s["generator"],
-                    s["ilc"],
-                )
-                for s in status["stages"]
+                StageRow(s.index, s.name, s.duration_s, s.force_desired_n, s.generator, s.ilc)
+                for s in status.stages
             ],
             chart=decimate(self.window.columns()),
             latest=latest,
             loop=loop,
-            health=status["backend_health"],
+            health=status.backend_health,
             events=list(self._events),
             surface=self.surface.points(),
             sample_wall_ms=wall_ms,
             charted_from_ns=self._charted_from_ns,
         )
 
-    def _rate(self, latest: dict[str, float], status: dict[str, Any]) -> float:
+    def _rate(self, latest: dict[str, float], status: Status) -> float:
         """Ticks per second over the last ~2.5 s of refreshes (the loop's real rate)."""
         if not latest:
             return 0.0
-        now = (latest["time_ns"] / 1e9, int(status["ticks"]))
+        now = (latest["time_ns"] / 1e9, status.ticks)
         self._tick_times.append(now)
         t0, n0 = self._tick_times[0]
         return (now[1] - n0) / (now[0] - t0) if now[0] > t0 else 0.0
