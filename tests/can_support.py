@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import pytest
 
-from conftest import ROOT, config_dict, short, write_toml
+from conftest import ROOT, config_dict, scheduled_as_the_control_process, short, write_toml
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command
@@ -54,6 +54,7 @@ def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None
     # past the 0.3 s default once under a loaded CI run (bring-up: "No SDO response").
     can["sdo_timeout_s"] = 2.0
     data["daemon"]["autostart"] = False
+    data["daemon"]["cpu"] = "none"  # unpinned, as every test's daemon but where pinning is the test
     return data
 
 
@@ -122,7 +123,8 @@ class LoopRig:
 
     def run(self, ticks: int) -> None:
         args = (self.ring, self.events, self.status, self.recv, None)
-        run_loop(self.cfg, self.driver, self.sup, *args, max_ticks=ticks)
+        with scheduled_as_the_control_process(self.cfg.daemon.realtime_priority):
+            run_loop(self.cfg, self.driver, self.sup, *args, max_ticks=ticks)
 
     def until(self, state: RunState, seconds: float) -> None:
         """Tenths of a second of loop until the supervisor is in ``state``."""

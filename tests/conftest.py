@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import gc
 import json
 import os
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -55,15 +58,25 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     where allowed), and two such pairs on two cores would leave the emulators no core
     of their own, while these tests judge the emulated drives' timing. The modules that
     drive a Chromium share one too: two browsers, each beside its daemon, on two cores
-    made a page's controls take longer than their 60 s deadline."""
+    made a page's controls take longer than their 60 s deadline. The modules that pin
+    their daemons' loops share a third (PINNING_MODULES)."""
     for item in items:
         if item.get_closest_marker("emulated_rig") is not None:
             group = "emulated-rig"
+        elif item.nodeid.split("::", 1)[0] in PINNING_MODULES:
+            group = "pinned-cpus"
         elif "chromium" in getattr(item, "fixturenames", ()) or _launches_chromium(item):
             group = "chromium"
         else:
             group = item.nodeid.split("::", 1)[0]
         item.add_marker(pytest.mark.xdist_group(group))
+
+
+#: Modules whose daemons pin their loop to a CPU (the embedded default takes the last
+#: free one, test_cpus runs two, test_bridge pins CPU 0): on two workers, two of them
+#: beside a third pinned loop would find no CPU free, and `serve` then refuses to start.
+#: Every other test's daemon runs unpinned (stage_support.demo, can_support.can_demo).
+PINNING_MODULES = frozenset({"tests/test_cpus.py", "tests/test_daemon.py", "tests/test_bridge.py"})
 
 
 def _launches_chromium(item: pytest.Item) -> bool:
@@ -188,3 +201,32 @@ def _no_daemon_left_running() -> Any:
     before = list(Daemon.running)
     yield
     Daemon.stop_all(keep=before)
+
+
+@contextlib.contextmanager
+def scheduled_as_the_control_process(priority: int) -> Iterator[None]:
+    """This thread (the loop) at SCHED_FIFO ``priority`` and the process's other threads
+    (canopen's and python-can's receivers) one below, the collector off, as the control
+    process runs them (daemon/loop.py, timing.py); everything back to SCHED_OTHER after.
+    At SCHED_OTHER, beside another test worker's Chromium, a 1 kHz loop here was held
+    off its CPU for ~100 ms at a time (a probe both ways: none at SCHED_FIFO), and the
+    rig's drives went silent on it."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        yield
+        return
+    me = threading.get_native_id()
+
+    def each_thread(policy: int, mine: int, others: int) -> None:
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            with contextlib.suppress(OSError):  # a thread that just ended, or not allowed
+                os.sched_setscheduler(tid, policy, os.sched_param(mine if tid == me else others))
+
+    collecting = gc.isenabled()
+    gc.disable()
+    each_thread(os.SCHED_FIFO, priority, priority - 1)
+    try:
+        yield
+    finally:
+        each_thread(os.SCHED_OTHER, 0, 0)  # those started during the run inherited FIFO
+        if collecting:
+            gc.enable()

@@ -7,7 +7,7 @@ import multiprocessing as mp
 import numpy as np
 import pytest
 
-from conftest import config_dict
+from conftest import config_dict, scheduled_as_the_control_process
 from stage_support import demo
 from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
@@ -54,7 +54,9 @@ def _loop(  # type: ignore[no-untyped-def]
     sup.submit(Command(Op.START, Source.CLI))
     recv, _send = mp.Pipe(duplex=False)
     try:
-        run_loop(cfg, driver, sup, ring, events, status, recv, None, ticks, notes, clock)
+        priority = cfg.daemon.realtime_priority if clock is MONOTONIC else 0
+        with scheduled_as_the_control_process(priority):
+            run_loop(cfg, driver, sup, ring, events, status, recv, None, ticks, notes, clock)
     finally:
         status.close()
         status.unlink()

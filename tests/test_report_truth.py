@@ -294,8 +294,8 @@ def test_a_fault_e_stopped_in_its_retract_ended_as_a_fault() -> None:
     trace = drive(cfg, 5000, at={2400: Command(Op.ESTOP, Source.CLI)})
     records = []
     for event in trace.events:
-        kind, name, _source, detail = describe_event(tuple(float(v) for v in event), cfg)
-        records.append((kind, name, detail))
+        w = describe_event(event, cfg)  # the supervisor's Event, as the ring's reader has it
+        records.append((w.kind, w.name, w.detail))
     names = [(kind, name) for kind, name, _ in records]
     first_fault = next(name for kind, name in names if kind == "fault")
     assert names.index(("fault", first_fault)) < names.index(("operator", "estop"))

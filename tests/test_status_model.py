@@ -57,3 +57,23 @@ def test_a_status_reads_into_its_enums() -> None:
 def test_a_status_that_is_not_one_is_refused_by_name(field: str, value: Any) -> None:
     with pytest.raises(ValidationError, match=field):
         Status.model_validate(_status(**{field: value}))
+
+
+def test_an_event_row_decodes_into_its_enums_once() -> None:
+    """The event ring's floats back into the Event the supervisor pushed, by field name."""
+    from stagectl.daemon.events import (
+        Event,
+        EventKind,
+        Op,
+        Refusal,
+        Source,
+        event_from_row,
+    )
+
+    pushed = Event(
+        7_000, EventKind.REJECTED, int(Op.SET_FORCE), 1, 3.5, Source.API, 4, Refusal.FORCE, -1, 0.0
+    )
+    got = event_from_row([float(v) for v in pushed])
+    assert got == pushed
+    assert got.kind is EventKind.REJECTED and got.source is Source.API
+    assert got.reason is Refusal.FORCE

@@ -29,9 +29,17 @@ from stagectl.core.generators import GENERATOR_NAMES as GENERATOR_NAMES  # noqa:
 from stagectl.core.generators import GeneratorName
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command, Situation, refusal, reject_reason
-from stagectl.daemon.events import Event, EventKind, Fault, Op, Refusal, Source
+from stagectl.daemon.events import (
+    Event,
+    EventKind,
+    Fault,
+    Op,
+    Refusal,
+    Source,
+    event_from_row,
+)
 from stagectl.daemon.messages import Inject, RaiseFault
-from stagectl.daemon.names import describe_event
+from stagectl.daemon.names import NamedEvent, describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.status import (
     FaultHelpStatus,
@@ -293,24 +301,15 @@ class StageBridge:
     def telemetry(self, since: int) -> Block:
         return self.ring.read(since)
 
-    def events(self, since: int) -> list[dict[str, Any]]:
-        """Events numbered ≥ ``since``, named; each carries its sequence number ``seq``."""
+    def events(self, since: int) -> list[NamedEvent]:
+        """Events numbered ≥ ``since``, decoded and named."""
         if self.event_ring is None:
             return []
         block = self.event_ring.read(since)
         out = []
         for i, row in enumerate(block.rows.tolist()):
-            kind, name, source, detail = describe_event(tuple(row), self.cfg)
-            out.append(
-                {
-                    "seq": block.first + i,
-                    "time_ns": int(row[0]),
-                    "kind": kind,
-                    "name": name,
-                    "source": source,
-                    "detail": detail,
-                }
-            )
+            event = event_from_row(row)
+            out.append(NamedEvent(block.first + i, event, describe_event(event, self.cfg)))
         return out
 
     def status(self) -> Status:

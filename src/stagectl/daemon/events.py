@@ -6,6 +6,7 @@ the timed path); everything else turns them back into these names.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from enum import IntEnum
 from typing import NamedTuple
 
@@ -187,3 +188,21 @@ class Event(NamedTuple):
     #: long; its value is ``value``
     injection: int = -1
     duration_s: float = 0.0
+
+
+def event_from_row(row: Sequence[float]) -> Event:
+    """An event ring's row (floats, in EVENT_FIELDS order) as the Event it carries, its
+    codes back in their enums: decoded once, where it is read."""
+    r = dict(zip(Event._fields, row, strict=True))
+    return Event(
+        time_ns=int(r["time_ns"]),
+        kind=EventKind(int(r["kind"])),
+        code=int(r["code"]),
+        stage=int(r["stage"]),
+        value=float(r["value"]),
+        source=Source(int(r["source"])),
+        ref=int(r["ref"]),
+        reason=Refusal(int(r["reason"])),
+        injection=int(r["injection"]),
+        duration_s=float(r["duration_s"]),
+    )

@@ -38,7 +38,7 @@ import numpy as np
 from stagectl import __version__
 from stagectl.config.schema import RunConfig
 from stagectl.config.secrets import public_config
-from stagectl.daemon.events import Fault
+from stagectl.daemon.events import Fault, event_from_row
 from stagectl.daemon.messages import DriverNote
 from stagectl.daemon.names import describe_event
 from stagectl.daemon.telemetry import ROW, Ring
@@ -206,8 +206,9 @@ class Recorder(threading.Thread):
 
     def _journal_events(self, rows: np.ndarray) -> None:
         for row in rows:
-            kind, name, source, detail = describe_event(tuple(row), self.cfg)
-            self._journal_line(int(row[0]), kind, name, source, detail)
+            event = event_from_row(row)
+            w = describe_event(event, self.cfg)
+            self._journal_line(event.time_ns, w.kind, w.name, w.source, w.detail)
 
     def _journal_line(
         self, time_ns: int, kind: str, name: str, source: str, detail: dict[str, Any]
@@ -302,10 +303,11 @@ class Recorder(threading.Thread):
         keep: list[tuple[float, ...]] = []
         for row in self._pending_events:
             if row[0] <= upto_ns:
-                kind, name, source, detail = describe_event(row, self.cfg)
-                t_s = (row[0] - self._run_start_ns) / 1e9
+                event = event_from_row(row)
+                w = describe_event(event, self.cfg)
+                t_s = (event.time_ns - self._run_start_ns) / 1e9
                 self._writer.write_event(
-                    int(row[0]), kind, name, source=source, detail=detail, t_s=t_s
+                    event.time_ns, w.kind, w.name, source=w.source, detail=w.detail, t_s=t_s
                 )
             else:
                 keep.append(row)

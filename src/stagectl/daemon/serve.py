@@ -30,7 +30,7 @@ from stagectl.config import ConfigError, RunConfig, load_config, parse_config
 from stagectl.config.web_schema import WebSection
 from stagectl.daemon import cpus
 from stagectl.daemon.bridge import StageBridge
-from stagectl.daemon.events import Fault, Source
+from stagectl.daemon.events import Fault, RunEvent, Source
 from stagectl.daemon.resources import ResourceBusy, ResourceError, claim
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.daemon.telemetry import ROW
@@ -207,23 +207,24 @@ def _tell(
 ) -> int:
     """Say what the events since ``seen`` mean for a person; returns the next to read."""
     for event in runtime.bridge.events(seen):
-        seen = event["seq"] + 1
-        kind, name, detail = event["kind"], event["name"], event["detail"]
-        if kind == "run" and name == "start":
+        seen = event.seq + 1
+        w = event.words
+        if event.is_run(RunEvent.START):
             run.clear()
-        run.append((kind, name, detail))
-        if kind == "fault":
-            say(f"fault: {name}")
-            if name == Fault.RETRACT_FAILED.label:
+        run.append((w.kind, w.name, w.detail))
+        fault = event.fault
+        if fault is not None:
+            say(f"fault: {fault.label}")
+            if fault is Fault.RETRACT_FAILED:
                 say(f"error: {_stuck(runtime.bridge)}")
-            if name == Fault.OVERRUN.label and runtime.control_cpu is not None:
+            if fault is Fault.OVERRUN and runtime.control_cpu is not None:
                 _overrun_rivals(runtime, say)
-        elif kind == "run" and name == "start":
+        elif event.is_run(RunEvent.START):
             say("run started")
-        elif kind == "run" and name == "end":
+        elif event.is_run(RunEvent.END):
             ending = end_state(run)
-            fault = "" if ending.fault is None else f": {ending.fault}"
-            say(f"run ended ({ending.state}{fault})")
+            named = "" if ending.fault is None else f": {ending.fault}"
+            say(f"run ended ({ending.state}{named})")
     return seen
 
 

@@ -17,10 +17,44 @@ import logging
 import multiprocessing as mp
 import signal
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, NamedTuple
 
 from stagectl.config.schema import RunConfig
 from stagectl.hardware.interface import DriverError
+
+
+# -- the pipe's messages: the daemon's requests, then the rig's answers ------------------
+class Stop(NamedTuple):
+    pass
+
+
+class Snapshot(NamedTuple):
+    pass
+
+
+class Injection(NamedTuple):
+    kind: str
+    params: dict[str, float]
+
+
+class Started(NamedTuple):
+    endpoint: tuple[str, str]  # the python-can interface and channel of its bus
+
+
+class Answer(NamedTuple):
+    refused: str | None = None  # why an injection was refused; None: done
+
+
+class Took(NamedTuple):
+    snapshot: dict[str, Any]  # EmulatedRig.snapshot()
+
+
+class Broke(NamedTuple):
+    error: str  # why the rig could not start or went down
+
+
+Request = Stop | Snapshot | Injection
+Reply = Started | Answer | Took | Broke
 
 START_TIMEOUT_S = 30.0  # a cold interpreter importing canopen and numpy, on a busy machine
 ANSWER_TIMEOUT_S = 1.0
@@ -35,34 +69,35 @@ def _child(cfg: RunConfig, conn: Connection) -> None:
     from stagectl.hardware.can_emulator.service import Emulator, serve_emulator
 
     def ready(emulator: Emulator) -> None:
-        conn.send(("ready", emulator.endpoint))
+        host, channel = emulator.endpoint
+        conn.send(Started((str(host), str(channel))))
 
     def wait(emulator: Emulator) -> None:
         while True:
             try:
                 if not conn.poll(0.2):
                     continue
-                message = conn.recv()
+                message: Request = conn.recv()
             except (EOFError, OSError):
                 return  # the control process is gone
-            if message[0] == "stop":
-                return
-            if message[0] == "snapshot":
-                conn.send(("snapshot", emulator.rig.snapshot()))
-                continue
-            _, kind, params = message
-            try:
-                emulator.inject(kind, **params)
-            except (ValueError, KeyError) as exc:
-                conn.send(("refused", str(exc)))
-            else:
-                conn.send(("done", ""))
+            match message:
+                case Stop():
+                    return
+                case Snapshot():
+                    conn.send(Took(emulator.rig.snapshot()))
+                case Injection(kind=kind, params=params):
+                    try:
+                        emulator.inject(kind, **params)
+                    except (ValueError, KeyError) as exc:
+                        conn.send(Answer(refused=str(exc)))
+                    else:
+                        conn.send(Answer())
 
     assert cfg.can is not None
     try:
         serve_emulator(cfg, cfg.can.emulator.port, ready, wait)
     except Exception as exc:  # noqa: BLE001 - whatever it was, the parent says it in one line
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn.send(Broke(f"{type(exc).__name__}: {exc}"))
 
 
 class EmulatorProcess:
@@ -86,11 +121,12 @@ class EmulatorProcess:
         if not parent.poll(START_TIMEOUT_S):
             self.stop()
             raise DriverError(f"can: the emulator did not start within {START_TIMEOUT_S:g} s")
-        kind, value = parent.recv()
-        if kind != "ready":
+        reply: Reply = parent.recv()
+        if not isinstance(reply, Started):
             self.stop()
-            raise DriverError(f"can: the emulator failed: {value}")
-        self._endpoint = (str(value[0]), str(value[1]))
+            why = reply.error if isinstance(reply, Broke) else repr(reply)
+            raise DriverError(f"can: the emulator failed: {why}")
+        self._endpoint = reply.endpoint
         log.info("emulator on %s %s (pid %s)", *self._endpoint, self._proc.pid)
 
     def endpoint(self) -> tuple[str, str]:
@@ -99,32 +135,42 @@ class EmulatorProcess:
             raise DriverError("can: the emulator is not running")
         return self._endpoint
 
-    def _ask(self, *message: Any) -> tuple[str, Any]:
+    def _ask(self, message: Request) -> Reply:
         """A request over the pipe and the child's answer, or a DriverError."""
         if self._conn is None:
             raise DriverError("can: the emulator is not running")
         try:
             self._conn.send(message)
             if not self._conn.poll(ANSWER_TIMEOUT_S):
-                raise DriverError(f"can: the emulator did not answer ({message[0]})")
-            answer, value = self._conn.recv()
+                what = type(message).__name__.lower()
+                raise DriverError(f"can: the emulator did not answer ({what})")
+            reply: Reply = self._conn.recv()
         except (EOFError, OSError) as exc:
             raise DriverError(f"can: the emulator is gone ({exc})") from None
-        return str(answer), value
+        if isinstance(reply, Broke):
+            raise DriverError(f"can: the emulator failed: {reply.error}")
+        return reply
 
     def inject(self, kind: str, **params: float) -> None:
-        answer, why = self._ask("inject", kind, params)
-        if answer == "refused":
-            raise ValueError(why)
+        match self._ask(Injection(kind, dict(params))):
+            case Answer(refused=str(why)):
+                raise ValueError(why)
+            case Answer():
+                return
+            case other:
+                raise DriverError(f"can: the emulator answered an injection with {other!r}")
 
     def snapshot(self) -> dict[str, Any]:
         """The rig's own view of itself (EmulatedRig.snapshot), from its process."""
-        return dict(self._ask("snapshot")[1])
+        reply = self._ask(Snapshot())
+        if not isinstance(reply, Took):
+            raise DriverError(f"can: the emulator answered a snapshot with {reply!r}")
+        return dict(reply.snapshot)
 
     def stop(self) -> None:
         if self._conn is not None:
             with contextlib.suppress(OSError, ValueError):  # the child may be gone already
-                self._conn.send(("stop",))
+                self._conn.send(Stop())
         if self._proc is not None:
             self._proc.join(5.0)
             if self._proc.is_alive():

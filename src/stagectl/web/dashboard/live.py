@@ -122,10 +122,11 @@ class LiveFeed:
             else {name: float(latest_row[i]) for i, name in enumerate(ROW_FIELDS)}
         )
         for event in self.bridge.events(self._event_seen):
-            self._event_seen = event["seq"] + 1
+            self._event_seen = event.seq + 1
+            shown = event.as_json()
             if self._clock.shape[0]:
-                event["t_s"], event["chart_t_s"] = self._run_time(float(event["time_ns"]))
-            self._events.append(event)
+                shown["t_s"], shown["chart_t_s"] = self._run_time(float(event.event.time_ns))
+            self._events.append(shown)
         status = self.bridge.status()
         wall_ms = None
         if latest_row is not None:
