@@ -77,7 +77,10 @@ class Daemon:
             # a gentle poll: a status costs the daemon's CPU, which an emulated rig beside
             # it on two cores needs
             time.sleep(poll_s)  # pacing: a condition's poll
-        raise AssertionError(f"run time {seconds:g} s not reached; last status {last}")
+        said = self.output()[-3000:]  # a fault's detail: what else ran on the loop's CPU
+        raise AssertionError(
+            f"run time {seconds:g} s not reached; last status {last}\ndaemon output:\n{said}"
+        )
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
         self.proc.send_signal(sig)

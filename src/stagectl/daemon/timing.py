@@ -46,6 +46,15 @@ def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
                 pinned = target
         except OSError as exc:
             warnings.append(f"could not pin the control process to cpu {cpu}: {exc.strerror}")
+    # The long set-up (locking every page: ~0.1 s for this process; a full collection)
+    # runs before SCHED_FIFO: at SCHED_FIFO it held its CPU that long, and a second
+    # daemon starting beside a running one stalled the first's loop into an overrun.
+    if not _lock_memory():
+        warnings.append("mlockall not permitted; page faults may add latency")
+    # No collector pauses on the timed path: everything allocated per tick is acyclic.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     granted: int | None = None
     if priority > 0:
         try:
@@ -54,12 +63,6 @@ def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
         except (OSError, AttributeError) as exc:
             reason = getattr(exc, "strerror", None) or str(exc)
             warnings.append(f"SCHED_FIFO {priority} not permitted ({reason}); running SCHED_OTHER")
-    if not _lock_memory():
-        warnings.append("mlockall not permitted; page faults may add latency")
-    # No collector pauses on the timed path: everything allocated per tick is acyclic.
-    gc.collect()
-    gc.freeze()
-    gc.disable()
     return RealtimeSetup(granted, pinned, warnings)
 
 
