@@ -484,3 +484,50 @@ def test_loop_statistics_are_cut_on_the_loops_clock_however_often_the_recorder_r
     for shared in (ring, events):
         shared.close()
         shared.unlink()
+
+
+def test_a_recorder_held_off_until_the_end_keeps_the_later_actions_out_of_the_run(
+    tmp_path: Path,
+) -> None:
+    """A busy machine held the recorder off from before the run's end to the daemon's
+    stop: its last poll reads the run's last rows, the rows after it and an E-stop pressed
+    after the run, at once, with the run's file still open. The file ends with the run;
+    the E-stop is in the journal."""
+    from stagectl.daemon.events import Event, EventKind, Op, RunEvent, Source
+    from stagectl.daemon.recorder import Recorder
+    from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring
+
+    cfg = parse_config(demo(2.0))
+    ring = Ring(None, 4096, len(ROW_FIELDS), create=True)
+    events = Ring(None, 64, len(EVENT_FIELDS), create=True)
+    rec = Recorder(cfg, ring, events, tmp_path, on_error=lambda why: None)
+    t0 = 5_000_000_000_000
+    for tick in range(1500):  # 1 s of run, then 0.5 s after it
+        row = np.zeros(len(ROW_FIELDS))
+        row[ROW["time_ns"]] = t0 + tick * 1_000_000
+        row[ROW["run_id"]] = 1.0
+        row[ROW["run_active"]] = 1.0 if tick < 1000 else 0.0
+        if tick == 0:
+            events.push(Event(t0, EventKind.RUN, RunEvent.START, 0, 0.0, Source.DAEMON))
+        if tick == 1000:
+            events.push(
+                Event(int(row[ROW["time_ns"]]), EventKind.RUN, RunEvent.END, -1, 0.0, Source.DAEMON)
+            )
+        if tick == 1200:
+            events.push(
+                Event(int(row[ROW["time_ns"]]), EventKind.OPERATOR, Op.ESTOP, -1, 0.0, Source.CLI)
+            )
+        ring.push(row)
+        if tick == 500:
+            rec.poll()  # the recorder's last poll before the machine held it off
+    assert rec.current is not None  # the run's file is open
+    rec.stop()  # nothing read since: the last poll reads the rest
+    rec.run()
+    [path] = tmp_path.glob("*.mcap")
+    names = [e["name"] for e in read_run(path).events]
+    assert names == ["start", "end"]
+    journal = [json.loads(x) for x in rec.journal_path.read_text().splitlines()]
+    assert [e["name"] for e in journal if e["kind"] == "operator"] == ["estop"]
+    for shared in (ring, events):
+        shared.close()
+        shared.unlink()

@@ -182,9 +182,12 @@ class Recorder(threading.Thread):
                     self._journal_line(*self._outside.get_nowait())
                 if self._journal is not None:
                     self._journal.flush()  # as it happens: a kill -9 loses at most a poll
-                if self._stop_event.is_set():
-                    self._write_events(upto_ns=float("inf"))
                 self._consume(block.rows)
+                if self._stop_event.is_set():
+                    # The last poll: what is left goes to a run still open. After the rows,
+                    # which close a run that ended in them: a recorder a busy machine held
+                    # off for the run's last polls wrote the operator's later E-stop into it.
+                    self._write_events(upto_ns=float("inf"))
                 if self._writer is not None and time.monotonic() - self._last_flush >= self.flush_s:
                     self._writer.flush()
                     self._last_flush = time.monotonic()
