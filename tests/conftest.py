@@ -11,7 +11,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterator
@@ -23,6 +22,7 @@ import pytest
 from stagectl.config import RunConfig, parse_config
 from stagectl.config.toml_write import dumps_config
 from stagectl.daemon.resources import lock_dir, running_daemons
+from stagectl.daemon.timing import realtime_helpers
 
 #: where a user's daemons lock their ports (read before the line below makes the tests' own)
 USERS_LOCK_DIR = lock_dir()
@@ -214,19 +214,17 @@ def scheduled_as_the_control_process(priority: int) -> Iterator[None]:
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         yield
         return
-    me = threading.get_native_id()
-
-    def each_thread(policy: int, mine: int, others: int) -> None:
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):
-            with contextlib.suppress(OSError):  # a thread that just ended, or not allowed
-                os.sched_setscheduler(tid, policy, os.sched_param(mine if tid == me else others))
-
     collecting = gc.isenabled()
     gc.disable()
-    each_thread(os.SCHED_FIFO, priority, priority - 1)
+    with contextlib.suppress(OSError):  # not allowed: the loop runs as it is
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    realtime_helpers(priority)  # the control process's own step for the other threads
     try:
         yield
     finally:
-        each_thread(os.SCHED_OTHER, 0, 0)  # those started during the run inherited FIFO
+        # every thread back, those started during the run too (they inherited FIFO)
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            with contextlib.suppress(OSError):  # a thread that just ended
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         if collecting:
             gc.enable()

@@ -47,7 +47,7 @@ from stagectl.daemon.timing import (
     make_realtime,
     realtime_helpers,
 )
-from stagectl.hardware.interface import Driver, StageReading
+from stagectl.hardware.interface import Driver, DriverError, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.logs import route_logs
 
@@ -147,14 +147,13 @@ def _handle(msg: Any, sup: Supervisor, driver: Driver) -> None:
             sup.raise_fault(fault)
 
 
-def _why(exc: Exception) -> str:
-    return f"{type(exc).__name__}: {exc}"
-
-
-def _note(notes: Connection | None, time_ns: int, step: str, why: str) -> None:
-    """Say why the driver failed, for the log (off the normal path: only on a failure)."""
+def _note(notes: Connection | None, time_ns: int, step: str, why: str | Exception) -> None:
+    """Say why the driver failed, for the log (off the normal path: only on a failure).
+    ``why``: the exception, or a driver's own words for it (safe_stop's answer)."""
     if notes is None:
         return
+    if isinstance(why, Exception):
+        why = f"{type(why).__name__}: {why}"
     # if the parent is gone, the fault itself is still in the events
     with contextlib.suppress(OSError, ValueError):
         notes.send(DriverNote(time_ns, f"driver {step}: {why}"))
@@ -206,7 +205,7 @@ def run_loop(
             reading = last_read = driver.read(deadline)
         except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
             sup.raise_fault(Fault.DRIVER_ERROR)
-            _note(notes, deadline, "read", _why(exc))
+            _note(notes, deadline, "read", exc)
             # Nothing was read: the last reading stands in (where the axes were, for
             # holding them), and is not judged, so one error is one fault.
             judge = False
@@ -220,7 +219,7 @@ def run_loop(
             stop_problem = apply_output(driver, out, deadline)
         except Exception as exc:  # noqa: BLE001
             sup.raise_fault(Fault.DRIVER_ERROR)
-            _note(notes, deadline, "write", _why(exc))
+            _note(notes, deadline, "write", exc)
             stop_problem = driver.safe_stop()
         if out.reactivate:
             stop_reported = False  # enabled again: a stop that fails now is news again
@@ -232,7 +231,7 @@ def run_loop(
             last_fault = sup.fault
             if sup.fault is Fault.HOMING_FAILED:
                 why = driver.homing_problem() or "homing was stopped before it finished"
-                _note(notes, deadline, "homing", f"DriverError: {why}")
+                _note(notes, deadline, "homing", DriverError(why))
             _health(status, driver)  # the counters at the fault, before the recorder sees it
         # A tick's events go out before its row (the recorder relies on that order).
         for e in sup.events:
