@@ -93,3 +93,33 @@ def test_stages_are_numbered_from_1_in_what_a_client_reads(served: tuple[str, Pa
     )
     assert r.status_code == 404 and "stage 1 is index 0" in r.json()["detail"]
     assert "from 0" not in r.json()["detail"].split("(")[0]
+
+
+def test_status_from_something_that_is_no_daemon_is_named_not_printed(tmp_path: Path) -> None:
+    """`ctl status` reads the answer by the daemon's Status model: another program on the
+    port that answers JSON of its own is an error naming what is wrong, exit 1."""
+    import http.server
+    import threading
+
+    class NotADaemon(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            body = json.dumps({"state": "SLEEPING", "stages": []}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *_args: object) -> None:
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), NotADaemon)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_port}"
+        r = run_cli("ctl", "--url", url, "status", cwd=tmp_path)
+    finally:
+        server.shutdown()
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "is no stagectl status" in r.stderr and "state" in r.stderr
+    assert "SLEEPING" not in r.stdout
