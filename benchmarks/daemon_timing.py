@@ -10,7 +10,8 @@ In one run, one after the other:
    on, with every tick's lateness written to /loop/stats.
 
 Prints lateness p50/p99/max, overruns, and the CPU use of each process.
-Goal: the daemon's p99 ≤ 1.5× the bare loop's and ≤ 200 µs; max ≤ 2 ms.
+Goal: the daemon's p99 ≤ 1.5× the bare loop's and ≤ 200 µs; max ≤ 2 ms; the control
+process's CPU per tick ≤ 30 µs beyond the bare loop's.
 """
 
 from __future__ import annotations
@@ -139,7 +140,16 @@ def main() -> int:
         f"daemon p99 / bare p99 = {ratio:.2f} (goal ≤ 1.5); daemon p99 {daemon['p99']:.1f} µs "
         f"(goal ≤ 200); max {daemon['max']:.0f} µs (goal ≤ 2000): {'met' if ok else 'NOT met'}"
     )
-    return 0 if ok else 1
+    # The tick's own cost: the control process's CPU beyond the bare loop's, which
+    # waits the same way and does nothing (both at 1 kHz: a share of 1 ms per tick).
+    beyond_us = (cpu_d["control"] - cpu) * 1000.0
+    tick_ok = beyond_us <= 30.0
+    print(
+        f"control tick: {beyond_us:.1f} µs of CPU per tick beyond the bare loop "
+        f"(control {cpu_d['control'] * 100:.1f} % of a core / bare {cpu * 100:.1f} % = "
+        f"{cpu_d['control'] / cpu:.2f}; goal ≤ 30 µs): {'met' if tick_ok else 'NOT met'}"
+    )
+    return 0 if ok and tick_ok else 1
 
 
 if __name__ == "__main__":

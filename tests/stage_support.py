@@ -1,13 +1,15 @@
-"""Run the supervisor against the simulated backend on simulated time (no processes).
+"""Run the control process's loop against the simulated backend on simulated time.
 
-The same read → step → write sequence as the control process, minus the
-clock: each tick's time is the previous plus one period. Returns the rows the
-control process would publish, so tests can check forces, states and events.
+The control process's own loop (daemon/loop.py's run_loop), supervisor, rings
+and sim backend, in this process, with only the clock simulated: each tick's
+time is the previous plus one period. Returns what the control process
+publishes (its rows and events), so tests can check forces, states and events.
 """
 
 from __future__ import annotations
 
 import copy
+import multiprocessing as mp
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -16,9 +18,11 @@ import numpy as np
 from conftest import config_dict, short
 from stagectl.config import RunConfig, parse_config
 from stagectl.daemon.commands import Command
-from stagectl.daemon.events import Event, Op, Source
-from stagectl.daemon.loop import apply_output
+from stagectl.daemon.events import Event, Op, Source, event_from_row
+from stagectl.daemon.loop import run_loop
 from stagectl.daemon.supervisor import Supervisor
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.timing import SimulatedClock
 from stagectl.hardware.sim import SimDriver
 
 PERIOD_NS = 1_000_000
@@ -34,6 +38,7 @@ class Trace(NamedTuple):
     state: np.ndarray
     stage: np.ndarray
     events: list[Event]
+    rows: np.ndarray  # every row the loop published, in ROW_FIELDS order
 
     def faults(self) -> list[str]:
         return [f.label for f in self.sup.faults_seen]
@@ -86,12 +91,31 @@ def live_demo(runs_dir: Path, seconds_per_stage: float, autostart: bool) -> dict
     return data
 
 
+class ScriptedClock(SimulatedClock):
+    """Simulated time from tick 0 at 0 ns, that submits each scripted command to the
+    supervisor as the loop waits for its tick, before the tick reads the stage (where a
+    command from the pipe would land)."""
+
+    def __init__(self, sup: Supervisor, at: dict[int, Command]) -> None:
+        super().__init__(-PERIOD_NS)  # the loop's first deadline is one period on: 0
+        self.sup = sup
+        self.at = at
+
+    def wait_until(self, deadline_ns: int) -> int:
+        command = self.at.get(deadline_ns // PERIOD_NS)
+        if command is not None:
+            self.sup.submit(command)
+        return super().wait_until(deadline_ns)
+
+
 def drive(
     cfg: RunConfig | dict[str, Any],
     ticks: int,
     at: dict[int, Command] | None = None,
     start: bool = True,
 ) -> Trace:
+    """The control process's own loop (run_loop), its rings and the sim backend for
+    ``ticks`` ticks (fewer if the supervisor finishes), on simulated time."""
     if isinstance(cfg, dict):
         cfg = parse_config(cfg)
     driver = SimDriver(cfg)
@@ -100,26 +124,33 @@ def drive(
     sup = Supervisor(cfg)
     if start:
         sup.submit(Command(Op.START, Source.CLI))
-    cols: dict[str, list[float]] = {k: [] for k in ("ft", "f", "x", "xc", "s", "k")}
-    events: list[Event] = []
-    t = 0
-    for i in range(ticks):
-        if at and i in at:
-            sup.submit(at[i])
-        r = driver.read(t)
-        out = sup.step(r)
-        apply_output(driver, out, t)
-        cols["ft"].append(r.force_true_n)
-        cols["f"].append(r.force_n)
-        cols["x"].append(r.position_mm)
-        cols["xc"].append(out.command.z_target_mm)
-        cols["s"].append(int(sup.state))
-        cols["k"].append(sup.stage)
-        events.extend(sup.events)
-        sup.events.clear()
-        t += PERIOD_NS
-    a = {k: np.asarray(v) for k, v in cols.items()}
-    return Trace(sup, driver, a["ft"], a["f"], a["x"], a["xc"], a["s"], a["k"], events)
+    ring = Ring(None, ticks, len(ROW_FIELDS), create=True)
+    events = Ring(None, 1 << 14, len(EVENT_FIELDS), create=True)
+    status = StatusBlock(None, len(cfg.stages), create=True)
+    commands, _ = mp.Pipe(duplex=False)
+    try:
+        clock = ScriptedClock(sup, at or {})
+        run_loop(cfg, driver, sup, ring, events, status, commands, None, ticks, None, clock)
+        rows = ring.read(0).rows
+        said = [event_from_row(e) for e in events.read(0).rows]
+    finally:
+        for shm in (ring, events, status):
+            shm.close()
+            shm.unlink()
+        commands.close()
+    col = {name: rows[:, ROW[name]] for name in ROW}
+    return Trace(
+        sup,
+        driver,
+        col["force_true_n"],
+        col["force_n"],
+        col["position_mm"],
+        col["position_command_mm"],
+        col["run_state"].astype(int),
+        col["stage_index"].astype(int),
+        said,
+        rows,
+    )
 
 
-__all__ = ["Trace", "config_dict", "demo", "drive", "live_demo", "on_the_plate"]
+__all__ = ["ScriptedClock", "Trace", "config_dict", "demo", "drive", "live_demo", "on_the_plate"]

@@ -14,14 +14,16 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
+import select
 import signal
 import sys
 import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from stagectl.config import parse_config
 from stagectl.config.backends import injection_kinds
@@ -39,7 +41,7 @@ from stagectl.daemon.messages import (
     Ready,
 )
 from stagectl.daemon.supervisor import Supervisor, TickOutput
-from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock, TickRow
+from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import (
     MONOTONIC,
     LoopClock,
@@ -50,10 +52,20 @@ from stagectl.daemon.timing import (
 from stagectl.hardware.interface import Driver, DriverError, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.logs import route_logs
+from stagectl.recording.state_row import write_state_row
 
 PARENT_CHECK_TICKS = 50
 CONTROL_NAME = "stagectl-loop"  # the control process's name (at most 15 characters)
 SWITCH_INTERVAL_S = 0.001
+# The loop's own columns of a row, after the recorded State fields.
+TIME_NS = ROW["time_ns"]
+LATENESS_NS = ROW["lateness_ns"]
+OVERRUNS = ROW["overruns"]
+OVERRUN_STREAK = ROW["overrun_streak"]
+FAULT = ROW["fault"]
+FORCE_SAMPLE = ROW["force_sample"]
+RUN_ID = ROW["run_id"]
+RUN_ACTIVE = ROW["run_active"]
 
 
 class Shutdown:
@@ -182,11 +194,16 @@ def run_loop(
     overruns = Overruns()
     deadline = clock.now_ns() + period_ns
     ticks = 0
-    nan = math.nan
+    nan = float("nan")
     _health(status, driver)  # the status has the backend's figures before the first tick
     last_fault = sup.fault
     stop_reported = False
     last_read: StageReading | None = None
+    # One poll object for the loop's life: Connection.poll(0) builds a selector on every
+    # call (2 µs a tick here, against 0.3 µs for this).
+    row = np.zeros(len(ROW_FIELDS))  # the tick's row, written in place each tick
+    waiting = select.poll()
+    waiting.register(commands.fileno(), select.POLLIN)
     while True:
         woke = clock.wait_until(deadline)
         lateness = woke - deadline
@@ -194,7 +211,7 @@ def run_loop(
         overruns.tick(missed)
         if missed:
             deadline += missed * period_ns  # skip, do not burst to catch up
-        while commands.poll(0):
+        while waiting.poll(0):  # a message, or the parent's end of the pipe closed
             try:
                 _handle(commands.recv(), sup, driver)
             except (EOFError, OSError):
@@ -238,38 +255,31 @@ def run_loop(
             events.push(e)  # an Event is a row of EVENT_FIELDS
         sup.events.clear()
         c = sup.ctrl
-        ring.push(
-            TickRow(
-                t_s=sup.run_time_s,
-                force_n=reading.force_n,
-                force_desired_n=c.force_desired_n,
-                position_mm=reading.position_mm,
-                position_command_mm=out.command.z_target_mm,
-                position_reference_mm=c.reference_mm,
-                impedance_offset_mm=c.impedance.offset_mm,
-                stiffness_estimate_n_per_mm=c.estimator.stiffness_n_per_mm,
-                location_estimate_mm=c.estimator.location_mm if c.estimator.ready else nan,
-                ilc_correction_mm=c.ilc.correction_mm,
-                stage_index=sup.stage,
-                # the controller's contact while it controls; after, its last word is stale
-                in_contact=1.0 if c.in_contact and sup.state in CONTROLLING else 0.0,
-                force_true_n=reading.force_true_n,
-                feed_position_mm=reading.feed_position_mm,
-                stiffness_true_n_per_mm=reading.stiffness_true_n_per_mm,
-                location_true_mm=reading.location_true_mm,
-                run_state=int(sup.state),
-                ilc_cycles=c.ilc.cycles,
-                force_zero_drift_n=c.drift.offset_n,
-                time_ns=deadline,
-                lateness_ns=lateness,
-                overruns=overruns.total,
-                overrun_streak=overruns.streak,
-                fault=int(sup.fault),
-                force_sample=reading.force_sample,
-                run_id=sup.run_id,
-                run_active=1.0 if sup.run_active else 0.0,
-            )
+        write_state_row(
+            row,
+            sup.run_time_s,
+            reading.force_n,
+            reading.position_mm,
+            out.command.z_target_mm,
+            c,
+            sup.stage,
+            # the controller's contact while it controls; after, its last word is stale
+            c.in_contact and sup.state in CONTROLLING,
+            reading.force_true_n,
+            reading.feed_position_mm,
+            reading.stiffness_true_n_per_mm,
+            reading.location_true_mm,
+            int(sup.state),
         )
+        row[TIME_NS] = deadline
+        row[LATENESS_NS] = lateness
+        row[OVERRUNS] = overruns.total
+        row[OVERRUN_STREAK] = overruns.streak
+        row[FAULT] = int(sup.fault)
+        row[FORCE_SAMPLE] = reading.force_sample
+        row[RUN_ID] = sup.run_id
+        row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
+        ring.push(row)
         ticks += 1
         _status(status, sup, overruns, ticks, deadline)
         if sup.finished or (max_ticks is not None and ticks >= max_ticks):

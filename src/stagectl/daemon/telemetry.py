@@ -36,43 +36,6 @@ ROW_FIELDS = STATE_NAMES + LOOP_FIELDS
 ROW = {name: i for i, name in enumerate(ROW_FIELDS)}
 
 
-class TickRow(NamedTuple):
-    """One tick as the control process publishes it, built by keyword. Its fields are
-    ROW_FIELDS (the recorded State fields of recording/schema.py, then the loop's own):
-    checked below, so a field added there and not here fails at import, not in a log."""
-
-    t_s: float
-    force_n: float
-    force_desired_n: float
-    position_mm: float
-    position_command_mm: float
-    position_reference_mm: float
-    impedance_offset_mm: float
-    stiffness_estimate_n_per_mm: float
-    location_estimate_mm: float
-    ilc_correction_mm: float
-    stage_index: float
-    in_contact: float
-    force_true_n: float
-    feed_position_mm: float
-    stiffness_true_n_per_mm: float
-    location_true_mm: float
-    run_state: float
-    ilc_cycles: float
-    force_zero_drift_n: float
-    time_ns: float
-    lateness_ns: float
-    overruns: float
-    overrun_streak: float
-    fault: float
-    force_sample: float
-    run_id: float
-    run_active: float
-
-
-if TickRow._fields != ROW_FIELDS:
-    raise RuntimeError(f"TickRow's fields differ from ROW_FIELDS: {TickRow._fields}")
-
 #: Columns of an event row: the supervisor's Event record, field for field.
 EVENT_FIELDS = Event._fields
 _HEADER = 8  # int64 slots: [0] rows written

@@ -35,7 +35,7 @@ from stagectl.hardware.interface import (
     StageReading,
 )
 from stagectl.sim.homing import HomingRun
-from stagectl.sim.rig import SimRig
+from stagectl.sim.rig import RigReading, SimRig
 from stagectl.sim.stage import StageParams
 
 DRIVE_FAULT_INJECTED = EMCY_POSITION_FEEDBACK  # as a drive would report its encoder
@@ -183,11 +183,11 @@ class SimDriver(Driver):
                 return f
         return None
 
-    def _advance_to(self, time_ns: int) -> None:
+    def _advance_to(self, time_ns: int) -> RigReading:
         periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
-        if periods:
-            self._rig.step(self._target_mm, self._feed_mm_per_s, periods)
+        reading = self._rig.step_and_sense(self._target_mm, self._feed_mm_per_s, periods)
         self._last_ns += periods * self._period_ns
+        return reading
 
     def _read(self, time_ns: int) -> StageReading:
         now_s = self._now_s = self._run_time_s(time_ns)
@@ -204,9 +204,8 @@ class SimDriver(Driver):
         self._z_stalled = stalled
         if self._homing_runs:
             self._homing_step(max(1, round((time_ns - self._last_ns) / self._period_ns)))
-        self._advance_to(time_ns)
-        st = self._rig.state
-        force, sample = self._rig.sense()
+        rig = self._advance_to(time_ns)
+        force, sample = rig.force_n, rig.force_sample
         if self._active("sensor_dropout", now_s) is not None:
             force, sample = self._last_force, self._last_sample  # no fresh sample arrives
         spike = self._active("force_spike", now_s)
@@ -219,12 +218,12 @@ class SimDriver(Driver):
             time_ns,
             force,
             sample,
-            float(st.z.position_mm) + self._zero_mm[0],
-            float(st.feed_mm) + self._zero_mm[1],
+            rig.position_mm + self._zero_mm[0],
+            rig.feed_position_mm + self._zero_mm[1],
             self._drive_fault,
-            float(st.contact_force_n),
-            float(st.stiffness_n_per_mm),
-            float(st.location_mm),
+            rig.contact_force_n,
+            rig.stiffness_n_per_mm,
+            rig.location_mm,
             self._homing,
         )
 

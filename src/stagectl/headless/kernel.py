@@ -15,35 +15,14 @@ from stagectl.core.run_state import RunState
 from stagectl.core.schedule import Schedule, stage_at, stage_settings
 from stagectl.jit import compile_loop, jitable_inline
 from stagectl.recording.schema import STATE_NAMES
+from stagectl.recording.state_row import COLUMN, write_state_row
 from stagectl.sim.stage import StageParams, StageState, stage_read, stage_step
+
+__all__ = ["COLUMN", "SIGNALS", "run_ticks", "run_ticks_interpreted", "tick"]
 
 #: Per-tick signals, in the column order of the array the kernel fills: the
 #: recorded State message's fields (recording/schema.py documents each).
 SIGNALS: tuple[str, ...] = STATE_NAMES
-COLUMN = {name: i for i, name in enumerate(SIGNALS)}
-# The kernel writes each column by its name's index: module constants, which numba
-# compiles in as numbers (a missing name is a KeyError at import).
-T_S = COLUMN["t_s"]
-FORCE_N = COLUMN["force_n"]
-FORCE_DESIRED_N = COLUMN["force_desired_n"]
-POSITION_MM = COLUMN["position_mm"]
-POSITION_COMMAND_MM = COLUMN["position_command_mm"]
-POSITION_REFERENCE_MM = COLUMN["position_reference_mm"]
-IMPEDANCE_OFFSET_MM = COLUMN["impedance_offset_mm"]
-STIFFNESS_ESTIMATE = COLUMN["stiffness_estimate_n_per_mm"]
-LOCATION_ESTIMATE = COLUMN["location_estimate_mm"]
-ILC_CORRECTION_MM = COLUMN["ilc_correction_mm"]
-STAGE_INDEX = COLUMN["stage_index"]
-IN_CONTACT = COLUMN["in_contact"]
-FORCE_TRUE_N = COLUMN["force_true_n"]
-FEED_POSITION_MM = COLUMN["feed_position_mm"]
-STIFFNESS_TRUE = COLUMN["stiffness_true_n_per_mm"]
-LOCATION_TRUE = COLUMN["location_true_mm"]
-RUN_STATE = COLUMN["run_state"]
-ILC_CYCLES = COLUMN["ilc_cycles"]
-FORCE_ZERO_DRIFT_N = COLUMN["force_zero_drift_n"]
-if len(COLUMN) != 19:
-    raise RuntimeError("the State fields changed: write every one in _run_ticks")
 STATE_APPROACH = float(RunState.APPROACH)  # a headless run is controlling throughout
 STATE_IN_CONTACT = float(RunState.IN_CONTACT)
 
@@ -97,27 +76,21 @@ def _run_ticks(
         cs, ss, stage, force, position = tick(
             cp, cs, ilc_memory, sp, ss, ring, noise, sched, stage, tick0 + i
         )
-        row = out[i]
-        row[T_S] = t
-        row[FORCE_N] = force
-        row[FORCE_DESIRED_N] = cs.force_desired_n
-        row[POSITION_MM] = position
-        row[POSITION_COMMAND_MM] = cs.command_mm
-        row[POSITION_REFERENCE_MM] = cs.reference_mm
-        row[IMPEDANCE_OFFSET_MM] = cs.impedance.offset_mm
-        row[STIFFNESS_ESTIMATE] = cs.estimator.stiffness_n_per_mm
-        # x̂_e does not exist before first contact
-        row[LOCATION_ESTIMATE] = cs.estimator.location_mm if cs.estimator.ready else np.nan
-        row[ILC_CORRECTION_MM] = cs.ilc.correction_mm
-        row[STAGE_INDEX] = stage
-        row[IN_CONTACT] = 1.0 if cs.in_contact else 0.0
-        row[FORCE_TRUE_N] = seen.contact_force_n
-        row[FEED_POSITION_MM] = seen.feed_mm
-        row[STIFFNESS_TRUE] = seen.stiffness_n_per_mm
-        row[LOCATION_TRUE] = seen.location_mm
-        row[RUN_STATE] = STATE_IN_CONTACT if cs.in_contact else STATE_APPROACH
-        row[ILC_CYCLES] = cs.ilc.cycles
-        row[FORCE_ZERO_DRIFT_N] = cs.drift.offset_n
+        write_state_row(
+            out[i],
+            t,
+            force,
+            position,
+            cs.command_mm,
+            cs,
+            stage,
+            cs.in_contact,
+            seen.contact_force_n,
+            seen.feed_mm,
+            seen.stiffness_n_per_mm,
+            seen.location_mm,
+            STATE_IN_CONTACT if cs.in_contact else STATE_APPROACH,
+        )
     return cs, ss, stage
 
 

@@ -11,17 +11,39 @@ millisecond each, and held every other thread of it (a CAN backend's receive
 threads) for that long. It is compiled, or loaded from numba's cache, when
 the rig is made, never on the first tick. ``STAGECTL_NO_JIT=1`` keeps it
 interpreted.
+
+The rig keeps its parameters and state in one-element boxes (numba's typed
+lists) that the compiled step reads and writes in place, and one call both
+advances the stage and reads its sensors: handing numba the parameters' 61
+fields and the state's 18 on every call, and boxing the new state back,
+cost the control process 10 of its 12 µs per tick here; through the boxes
+the tick's physics costs 3 µs.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-from stagectl.jit import compile_loop
+from stagectl.jit import box, compile_loop, jitable
 from stagectl.sim.sensor import force_ring, sensor_read
 from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
 
 
+class RigReading(NamedTuple):
+    """What one step of the rig leaves for the backend to read."""
+
+    force_n: float  # the sensor's reading
+    force_sample: int  # its sample number, −1 before the first
+    position_mm: float  # Z, where it is
+    feed_position_mm: float  # X, where the plate is
+    contact_force_n: float  # the truth at the tool's tip
+    stiffness_n_per_mm: float
+    location_mm: float
+
+
+@jitable
 def _advance(
     p: StageParams,
     st: StageState,
@@ -38,39 +60,88 @@ def _advance(
     return st
 
 
-advance = compile_loop(_advance)
+def _step_and_sense(
+    params_box: list[StageParams],
+    state_box: list[StageState],
+    ring: np.ndarray,
+    noise: np.ndarray,
+    target_mm: float,
+    feed_velocity_mm_per_s: float,
+    first_period: int,
+    periods: int,
+) -> tuple[float, int, float, float, float, float, float]:
+    p = params_box[0]
+    st = _advance(p, state_box[0], ring, target_mm, feed_velocity_mm_per_s, first_period, periods)
+    state_box[0] = st
+    force, sample = sensor_read(p.sensor, ring, st.substep, noise, st.creep_n)
+    return (
+        force,
+        sample,
+        st.z.position_mm,
+        st.feed_mm,
+        st.contact_force_n,
+        st.stiffness_n_per_mm,
+        st.location_mm,
+    )
+
+
+step_and_sense = compile_loop(_step_and_sense)
 
 
 class SimRig:
     def __init__(self, params: StageParams, start_mm: float, noise: np.ndarray) -> None:
-        self.params = params
         self.ring = force_ring(params.sensor)
         self.noise = noise
-        self.state: StageState = stage_at_rest(params, start_mm)
+        self._params = box(params)
+        self._state = box(stage_at_rest(params, start_mm))
         self.periods = 0
-        # Compile (or load) now, on a copy of the ring: stepping is pure otherwise.
-        advance(params, self.state, self.ring.copy(), start_mm, 0.0, 1, 1)
+        # Compile (or load) now, on copies, with the very types of every later call (a
+        # value read back from a box is another type to numba than the value put in: a
+        # first call with those would compile, or load, a specialisation on the tick).
+        step_and_sense(
+            box(self.params), box(self.state), self.ring.copy(), noise, start_mm, 0.0, 1, 1
+        )
+
+    @property
+    def params(self) -> StageParams:
+        return self._params[0]
+
+    @params.setter
+    def params(self, params: StageParams) -> None:
+        self._params[0] = params
+
+    @property
+    def state(self) -> StageState:
+        return self._state[0]
+
+    def step_and_sense(
+        self, target_mm: float, feed_velocity_mm_per_s: float, periods: int
+    ) -> RigReading:
+        """``periods`` control periods (0: none) with the Z target and the X velocity
+        held, then the sensors and the truth: the backend's read in one call."""
+        reading = RigReading(
+            *step_and_sense(
+                self._params,
+                self._state,
+                self.ring,
+                self.noise,
+                target_mm,
+                feed_velocity_mm_per_s,
+                self.periods + 1,
+                periods,
+            )
+        )
+        self.periods += periods
+        return reading
 
     def step(self, target_mm: float, feed_velocity_mm_per_s: float, periods: int = 1) -> None:
         """``periods`` control periods with the Z target and the X velocity held."""
-        self.state = advance(
-            self.params,
-            self.state,
-            self.ring,
-            target_mm,
-            feed_velocity_mm_per_s,
-            self.periods + 1,
-            periods,
-        )
-        self.periods += periods
+        self.step_and_sense(target_mm, feed_velocity_mm_per_s, periods)
 
     def sense(self) -> tuple[float, int]:
         """The force sensor's reading now: (force in N, sample number, −1 before the first)."""
-        st = self.state
-        force, sample = sensor_read(
-            self.params.sensor, self.ring, st.substep, self.noise, st.creep_n
-        )
-        return float(force), int(sample)
+        reading = self.step_and_sense(0.0, 0.0, 0)
+        return reading.force_n, reading.force_sample
 
     @property
     def time_s(self) -> float:
