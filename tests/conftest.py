@@ -5,8 +5,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import gc
+import inspect
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -61,6 +63,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     made a page's controls take longer than their 60 s deadline. The modules that pin
     their daemons' loops share a third (PINNING_MODULES)."""
     for item in items:
+        if _on_the_real_clock(item):
+            item.add_marker(pytest.mark.realtime)
         if item.get_closest_marker("emulated_rig") is not None:
             group = "emulated-rig"
         elif item.nodeid.split("::", 1)[0] in PINNING_MODULES:
@@ -77,6 +81,52 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 #: beside a third pinned loop would find no CPU free, and `serve` then refuses to start.
 #: Every other test's daemon runs unpinned (stage_support.demo, can_support.can_demo).
 PINNING_MODULES = frozenset({"tests/test_cpus.py", "tests/test_daemon.py", "tests/test_bridge.py"})
+
+
+#: What starts something on the machine's clock, in a test's source or a helper's it
+#: calls: a daemon (its process tree or its runtime), a Chromium, the emulated rig, the
+#: in-process CAN loop. A test that only uses the simulated clock names none of them.
+REAL_CLOCK = re.compile(
+    r"\bDaemonRuntime\b|\bDaemon\(|launch_chromium|\bLoopRig\b|\brun_can\(|\bemulator\b"
+    r"|\"serve\""
+)
+TESTS = Path(__file__).resolve().parent
+#: Helpers whose daemon runs on simulated time (their source names DaemonRuntime too).
+SIMULATED_TIME = frozenset({"simulated_runtime"})
+
+
+def _on_the_real_clock(item: pytest.Item) -> bool:
+    """The real-time tier: a test marked realtime or emulated_rig, one that drives a
+    Chromium, or one whose source, fixtures or the tests' own helpers they call (at any
+    depth) start something on the machine's clock (REAL_CLOCK). Every other test is the
+    logic tier, on simulated time or none: ``pytest -m "not realtime"`` runs that."""
+    if item.get_closest_marker("realtime") or item.get_closest_marker("emulated_rig"):
+        return True
+    if "chromium" in getattr(item, "fixturenames", ()) or _launches_chromium(item):
+        return True
+    function = getattr(item, "function", None)
+    info = getattr(item, "_fixtureinfo", None)
+    todo = [] if function is None else [function]
+    if info is not None:
+        todo += [d.func for defs in info.name2fixturedefs.values() for d in defs]
+    seen: set[object] = set()
+    while todo:
+        func = todo.pop()
+        code = getattr(func, "__code__", None)
+        if func in seen or code is None or not code.co_filename.startswith(str(TESTS)):
+            continue  # the project's own code is not the test's choice of clock
+        if getattr(func, "__name__", "") in SIMULATED_TIME:
+            continue
+        seen.add(func)
+        try:
+            source = inspect.getsource(func)
+        except (OSError, TypeError):
+            continue
+        if REAL_CLOCK.search(source):
+            return True
+        names = getattr(func, "__globals__", {})
+        todo += [names[n] for n in re.findall(r"\b(\w+)\(", source) if callable(names.get(n))]
+    return False
 
 
 def _launches_chromium(item: pytest.Item) -> bool:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import multiprocessing as mp
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -20,9 +21,10 @@ from stagectl.config import RunConfig, parse_config
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Event, Op, Source, event_from_row
 from stagectl.daemon.loop import run_loop
+from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.daemon.supervisor import Supervisor
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
-from stagectl.daemon.timing import SimulatedClock
+from stagectl.daemon.timing import PacedClock, SimulatedClock
 from stagectl.hardware.sim import SimDriver
 
 PERIOD_NS = 1_000_000
@@ -91,6 +93,16 @@ def live_demo(runs_dir: Path, seconds_per_stage: float, autostart: bool) -> dict
     return data
 
 
+def simulated_runtime(
+    cfg: RunConfig, speed: float = 1.0, say: Callable[[str], None] = lambda _m: None
+) -> DaemonRuntime:
+    """The daemon's runtime (recorder, bridge, rings, supervisor, sim backend) with its
+    control loop on simulated time, on a thread of this process (timing.PacedClock):
+    never late, whatever else the machine runs, and at most ``speed`` times as fast as
+    the machine's clock. A web server on its bridge is the daemon's API, as in serve."""
+    return DaemonRuntime(cfg, say, clock=PacedClock(speed))
+
+
 class ScriptedClock(SimulatedClock):
     """Simulated time from tick 0 at 0 ns, that submits each scripted command to the
     supervisor as the loop waits for its tick, before the tick reads the stage (where a
@@ -153,4 +165,13 @@ def drive(
     )
 
 
-__all__ = ["ScriptedClock", "Trace", "config_dict", "demo", "drive", "live_demo", "on_the_plate"]
+__all__ = [
+    "ScriptedClock",
+    "Trace",
+    "config_dict",
+    "demo",
+    "drive",
+    "live_demo",
+    "on_the_plate",
+    "simulated_runtime",
+]

@@ -14,7 +14,7 @@ import pytest
 from websockets.sync.client import connect
 
 from conftest import journal_until, run_cli, until
-from stage_support import live_demo
+from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.daemon.status import Status
@@ -28,7 +28,8 @@ Served = tuple[httpx.Client, DaemonRuntime, str]
 
 
 def _serve(data: dict[str, Any]) -> Iterator[Served]:
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    """A real web server on the daemon's bridge; its control loop on simulated time."""
+    with simulated_runtime(parse_config(data)) as rt:
         web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
         web.start()
         base = f"http://127.0.0.1:{web.port}"
@@ -280,7 +281,7 @@ def test_the_control_loops_own_refusal_comes_back_as_409_with_its_reason(tmp_pat
     from stagectl.daemon.events import Op, Source
 
     data = live_demo(tmp_path / "runs", 3.0, autostart=False)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         b = rt.bridge
         b._ticks_pass(5)
         with b._lock:  # a Pause sent straight to the loop while IDLE: only it can refuse

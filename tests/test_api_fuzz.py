@@ -16,9 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from stage_support import live_demo
+from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
-from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.web.server import WebServer
 
 TOKEN = "fuzz-token-0123456789abcdef"
@@ -28,7 +27,7 @@ def test_no_server_errors_anywhere_in_the_api(tmp_path: Path) -> None:
     data = live_demo(tmp_path / "runs", 3.0, autostart=True)
     exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
     assert exe is not None, "schemathesis is installed by the test command"
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
         web.start()
         try:

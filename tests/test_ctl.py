@@ -9,9 +9,8 @@ from pathlib import Path
 import pytest
 
 from conftest import run_cli
-from stage_support import live_demo
+from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
-from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.daemon.serve import embedded_default, with_ports
 from stagectl.web.server import WebServer
 
@@ -27,7 +26,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path
     mp.setenv("STAGECTL_RUNTIME_DIR", str(runtime))
     try:
         data = live_demo(tmp / "runs", 3.0, autostart=False)
-        with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+        with simulated_runtime(parse_config(data)) as rt:
             web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, DASHED)
             web.start()
             try:

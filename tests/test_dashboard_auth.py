@@ -18,7 +18,7 @@ from viser import GuiEvent
 
 from browser_support import launch_chromium
 from conftest import journal_until, until
-from stage_support import live_demo
+from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.web.dashboard.viser_compat import update_callbacks
@@ -59,7 +59,7 @@ def _one_browser(rt: DaemonRuntime, open_estop: bool = False) -> Iterator[tuple[
 
 def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None:
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=True))
-    with DaemonRuntime(cfg, lambda _m: None) as rt, _one_browser(rt) as (controls, client):
+    with simulated_runtime(cfg) as rt, _one_browser(rt) as (controls, client):
         _reach(rt, "IN_CONTACT")
         _click(controls.estop, client)
         controls.stages[1].ilc.value = False  # what the client's tick would set
@@ -82,7 +82,7 @@ def test_actions_from_a_viewer_are_refused_on_the_server(tmp_path: Path) -> None
 
 def test_wrong_tokens_make_a_guesser_wait_never_the_right_token(tmp_path: Path) -> None:
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=False))
-    with DaemonRuntime(cfg, lambda _m: None) as rt, _one_browser(rt) as (controls, client):
+    with simulated_runtime(cfg) as rt, _one_browser(rt) as (controls, client):
         for _ in range(3):
             controls.token_input.value = "a-wrong-token-long-enough"
             _click(controls.unlock, client)
@@ -108,7 +108,7 @@ def test_a_viewer_presses_the_e_stop_on_a_daemon_only_this_machine_reaches(
     """No token in the browser: the E-STOP is enabled and stops the run; nothing else works."""
     cfg = parse_config(live_demo(tmp_path / "runs", 30.0, autostart=True))
     with (
-        DaemonRuntime(cfg, lambda _m: None) as rt,
+        simulated_runtime(cfg) as rt,
         _one_browser(rt, open_estop=True) as (controls, client),
     ):
         _reach(rt, "IN_CONTACT")

@@ -8,10 +8,9 @@ import math
 from pathlib import Path
 
 from conftest import until
-from stage_support import demo, live_demo
+from stage_support import demo, live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.daemon.events import Source
-from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.hardware.interface import StageCommand
 from stagectl.hardware.sim import SimDriver
 from stagectl.recording.reader import read_run
@@ -89,7 +88,7 @@ def test_a_configured_fault_fires_once_and_not_again_after_a_reset() -> None:
 
 def test_an_injection_is_recorded_with_what_it_was(tmp_path: Path) -> None:
     data = live_demo(tmp_path / "runs", 30.0, autostart=False)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         b = rt.bridge
         b.start(source=Source.API)
         until(lambda: b.status().state == "IN_CONTACT", timeout=20)

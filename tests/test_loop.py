@@ -65,6 +65,7 @@ def _loop(  # type: ignore[no-untyped-def]
     return sup, driver, rows, ev
 
 
+@pytest.mark.realtime  # the loop on the machine's clock, at SCHED_FIFO
 def test_a_20_ms_stall_is_an_overrun_fault_and_the_stage_retracts(rings) -> None:  # type: ignore[no-untyped-def]
     data = demo(2.0, sim={"faults": [{"at_s": 1.0, "kind": "loop_stall", "duration_s": 0.02}]})
     data["safety"]["overrun_streak_max"] = 10
@@ -82,6 +83,7 @@ def test_a_20_ms_stall_is_an_overrun_fault_and_the_stage_retracts(rings) -> None
     assert np.max(np.diff(times)) >= 20e6
 
 
+@pytest.mark.realtime  # the loop on the machine's clock, at SCHED_FIFO
 def test_the_loop_holds_its_rate_and_publishes_every_tick(rings) -> None:  # type: ignore[no-untyped-def]
     data = demo(0.5)
     data["safety"]["overrun_streak_max"] = 100000  # this test is about the period, not stalls

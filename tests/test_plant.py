@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from stage_support import demo
+from stage_support import demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.config.build import sensor_noise, stage_params
 from stagectl.config.materials import MATERIALS, hertz_tangent_n_per_mm
@@ -296,7 +296,6 @@ def test_a_plant_the_estimator_does_not_assume_runs_on_the_daemon(tmp_path: Any)
     contact on its Hertz plate through the compliant tool, and records both forces."""
     from conftest import config_dict, until
     from stagectl.daemon.events import Source
-    from stagectl.daemon.runtime import DaemonRuntime
     from stagectl.recording.reader import read_run
 
     data = config_dict("plant-rig")
@@ -304,7 +303,7 @@ def test_a_plant_the_estimator_does_not_assume_runs_on_the_daemon(tmp_path: Any)
     data["safety"]["overrun_streak_max"] = 1000  # a loaded machine: not what this is about
     data["stages"][0]["duration_s"] = 4.0
     data["stages"][1]["duration_s"] = 2.0
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         b = rt.bridge
         b.start(source=Source.API)
         until(lambda: b.status().state == "IN_CONTACT", timeout=30)

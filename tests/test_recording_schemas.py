@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 
 from can_support import can_demo
 from conftest import config_dict, run_cli, short, until
-from stage_support import demo
+from stage_support import demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.core.run_state import CONTROLLING
 from stagectl.daemon.bridge import CommandRejected
@@ -64,7 +64,7 @@ def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
     data["safety"]["overrun_streak_max"] = 1000
     data["sim"] = {"faults": [{"at_s": 5.0, "kind": "sensor_dropout", "duration_s": 1.0}]}
     cfg = parse_config(data)
-    with DaemonRuntime(cfg, lambda _m: None) as rt:
+    with simulated_runtime(cfg) as rt:
         b = rt.bridge
         b.start(source=Source.API)
         _until(lambda: b.status().state == "IN_CONTACT")
@@ -175,7 +175,7 @@ def test_every_event_of_a_headless_run_keeps_to_the_schema_in_its_file(
 def test_the_can_backends_health_keeps_to_its_own_schema(tmp_path: Path) -> None:
     data = can_demo(0.5)
     data["daemon"].update(runs_dir=str(tmp_path / "runs"))
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:  # the emulator's clock
         rt.bridge.start(source=Source.API)
         _until(lambda: rt.recorder.current is not None)
         _until(lambda: rt.recorder.current is None, timeout=60.0)

@@ -25,13 +25,12 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, until
-from stage_support import demo, drive, live_demo
+from stage_support import demo, drive, live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.core.run_state import CONTROLLING
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Op, Source
 from stagectl.daemon.names import describe_event
-from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import RunLog, read_run
 
 STAGE_S = 1.5
@@ -42,7 +41,7 @@ GENERATORS = ("adaptive", "seraji", "jung", "integral", "fixed")  # stage 2, in 
 def record_session(runs_dir: Path) -> dict[str, Path]:
     """The session above; its files by run."""
     data = live_demo(runs_dir, STAGE_S, autostart=False)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         b = rt.bridge
 
         def state_is(name: str) -> None:

@@ -22,10 +22,9 @@ from websockets.sync.client import connect
 
 from conftest import free_ports, journal_until, run_cli, write_toml
 from daemon_process import Daemon
-from stage_support import live_demo
+from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.config.web_schema import LOOPBACK_NAMES
-from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
 from stagectl.web import cli_credential
 from stagectl.web.access import HostPolicy
@@ -268,7 +267,7 @@ def test_wrong_tokens_slow_only_the_guesser_never_the_right_token(tmp_path: Path
     loopback address (127.0.0.2 is the same machine); the operator's token and the CLI's
     credential still work at once, the E-stop above all."""
     data = live_demo(tmp_path / "runs", 3.0, autostart=False)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         web = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
         web.start()
         try:
@@ -334,7 +333,7 @@ def test_the_e_stop_needs_no_token_only_where_only_this_machine_reaches(tmp_path
     With a proxy's name allowed (its requests come from loopback for other machines),
     the E-stop needs the token like every command."""
     data = live_demo(tmp_path / "runs", 3.0, autostart=False)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         local = WebServer(rt.bridge, rt.runs_dir, "127.0.0.1", 0, TOKEN)
         proxied = WebServer(
             rt.bridge,

@@ -12,7 +12,8 @@ import pytest
 from stage_support import demo, drive
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command
-from stagectl.daemon.events import EventKind, Fault, Op, Source
+from stagectl.daemon.events import EventKind, Fault, Op, RunEvent, Source
+from stagectl.daemon.telemetry import ROW
 
 F_MAX = 100.0
 
@@ -165,6 +166,35 @@ def test_estop_then_reset_then_a_new_run() -> None:
     assert states[-1] == "DONE" and trace.sup.run_id == 2
     sources = {Op(e.code).label: e.source for e in trace.events if e.kind is EventKind.OPERATOR}
     assert sources["estop"] is Source.DASHBOARD and sources["reset"] is Source.DASHBOARD
+
+
+@pytest.mark.parametrize("stop", [Op.ESTOP, "fault"])
+def test_a_reset_while_the_stop_still_lifts_ends_the_run_there(stop: Op | str) -> None:
+    """The operator resets on the tick after the E-stop (or the fault), while its lift is
+    still under way: the run ends at the Reset, with the fault it had, the lift goes on
+    as the Reset's move, and the next Start is a run of its own."""
+    data = demo(0.5)
+    at = {1200: Command(Op.RESET, Source.DASHBOARD), 1500: Command(Op.START, Source.DASHBOARD)}
+    if stop is Op.ESTOP:
+        at[1199] = Command(Op.ESTOP, Source.DASHBOARD)
+    else:
+        data["sim"] = {"faults": [{"at_s": 1.199, "kind": "force_spike", "value": 1000.0}]}
+    trace = drive(data, 5000, at=at)
+    runs = [
+        (e.code, e.time_ns // 1_000_000, e.value) for e in trace.events if e.kind is EventKind.RUN
+    ]
+    start, end = int(RunEvent.START), int(RunEvent.END)
+    expected_fault = 0.0 if stop is Op.ESTOP else float(Fault.FORCE_LIMIT)
+    assert runs[:3] == [
+        (start, 0, runs[0][2]),
+        (end, 1200, expected_fault),
+        (start, 1500, runs[2][2]),
+    ]
+    active = trace.rows[:, ROW["run_active"]]
+    assert active[1199] == 1.0 and active[1200:1500].max() == 0.0  # the Reset's lift: no run
+    moving = trace.state[1200:1500]
+    assert RunState.MOVING in moving and RunState.IDLE in moving  # it lifted, then stood
+    assert trace.sup.run_id == 2 and trace.state[-1] == RunState.DONE
 
 
 def test_pause_freezes_the_stage_clock_and_the_feed() -> None:

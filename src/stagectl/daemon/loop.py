@@ -46,6 +46,7 @@ from stagectl.daemon.timing import (
     MONOTONIC,
     LoopClock,
     Overruns,
+    RealtimeSetup,
     make_realtime,
     realtime_helpers,
 )
@@ -107,8 +108,15 @@ def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> str | None:
 
 
 def _status(
-    status: StatusBlock, sup: Supervisor, overruns: Overruns, ticks: int, tick_ns: int
+    status: StatusBlock,
+    sup: Supervisor,
+    overruns: Overruns,
+    ticks: int,
+    tick_ns: int,
+    table: bool,
 ) -> None:
+    """This tick's status; the stage table too when ``table`` (it changed, or the first
+    tick: it changes only by an operator's edit, and rewriting it costs a µs a tick)."""
     status.put(
         run_state=sup.state,
         fault=sup.fault,
@@ -120,8 +128,9 @@ def _status(
         ticks=ticks,
         homed=1.0 if sup.homed else 0.0,
     )
-    t = sup.table
-    status.put_stage_table((t.force_desired_n, t.generator, t.ilc, t.feed_velocity_mm_per_s))
+    if table:
+        t = sup.table
+        status.put_stage_table((t.force_desired_n, t.generator, t.ilc, t.feed_velocity_mm_per_s))
     status.put(tick_ns=tick_ns)  # last: the bridge's sign that this tick's status is whole
 
 
@@ -202,6 +211,7 @@ def run_loop(
     # One poll object for the loop's life: Connection.poll(0) builds a selector on every
     # call (2 µs a tick here, against 0.3 µs for this).
     row = np.zeros(len(ROW_FIELDS))  # the tick's row, written in place each tick
+    table_edits = -1  # the operators' edits of the stage table the status has: none yet
     waiting = select.poll()
     waiting.register(commands.fileno(), select.POLLIN)
     while True:
@@ -281,7 +291,8 @@ def run_loop(
         row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
         ring.push(row)
         ticks += 1
-        _status(status, sup, overruns, ticks, deadline)
+        _status(status, sup, overruns, ticks, deadline, sup.table_edits != table_edits)
+        table_edits = sup.table_edits
         if sup.finished or (max_ticks is not None and ticks >= max_ticks):
             return
         if ticks % PARENT_CHECK_TICKS == 0:
@@ -311,15 +322,21 @@ def control_main(
     commands: Connection,
     replies: Connection,
     notes: Connection | None = None,
+    clock: LoopClock | None = None,
 ) -> None:
-    """Entry point of the control process (spawned by `stagectl serve`)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # a name of its own in ps, top and the overrun's detail (another daemon's included)
-    with contextlib.suppress(OSError):
-        Path("/proc/self/comm").write_text(CONTROL_NAME)
-    route_logs()  # canopen's and python-can's warnings, prefixed
-    parent = os.getppid()
+    """Entry point of the control process (spawned by `stagectl serve`); with a
+    ``clock``, of the control thread of a daemon on simulated time (DaemonRuntime with a
+    clock): the same loop, supervisor and driver, without the process's own set-up
+    (signals, its name, real-time scheduling), whose parent is this process."""
+    in_process = clock is not None
+    if not in_process:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        # a name of its own in ps, top and the overrun's detail (another daemon's included)
+        with contextlib.suppress(OSError):
+            Path("/proc/self/comm").write_text(CONTROL_NAME)
+        route_logs()  # canopen's and python-can's warnings, prefixed
+    parent = None if in_process else os.getppid()  # a thread cannot be orphaned
     cfg = parse_config(json.loads(cfg_json), "config")
     ring = Ring(ring_name, capacity, len(ROW_FIELDS), create=False)
     events = Ring(event_name, event_capacity, len(EVENT_FIELDS), create=False)
@@ -335,18 +352,32 @@ def control_main(
         sup = Supervisor(cfg)
         if cfg.daemon.autostart:
             sup.submit(Command(Op.START, Source.DAEMON))
-        rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu)
-        if rt.fifo_priority is not None:
-            rt.warnings.extend(realtime_helpers(rt.fifo_priority))
-        # Threads that deliver the backend's frames share the GIL with the loop; the
-        # default 5 ms switch interval would let one of them hold the loop that long.
-        # Shorter (0.2 ms) made the GIL change hands so often at 1 kHz over CAN that
-        # the receive threads fell behind (benchmarks/can_path.py).
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        if in_process:
+            rt = RealtimeSetup(None, None, [])  # simulated time: no deadline to keep
+        else:
+            rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu)
+            if rt.fifo_priority is not None:
+                rt.warnings.extend(realtime_helpers(rt.fifo_priority))
+            # Threads that deliver the backend's frames share the GIL with the loop; the
+            # default 5 ms switch interval would let one of them hold the loop that long.
+            # Shorter (0.2 ms) made the GIL change hands so often at 1 kHz over CAN that
+            # the receive threads fell behind (benchmarks/can_path.py).
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         fields = tuple(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS])
         notes_at_start = driver.startup_report()
         _reply(replies, Ready(rt.warnings, rt.fifo_priority, rt.cpu, fields, notes_at_start))
-        run_loop(cfg, driver, sup, ring, events, status, commands, parent, notes=notes)
+        run_loop(
+            cfg,
+            driver,
+            sup,
+            ring,
+            events,
+            status,
+            commands,
+            parent,
+            notes=notes,
+            clock=MONOTONIC if clock is None else clock,
+        )
     except Exception as exc:  # noqa: BLE001 - report, then the shutdown path
         _reply(replies, Failed(f"{type(exc).__name__}: {exc}", traceback.format_exc()))
     finally:

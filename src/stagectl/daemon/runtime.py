@@ -11,7 +11,9 @@ import contextlib
 import json
 import multiprocessing as mp
 import os
+import threading
 from collections.abc import Callable
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 from types import TracebackType
 
@@ -24,6 +26,7 @@ from stagectl.daemon.loop import control_main
 from stagectl.daemon.messages import Failed, Finished, Ready
 from stagectl.daemon.recorder import Recorder
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.timing import LoopClock
 
 RING_SECONDS = 10.0
 EVENT_CAPACITY = 4096
@@ -51,9 +54,33 @@ def _free_cpu(cfg: RunConfig, say: Callable[[str], None]) -> RunConfig:
     return cfg.model_copy(update={"daemon": d.model_copy(update={"cpu": cpu})})
 
 
+class _ControlThread(threading.Thread):
+    """The control loop on simulated time, on a thread of this process: what the
+    runtime asks of its control process (start, is_alive, join), and a kill it cannot do."""
+
+    def kill(self) -> None:
+        pass  # a thread cannot be killed: stop() has said so, and it is a daemon thread
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self.is_alive() else 0
+
+    @property
+    def pid(self) -> int:
+        return os.getpid()
+
+
 class DaemonRuntime:
-    def __init__(self, cfg: RunConfig, say: Callable[[str], None]) -> None:
-        cfg = _free_cpu(cfg, say)
+    """The daemon's parts. With a ``clock`` (a simulated one, timing.PacedClock), the
+    control loop runs on a thread of this process on that clock instead of in a process
+    of its own in real time: the same loop, supervisor, driver, rings, recorder and
+    bridge, only the clock differs (the tests' harness for the API and the recorder)."""
+
+    def __init__(
+        self, cfg: RunConfig, say: Callable[[str], None], clock: LoopClock | None = None
+    ) -> None:
+        if clock is None:
+            cfg = _free_cpu(cfg, say)
         self.cfg = cfg
         self.say = say
         self._affinity_before: set[int] | None = None  # restored by stop()
@@ -66,21 +93,24 @@ class DaemonRuntime:
         cmd_recv, cmd_send = ctx.Pipe(duplex=False)
         notes_recv, notes_send = ctx.Pipe(duplex=False)  # why the driver failed, for the log
         self._replies, reply_send = ctx.Pipe(duplex=False)
-        self.process = ctx.Process(
-            target=control_main,
-            name="stagectl-control",
-            args=(
-                json.dumps(public_config(cfg)),  # the control process needs no secret
-                self.ring.name,
-                self.events.name,
-                self.status.name,
-                capacity,
-                EVENT_CAPACITY,
-                cmd_recv,
-                reply_send,
-                notes_send,
-            ),
+        args = (
+            json.dumps(public_config(cfg)),  # the control process needs no secret
+            self.ring.name,
+            self.events.name,
+            self.status.name,
+            capacity,
+            EVENT_CAPACITY,
+            cmd_recv,
+            reply_send,
+            notes_send,
         )
+        self.process: BaseProcess | _ControlThread
+        if clock is None:
+            self.process = ctx.Process(target=control_main, name="stagectl-control", args=args)
+        else:
+            self.process = _ControlThread(
+                target=control_main, name="stagectl-control", args=(*args, clock), daemon=True
+            )
         self.recorder = Recorder(
             cfg,
             self.ring,

@@ -89,6 +89,7 @@ class Supervisor:
         self.params = controller_params(cfg)
         self.recipe = schedule(cfg)  # the stage settings as the config gives them
         self.table = schedule(cfg)  # per-stage settings; operators edit this copy
+        self.table_edits = 0  # counts the operators' edits of it (the status rewrites it then)
         self.period_s = 1.0 / cfg.run.rate_hz
         sf = cfg.safety
         self.contact_lost_ticks = max(1, round(sf.contact_lost_s * cfg.run.rate_hz))
@@ -208,10 +209,13 @@ class Supervisor:
             self._reset(reading)
         elif op is Op.SET_ILC:
             self.table.ilc[cmd.stage] = bool(cmd.value)
+            self.table_edits += 1
         elif op is Op.SET_GENERATOR:
             self.table.generator[cmd.stage] = int(cmd.value)
+            self.table_edits += 1
         elif op is Op.SET_FORCE:
             self.table.force_desired_n[cmd.stage] = float(cmd.value)
+            self.table_edits += 1
         elif op in MOVE_OPS:
             self._operator_move(cmd, reading)
         elif op is Op.HOME:
@@ -306,7 +310,12 @@ class Supervisor:
             self.raise_fault(Fault.HOMING_FAILED)
 
     def _reset(self, reading: StageReading) -> None:
-        """Clear the fault, enable the drives again, and lift the tool clear if it is below."""
+        """Clear the fault, enable the drives again, and lift the tool clear if it is below.
+
+        A Reset that comes while the fault's retract or the E-stop's lift still runs ends
+        the run there (with the fault it had): the lift that follows is the Reset's own
+        move, and a run left open would be recorded on, IDLE, until the next Start."""
+        self._end_run()
         self.fault = Fault.NONE
         self._latched.clear()
         self._stop_in_place = False

@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import errno
 import gc
+import math
 import os
 import threading
 import time
@@ -150,6 +151,32 @@ class SimulatedClock:
     def wait_until(self, deadline_ns: int) -> int:
         self._now_ns = max(self._now_ns, deadline_ns)
         return self._now_ns
+
+
+class PacedClock(SimulatedClock):
+    """Simulated time for a whole daemon in one process (DaemonRuntime with a clock):
+    it starts at the monotonic clock's now and moves only when the loop waits, so every
+    deadline is met (a loaded machine slows the run, it never makes it late), at most
+    ``speed`` times as fast as the machine's clock (inf: as fast as the CPU allows).
+    Each wait lets the process's other threads (recorder, bridge, API) have the GIL."""
+
+    def __init__(self, speed: float = math.inf) -> None:
+        if not speed > 0:
+            raise ValueError(f"speed must be positive, not {speed!r}")
+        self.speed = speed
+        self._wall0_ns = time.monotonic_ns()
+        super().__init__(self._wall0_ns)
+
+    def wait_until(self, deadline_ns: int) -> int:
+        now = super().wait_until(deadline_ns)
+        if math.isinf(self.speed):
+            time.sleep(0)  # the GIL to whoever waits for it
+            return now
+        ahead_s = (now - self._wall0_ns) / self.speed / 1e9 - (
+            time.monotonic_ns() - self._wall0_ns
+        ) / 1e9
+        time.sleep(max(ahead_s, 0.0))
+        return now
 
 
 MONOTONIC = MonotonicClock()

@@ -174,6 +174,8 @@ class SimDriver(Driver):
         """The injection of ``kind`` acting at ``now_s``: from the first tick at or
         after its ``at_s`` to the end of its window, and on that first tick even when
         the window is shorter than a tick or the loop's missed periods jumped past it."""
+        if not self._faults and not self._injected:
+            return None  # the common case, asked six times a tick
         for f in (*self._faults, *self._injected):
             if f.kind != kind or now_s < f.at_s:
                 continue
