@@ -54,14 +54,17 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups (--dist loadgroup)
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """With ``pytest -n auto --dist loadgroup`` a worker takes whole modules, so its
-    fixtures (a Chromium, a daemon) are made once. The modules marked emulated_rig share
-    one worker: each runs a real-time loop and a Python emulator beside it (SCHED_FIFO
-    where allowed), and two such pairs on two cores would leave the emulators no core
-    of their own, while these tests judge the emulated drives' timing. The modules that
-    drive a Chromium share one too: two browsers, each beside its daemon, on two cores
+    """Two tiers: the real-time tier (marked realtime here: _on_the_real_clock) and the
+    logic tier (simulated time, or no clock; ``-m "not realtime"``). With ``pytest -n
+    auto --dist loadgroup`` a worker takes whole modules, so its fixtures (a Chromium, a
+    daemon) are made once; the real-time tests that collide share a group, so that no
+    two of one kind run at once. The modules marked emulated_rig: each runs a real-time
+    loop and a Python emulator beside it, and two such pairs on two cores left the
+    emulators no core of their own, while these tests judge the emulated drives' timing.
+    The modules that drive a Chromium: two browsers, each beside its daemon, on two cores
     made a page's controls take longer than their 60 s deadline. The modules that pin
-    their daemons' loops share a third (PINNING_MODULES)."""
+    their daemons' loops (PINNING_MODULES). The whole real-time tier in one group, one
+    test at a time, took 630 s against 390 s this way (two workers, this machine)."""
     for item in items:
         if _on_the_real_clock(item):
             item.add_marker(pytest.mark.realtime)
