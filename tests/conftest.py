@@ -90,7 +90,7 @@ PINNING_MODULES = frozenset({"tests/test_cpus.py", "tests/test_daemon.py", "test
 #: calls: a daemon (its process tree or its runtime), a Chromium, the emulated rig, the
 #: in-process CAN loop. A test that only uses the simulated clock names none of them.
 REAL_CLOCK = re.compile(
-    r"\bDaemonRuntime\b|\bDaemon\(|launch_chromium|\bLoopRig\b|\brun_can\(|\bemulator\b"
+    r"\bDaemonRuntime\(|\bDaemon\(|launch_chromium|\bLoopRig\b|\brun_can\(|\bemulator\b"
     r"|\"serve\""
 )
 TESTS = Path(__file__).resolve().parent

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from conftest import until
-from stage_support import live_demo
+from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.daemon.bridge import CommandRejected
 from stagectl.daemon.events import Source
@@ -20,7 +20,7 @@ def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None
     data = live_demo(tmp_path / "runs", 3.0, autostart=False)
     cfg = parse_config(data)
     messages: list[str] = []
-    with DaemonRuntime(cfg, messages.append) as rt:
+    with simulated_runtime(cfg, say=messages.append) as rt:
         b = rt.bridge
         until(lambda: b.status().ticks > 10)
         st = b.status()
@@ -108,7 +108,7 @@ def test_each_baseline_is_selectable_mid_run_through_the_bridge(
     from stagectl.daemon.telemetry import ROW
 
     data = live_demo(tmp_path / "runs", 6.0, autostart=False)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         b = rt.bridge
         until(lambda: b.status().ticks > 10)
         b.start()
@@ -135,7 +135,7 @@ def test_actions_after_the_last_run_are_in_the_journal(tmp_path: Path) -> None:
     import json
 
     data = live_demo(tmp_path / "runs", 0.5, autostart=True)
-    with DaemonRuntime(parse_config(data), lambda _m: None) as rt:
+    with simulated_runtime(parse_config(data)) as rt:
         b = rt.bridge
         until(lambda: b.status().state == "DONE", timeout=30)
         b.set_force(1, 22.0, Source.API)
