@@ -86,6 +86,7 @@ def test_the_daemon_records_what_stagectl_sim_records_bit_for_bit(tmp_path: Path
             until(done, 120, "the run done")
         until(lambda: rt.recorder.current is None and rt.recorder.paths, 30, "recorded")
         [path] = rt.recorder.paths
+        assert rt.recorder.lost_rows == 0  # time waits for the recorder: it outruns none
     assert {"IN_CONTACT", "DONE"} <= seen
     ours = read_run(path)
     simulate(cfg, tmp_path / "sim.mcap")
@@ -113,6 +114,13 @@ def test_an_operator_run_on_simulated_time_is_recorded_with_its_actions(tmp_path
             assert client.get("/api/status").json()["stages"][0]["force_desired_n"] == 23.0
             r = client.post("/api/stages/0/force", headers=AUTH, json={"force_desired_n": 1e6})
             assert r.status_code == 409
+
+            def ramped() -> bool:  # f_d ramps to the new value: simulated time moves on
+                return bool(
+                    client.get("/api/status").json()["telemetry"]["force_desired_n"] == 23.0
+                )
+
+            until(ramped, 60, "f_d ramped")
             assert client.post("/api/estop").status_code == 200  # loopback: no token asked
             assert _state(client) == "ESTOP"
             assert client.post("/api/reset", headers=AUTH).status_code == 200
@@ -128,6 +136,7 @@ def test_an_operator_run_on_simulated_time_is_recorded_with_its_actions(tmp_path
                 rt.bridge.status(),
             )
         [path] = rt.recorder.paths
+        assert rt.recorder.lost_rows == 0  # time waits for the recorder: it outruns none
     log = read_run(path)
     ops = [(e["name"], e["source"]) for e in log.events if e["kind"] == "operator"]
     assert ("start", "api") in ops and ("set_force", "api") in ops and ("estop", "local") in ops

@@ -133,6 +133,16 @@ class Recorder(threading.Thread):
     def stop(self) -> None:
         self._stop_event.set()
 
+    @property
+    def rows_seen(self) -> int:
+        """How many rows of the ring it has read (written or passed over)."""
+        return self._row_seen
+
+    @property
+    def ended(self) -> bool:
+        """Asked to stop, or its thread has run and ended: it reads no more rows."""
+        return self._stop_event.is_set() or (self.ident is not None and not self.is_alive())
+
     def run(self) -> None:
         while True:
             stopping = self._stop_event.is_set()

@@ -26,7 +26,7 @@ from stagectl.daemon.loop import control_main
 from stagectl.daemon.messages import Failed, Finished, Ready
 from stagectl.daemon.recorder import Recorder
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
-from stagectl.daemon.timing import LoopClock
+from stagectl.daemon.timing import LoopClock, PacedClock
 
 RING_SECONDS = 10.0
 EVENT_CAPACITY = 4096
@@ -123,12 +123,21 @@ class DaemonRuntime:
         self.bridge = StageBridge(
             cfg, cmd_send, self.ring, self.status, self.recorder, events=self.events
         )
+        if isinstance(clock, PacedClock):
+            # simulated time may outrun the recorder by a ring's length: it waits for it
+            clock.hold_while(self._recorder_behind)
         self.control_cpu: int | None = None  # the CPU its loop is pinned to, once it runs
         self.failure: Failed | None = None  # why the control process failed, if it did
         self.finished: Finished | None = None  # what it said on its way out
         self._stopped = False
         #: how long a shutdown may take before the control process is killed
         self.stop_timeout_s = cfg.daemon.stop_timeout_s + EXIT_GRACE_S
+
+    def _recorder_behind(self) -> bool:
+        """The recorder has half a ring of rows still to read (and reads on: a recorder
+        that has ended holds nothing back)."""
+        unread = self.ring.written - self.recorder.rows_seen
+        return unread > self.ring.capacity // 2 and not self.recorder.ended
 
     def _health(self) -> dict[str, float]:
         names = self.bridge.health_fields

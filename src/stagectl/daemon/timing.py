@@ -21,6 +21,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from typing import NamedTuple, Protocol
 
 SPIN_NS = 100_000
@@ -160,14 +161,25 @@ class PacedClock(SimulatedClock):
     ``speed`` times as fast as the machine's clock (inf: as fast as the CPU allows).
     Each wait lets the process's other threads (recorder, bridge, API) have the GIL."""
 
+    #: how long a wait sleeps while it is held back (hold_while)
+    HELD_SLEEP_S = 0.001
+
     def __init__(self, speed: float = math.inf) -> None:
         if not speed > 0:
             raise ValueError(f"speed must be positive, not {speed!r}")
         self.speed = speed
         self._wall0_ns = time.monotonic_ns()
+        self._behind: Callable[[], bool] = lambda: False
         super().__init__(self._wall0_ns)
 
+    def hold_while(self, behind: Callable[[], bool]) -> None:
+        """Wait, at each tick, while ``behind()`` says so: a reader of the loop's rows
+        that must see every one (the recorder) keeps time from outrunning it."""
+        self._behind = behind
+
     def wait_until(self, deadline_ns: int) -> int:
+        while self._behind():
+            time.sleep(self.HELD_SLEEP_S)
         now = super().wait_until(deadline_ns)
         if math.isinf(self.speed):
             time.sleep(0)  # the GIL to whoever waits for it
