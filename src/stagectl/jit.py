@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
-T = TypeVar("T")
 
 #: Packages whose functions compiled loops may call (their sources key the cache).
 NUMERIC_PACKAGES = ("core", "sim", "headless")
@@ -100,18 +99,6 @@ def compile_loop(func: F) -> F:
     numba.config.CACHE_DIR = str(_cache_dir())  # type: ignore[attr-defined]
     compiled: F = numba.njit(cache=True, nogil=True)(func)  # type: ignore[assignment]
     return compiled
-
-
-def box(value: T) -> list[T]:
-    """A one-element box a compiled function reads and writes in place: numba's typed
-    list when compiling (passing it costs a pointer, not the value's every field), a
-    plain list when interpreted (the same indexing)."""
-    if JIT_DISABLED or not HAVE_NUMBA:
-        return [value]
-    from numba.typed import List
-
-    boxed: list[T] = List([value])
-    return boxed
 
 
 def _cache_dir(root: Path = Path(__file__).parent) -> Path:

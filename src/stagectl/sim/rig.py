@@ -17,7 +17,7 @@ lists) that the compiled step reads and writes in place, and one call both
 advances the stage and reads its sensors: handing numba the parameters' 61
 fields and the state's 18 on every call, and boxing the new state back,
 cost the control process 10 of its 12 µs per tick here; through the boxes
-the tick's physics costs 3 µs.
+(sim/box.py) the tick's physics costs 3 µs.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from stagectl.jit import box, compile_loop, jitable
+from stagectl.jit import compile_loop, jitable
+from stagectl.sim.box import box, rebox, unbox
 from stagectl.sim.sensor import force_ring, sensor_read
 from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
 
@@ -95,24 +96,33 @@ class SimRig:
         self._params = box(params)
         self._state = box(stage_at_rest(params, start_mm))
         self.periods = 0
-        # Compile (or load) now, on copies, with the very types of every later call (a
-        # value read back from a box is another type to numba than the value put in: a
-        # first call with those would compile, or load, a specialisation on the tick).
+        # Compile (or load) now, on boxes of their own (stepping is pure otherwise), of
+        # the very types of every later call: a first call with other types would
+        # compile, or load, a specialisation on the tick.
         step_and_sense(
-            box(self.params), box(self.state), self.ring.copy(), noise, start_mm, 0.0, 1, 1
+            box(params),
+            box(stage_at_rest(params, start_mm)),
+            self.ring.copy(),
+            noise,
+            start_mm,
+            0.0,
+            1,
+            1,
         )
 
     @property
     def params(self) -> StageParams:
-        return self._params[0]
+        params: StageParams = unbox(self._params)
+        return params
 
     @params.setter
     def params(self, params: StageParams) -> None:
-        self._params[0] = params
+        rebox(self._params, params)
 
     @property
     def state(self) -> StageState:
-        return self._state[0]
+        state: StageState = unbox(self._state)
+        return state
 
     def step_and_sense(
         self, target_mm: float, feed_velocity_mm_per_s: float, periods: int
