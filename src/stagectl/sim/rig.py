@@ -109,6 +109,12 @@ class SimRig:
             1,
             1,
         )
+        # ... and the boxes' own accessors, which a backend uses on its tick too (the CAN
+        # emulator reads the state at each SYNC; an injected stiffness step sets the
+        # parameters): compiled on their first call, they held the first SYNC 0.7 s
+        # (the host's PDO timeout) in a fresh checkout.
+        rebox(self._params, unbox(self._params))
+        rebox(self._state, unbox(self._state))
 
     @property
     def params(self) -> StageParams:
