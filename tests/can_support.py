@@ -107,6 +107,7 @@ class LoopRig:
 
     def __init__(self, data: dict[str, Any], capacity: int = 64) -> None:
         self.cfg = cfg = parse_config(data)
+        self.sup = Supervisor(cfg)  # before the drives are enabled, as the daemon makes it
         self.ring = Ring(None, capacity, len(ROW_FIELDS), create=True)
         self.events = Ring(None, 4096, len(EVENT_FIELDS), create=True)
         self.status = StatusBlock(None, len(cfg.stages), create=True)
@@ -119,7 +120,6 @@ class LoopRig:
         except BaseException:
             self.close()
             raise
-        self.sup = Supervisor(cfg)
 
     def run(self, ticks: int) -> None:
         args = (self.ring, self.events, self.status, self.recv, None)

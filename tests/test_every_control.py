@@ -50,6 +50,27 @@ HIT_TEST = """(el) => {
   return "covered by " + what(hit) + (hit.parentElement ? " in " + what(hit.parentElement) : "");
 }"""
 
+#: Each control in turn scrolled into view as a person would (and Playwright does), the
+#: page's next two frames drawn, then hit-tested: what lies at its centre (HIT_TEST), or
+#: "hidden" for one no longer drawn (a folder's content re-laid out since it was found).
+#: In the page, in one call: a round trip per control per step took 14 s a size.
+SCROLL_AND_HIT_TEST = (
+    """async (els) => {
+  const hitTest = """
+    + HIT_TEST
+    + """;
+  const frame = () => new Promise(done => requestAnimationFrame(() => done()));
+  const out = [];
+  for (const el of els) {
+    if (!el.isConnected || !el.checkVisibility()) { out.push("hidden"); continue; }
+    el.scrollIntoViewIfNeeded(true);
+    await frame(); await frame();
+    out.push(hitTest(el));
+  }
+  return out;
+}"""
+)
+
 
 @pytest.fixture(scope="module")
 def idle(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
@@ -103,17 +124,15 @@ def test_every_control_takes_its_own_click(
         _open_folders(page)
         _the_hit_test_sees_a_cover(page)
         controls = page.locator(CONTROLS)
-        count = controls.count()
+        found = controls.evaluate_all(SCROLL_AND_HIT_TEST)
+        count = len(found)
         assert count >= 25, f"only {count} controls found: is the panel drawn?"
         covered: list[str] = []
         clickable = 0
-        for i in range(count):
-            control = controls.nth(i)
-            if not control.is_visible():
-                continue  # hidden since it was counted (a folder's content re-laid out)
-            control.scroll_into_view_if_needed(timeout=10_000)
-            next_frames(page)
-            problem = control.evaluate(HIT_TEST)
+        for i, seen in enumerate(found):
+            if seen == "hidden":
+                continue  # hidden since it was found (a folder's content re-laid out)
+            control, problem = controls.nth(i), seen
             if problem is None and control.is_enabled():
                 try:
                     control.click(trial=True, timeout=5_000)

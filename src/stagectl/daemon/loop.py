@@ -28,7 +28,6 @@ import numpy as np
 from stagectl.config import parse_config
 from stagectl.config.backends import injection_kinds
 from stagectl.config.schema import RunConfig
-from stagectl.core.run_state import CONTROLLING
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import Fault, Op, Source
 from stagectl.daemon.messages import (
@@ -53,7 +52,6 @@ from stagectl.daemon.timing import (
 from stagectl.hardware.interface import Driver, DriverError, StageReading
 from stagectl.hardware.registry import create_driver
 from stagectl.logs import route_logs
-from stagectl.recording.state_row import write_state_row
 
 PARENT_CHECK_TICKS = 50
 CONTROL_NAME = "stagectl-loop"  # the control process's name (at most 15 characters)
@@ -201,9 +199,9 @@ def run_loop(
 ) -> None:
     period_ns = round(1e9 / cfg.run.rate_hz)
     overruns = Overruns()
+    nan = float("nan")
     deadline = clock.now_ns() + period_ns
     ticks = 0
-    nan = float("nan")
     _health(status, driver)  # the status has the backend's figures before the first tick
     last_fault = sup.fault
     stop_reported = False
@@ -264,23 +262,7 @@ def run_loop(
         for e in sup.events:
             events.push(e)  # an Event is a row of EVENT_FIELDS
         sup.events.clear()
-        c = sup.ctrl
-        write_state_row(
-            row,
-            sup.run_time_s,
-            reading.force_n,
-            reading.position_mm,
-            out.command.z_target_mm,
-            c,
-            sup.stage,
-            # the controller's contact while it controls; after, its last word is stale
-            c.in_contact and sup.state in CONTROLLING,
-            reading.force_true_n,
-            reading.feed_position_mm,
-            reading.stiffness_true_n_per_mm,
-            reading.location_true_mm,
-            int(sup.state),
-        )
+        sup.write_row(row, reading, out.command.z_target_mm)
         row[TIME_NS] = deadline
         row[LATENESS_NS] = lateness
         row[OVERRUNS] = overruns.total
@@ -345,11 +327,13 @@ def control_main(
     sup: Supervisor | None = None
     shutdown: Shutdown | None = None
     try:
+        # first: its compiled parts load (or compile) here, not between a drive's
+        # enabling and the first tick, where the drives watch the host's heartbeat
+        sup = Supervisor(cfg)
         driver = create_driver(cfg)
         shutdown = Shutdown(driver)
         driver.configure()
         driver.activate()
-        sup = Supervisor(cfg)
         if cfg.daemon.autostart:
             sup.submit(Command(Op.START, Source.DAEMON))
         if in_process:

@@ -19,14 +19,16 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 from stagectl.config.build import controller_params, first_settings, schedule
 from stagectl.config.schema import RunConfig
 from stagectl.core.controller import (
     CONTACT_APPROACH,
     ControllerState,
-    controller_step,
     initial_controller,
 )
+from stagectl.core.controller_box import BoxedController
 from stagectl.core.ilc import ilc_memory
 from stagectl.core.run_state import CONTROLLING, STARTABLE, RunState
 from stagectl.core.schedule import stage_at, stage_settings
@@ -63,6 +65,8 @@ from stagectl.daemon.motion import (
 )
 from stagectl.hardware.fault_codes import fault_class
 from stagectl.hardware.interface import Homing, StageCommand, StageReading
+from stagectl.recording.schema import STATE_NAMES
+from stagectl.recording.state_row import write_boxed_state_row
 
 _BACKEND_FAULTS = {
     "drive": Fault.DRIVE_FAULT,
@@ -125,8 +129,40 @@ class Supervisor:
         self.homed = True  # the latest reading's word; the first reading sets it
         self._home_request = False  # HOME applied this tick: the driver starts homing after it
         self._homing_seen = False  # the driver has answered the Home request
-        self.ctrl: ControllerState = initial_controller(self.params, first_settings(cfg))
-        self.memory = ilc_memory(self.params.ilc)
+        # compiled, or loaded from the cache, here: before a driver is brought up
+        self.controller = BoxedController(
+            self.params,
+            initial_controller(self.params, first_settings(cfg)),
+            ilc_memory(self.params.ilc),
+            self.table,
+        )
+        self.memory = self.controller.memory
+        self.in_contact = False  # the controller's word after its last step
+        self._touched = False  # first contact has happened (the estimator is ready)
+        # the row's writer compiled, or loaded (3 ms), now: not on a tick
+        nan = math.nan
+        self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
+
+    def write_row(self, row: np.ndarray, r: StageReading, command_mm: float) -> None:
+        """This tick's recorded fields into ``row`` (its first len(STATE_NAMES)), by
+        `stagectl sim`'s own writer, compiled. Each value of the type it was compiled
+        for: another type would compile it again, on a tick."""
+        write_boxed_state_row(
+            row,
+            float(self.run_time_s),
+            float(r.force_n),
+            float(r.position_mm),
+            float(command_mm),
+            self.controller.held,
+            int(self.stage),
+            # the controller's contact while it controls; after, its last word is stale
+            bool(self.in_contact and self.state in CONTROLLING),
+            float(r.force_true_n),
+            float(r.feed_position_mm),
+            float(r.stiffness_true_n_per_mm),
+            float(r.location_true_mm),
+            float(self.state),
+        )
 
     # -- commands ----------------------------------------------------------
     def situation(self) -> Situation:
@@ -200,7 +236,7 @@ class Supervisor:
         elif op is Op.PAUSE:
             self._set_state(RunState.PAUSED)
         elif op is Op.RESUME:
-            self._set_state(RunState.IN_CONTACT if self.ctrl.in_contact else RunState.APPROACH)
+            self._set_state(RunState.IN_CONTACT if self.in_contact else RunState.APPROACH)
         elif op is Op.STOP:
             self._stop()
         elif op is Op.ESTOP:
@@ -290,10 +326,17 @@ class Supervisor:
                     )
         return out
 
+    @property
+    def ctrl(self) -> ControllerState:
+        """The controller's state after its last step."""
+        return self.controller.state
+
     def _reset_controller(self, start_mm: float | None = None) -> None:
         """A fresh controller for stage 1 as the operator has it now, the tool at ``start_mm``."""
         settings = stage_settings(self.table, 0)
-        self.ctrl = initial_controller(self.params, settings, start_mm)
+        self.controller.reset(initial_controller(self.params, settings, start_mm))
+        self.in_contact = False
+        self._touched = False
 
     def _stop(self) -> None:
         """STOP (and a shutdown): a run retracts; an operator's move halts where it is."""
@@ -609,21 +652,19 @@ class Supervisor:
         if stage != self.stage:
             self.stage = stage
             self._emit(EventKind.STAGE, stage)
-        settings = stage_settings(sched, stage)
-        touched = self.ctrl.estimator.ready  # it initialises at first contact
-        if paused and not touched and self.params.contact_strategy == CONTACT_APPROACH:
+        if paused and not self._touched and self.params.contact_strategy == CONTACT_APPROACH:
             # a paused approach holds where it is; in contact, pause holds the force
             return self.ctrl.command_mm, 0.0
-        was_in_contact = self.ctrl.in_contact
-        self.ctrl = controller_step(
-            self.params, self.ctrl, self.memory, settings, r.force_n, r.position_mm
-        )
-        if self.ctrl.estimator.frozen:
+        was_in_contact = self.in_contact
+        step = self.controller.step(stage, r.force_n, r.position_mm)
+        self._touched = step.touched
+        self.in_contact = step.in_contact
+        if step.frozen:
             self.raise_fault(Fault.ESTIMATOR)
             return self._retract(r), 0.0
-        if self.ctrl.in_contact != was_in_contact:
-            self._emit(EventKind.CONTACT, 1 if self.ctrl.in_contact else 0, r.force_n)
-        if self.ctrl.in_contact:
+        if step.in_contact != was_in_contact:
+            self._emit(EventKind.CONTACT, 1 if step.in_contact else 0, r.force_n)
+        if step.in_contact:
             self._lost_ticks = 0
             if self.state is RunState.APPROACH:
                 self._set_state(RunState.IN_CONTACT)
@@ -632,7 +673,7 @@ class Supervisor:
             if self._lost_ticks > self.contact_lost_ticks:
                 self.raise_fault(Fault.CONTACT_LOST)
                 return self._retract(r), 0.0
-        x_c = self.ctrl.command_mm
+        x_c = step.command_mm
         limited = self._limited(x_c)
         if limited is not Fault.NONE:
             self.raise_fault(limited)

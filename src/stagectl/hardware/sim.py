@@ -174,8 +174,6 @@ class SimDriver(Driver):
         """The injection of ``kind`` acting at ``now_s``: from the first tick at or
         after its ``at_s`` to the end of its window, and on that first tick even when
         the window is shorter than a tick or the loop's missed periods jumped past it."""
-        if not self._faults and not self._injected:
-            return None  # the common case, asked six times a tick
         for f in (*self._faults, *self._injected):
             if f.kind != kind or now_s < f.at_s:
                 continue
@@ -193,28 +191,15 @@ class SimDriver(Driver):
 
     def _read(self, time_ns: int) -> StageReading:
         now_s = self._now_s = self._run_time_s(time_ns)
-        for f in (*self._faults, *self._injected):
-            if f.kind == "loop_stall" and id(f) not in self._stalled and now_s >= f.at_s:
-                self._stalled.add(id(f))
-                time.sleep(f.duration_s)  # the read blocks, as a hung bus would
-        if self._active("drive_fault", now_s) is not None:
-            self._drive_fault = DRIVE_FAULT_INJECTED  # latched, as drives do
-            self.safe_stop()
-        stalled = self._active("axis_stall", now_s) is not None
-        if stalled:
-            self._target_mm = float(self._rig.state.z.position_mm)  # it holds where it is
-        self._z_stalled = stalled
+        injecting = bool(self._faults or self._injected)  # the common case: nothing is
+        if injecting:
+            self._before_step(now_s)
         if self._homing_runs:
             self._homing_step(max(1, round((time_ns - self._last_ns) / self._period_ns)))
         rig = self._advance_to(time_ns)
         force, sample = rig.force_n, rig.force_sample
-        if self._active("sensor_dropout", now_s) is not None:
-            force, sample = self._last_force, self._last_sample  # no fresh sample arrives
-        spike = self._active("force_spike", now_s)
-        if spike is not None:
-            force = spike.value
-        if self._active("sensor_nan", now_s) is not None:
-            force = math.nan
+        if injecting:
+            force, sample = self._sensed(now_s, force, sample)
         self._last_force, self._last_sample = force, sample
         return StageReading(
             time_ns,
@@ -228,6 +213,31 @@ class SimDriver(Driver):
             rig.location_mm,
             self._homing,
         )
+
+    def _before_step(self, now_s: float) -> None:
+        """The injections that act on the stage before it moves this tick."""
+        for f in (*self._faults, *self._injected):
+            if f.kind == "loop_stall" and id(f) not in self._stalled and now_s >= f.at_s:
+                self._stalled.add(id(f))
+                time.sleep(f.duration_s)  # the read blocks, as a hung bus would
+        if self._active("drive_fault", now_s) is not None:
+            self._drive_fault = DRIVE_FAULT_INJECTED  # latched, as drives do
+            self.safe_stop()
+        stalled = self._active("axis_stall", now_s) is not None
+        if stalled:
+            self._target_mm = float(self._rig.state.z.position_mm)  # it holds where it is
+        self._z_stalled = stalled
+
+    def _sensed(self, now_s: float, force: float, sample: int) -> tuple[float, int]:
+        """The sensor's reading as the injections acting now leave it."""
+        if self._active("sensor_dropout", now_s) is not None:
+            force, sample = self._last_force, self._last_sample  # no fresh sample arrives
+        spike = self._active("force_spike", now_s)
+        if spike is not None:
+            force = spike.value
+        if self._active("sensor_nan", now_s) is not None:
+            force = math.nan
+        return force, sample
 
     def _write(self, time_ns: int, command: StageCommand) -> None:
         if self._drive_fault or self._homing_runs:

@@ -11,11 +11,12 @@ controls, its state is the supervisor's; a headless run controls throughout.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
 from stagectl.core.controller import ControllerState
-from stagectl.jit import jitable_inline
+from stagectl.jit import compile_loop, jitable_inline
 from stagectl.recording.schema import STATE_NAMES
 
 COLUMN = {name: i for i, name in enumerate(STATE_NAMES)}
@@ -84,3 +85,40 @@ def write_state_row(
     row[RUN_STATE] = run_state
     row[ILC_CYCLES] = cs.ilc.cycles
     row[FORCE_ZERO_DRIFT_N] = cs.drift.offset_n
+
+
+def _write_boxed_row(
+    row: np.ndarray,
+    t_s: float,
+    force_n: float,
+    position_mm: float,
+    command_mm: float,
+    held: Any,
+    stage: int,
+    in_contact: bool,
+    force_true_n: float,
+    feed_position_mm: float,
+    stiffness_true_n_per_mm: float,
+    location_true_mm: float,
+    run_state: float,
+) -> None:
+    write_state_row(
+        row,
+        t_s,
+        force_n,
+        position_mm,
+        command_mm,
+        held[0].state,
+        stage,
+        in_contact,
+        force_true_n,
+        feed_position_mm,
+        stiffness_true_n_per_mm,
+        location_true_mm,
+        run_state,
+    )
+
+
+write_boxed_state_row = compile_loop(_write_boxed_row)
+""":func:`write_state_row` from the interpreter, with the controller's state in its box
+(core/controller_box.py: ``held``): the daemon's row, compiled as `stagectl sim`'s is."""

@@ -12,12 +12,12 @@ threads) for that long. It is compiled, or loaded from numba's cache, when
 the rig is made, never on the first tick. ``STAGECTL_NO_JIT=1`` keeps it
 interpreted.
 
-The rig keeps its parameters and state in one-element boxes (numba's typed
-lists) that the compiled step reads and writes in place, and one call both
+The rig keeps its parameters and state in a one-element box (a numba typed
+list) that the compiled step reads and writes in place, and one call both
 advances the stage and reads its sensors: handing numba the parameters' 61
 fields and the state's 18 on every call, and boxing the new state back,
 cost the control process 10 of its 12 µs per tick here; through the boxes
-(sim/box.py) the tick's physics costs 3 µs.
+(stagectl/boxes.py) the tick's physics costs 3 µs.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from stagectl.boxes import box
 from stagectl.jit import compile_loop, jitable
-from stagectl.sim.box import box, rebox, unbox
 from stagectl.sim.sensor import force_ring, sensor_read
 from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
 
@@ -61,20 +61,28 @@ def _advance(
     return st
 
 
+class Held(NamedTuple):
+    """What the rig's box holds: one box, because each box handed to a compiled call
+    costs the call most of a µs (the ring and the noise are the rig's own arrays)."""
+
+    params: StageParams
+    state: StageState
+    ring: np.ndarray
+    noise: np.ndarray
+
+
 def _step_and_sense(
-    params_box: list[StageParams],
-    state_box: list[StageState],
-    ring: np.ndarray,
-    noise: np.ndarray,
+    held: list[Held],
     target_mm: float,
     feed_velocity_mm_per_s: float,
     first_period: int,
     periods: int,
 ) -> tuple[float, int, float, float, float, float, float]:
-    p = params_box[0]
-    st = _advance(p, state_box[0], ring, target_mm, feed_velocity_mm_per_s, first_period, periods)
-    state_box[0] = st
-    force, sample = sensor_read(p.sensor, ring, st.substep, noise, st.creep_n)
+    h = held[0]
+    p, ring = h.params, h.ring
+    st = _advance(p, h.state, ring, target_mm, feed_velocity_mm_per_s, first_period, periods)
+    held[0] = Held(p, st, ring, h.noise)
+    force, sample = sensor_read(p.sensor, ring, st.substep, h.noise, st.creep_n)
     return (
         force,
         sample,
@@ -86,48 +94,59 @@ def _step_and_sense(
     )
 
 
+def _params_of(held: list[Held]) -> StageParams:
+    return held[0].params
+
+
+def _state_of(held: list[Held]) -> StageState:
+    return held[0].state
+
+
+def _with_params(held: list[Held], params: StageParams) -> None:
+    h = held[0]
+    held[0] = Held(params, h.state, h.ring, h.noise)
+
+
 step_and_sense = compile_loop(_step_and_sense)
+params_of = compile_loop(_params_of)
+state_of = compile_loop(_state_of)
+with_params = compile_loop(_with_params)
 
 
 class SimRig:
     def __init__(self, params: StageParams, start_mm: float, noise: np.ndarray) -> None:
         self.ring = force_ring(params.sensor)
         self.noise = noise
-        self._params = box(params)
-        self._state = box(stage_at_rest(params, start_mm))
+        self._held = box(Held(params, stage_at_rest(params, start_mm), self.ring, noise))
+        self.period_s = params.period_s  # a stiffness step changes the parameters, not this
         self.periods = 0
-        # Compile (or load) now, on boxes of their own (stepping is pure otherwise), of
+        # Compile (or load) now, on a box of its own (stepping is pure otherwise), of
         # the very types of every later call: a first call with other types would
-        # compile, or load, a specialisation on the tick.
-        step_and_sense(
-            box(params),
-            box(stage_at_rest(params, start_mm)),
-            self.ring.copy(),
-            noise,
-            start_mm,
-            0.0,
-            1,
-            1,
-        )
-        # ... and the boxes' own accessors, which a backend uses on its tick too (the CAN
-        # emulator reads the state at each SYNC; an injected stiffness step sets the
-        # parameters): compiled on their first call, they held the first SYNC 0.7 s
+        # compile, or load, a specialisation on the tick. The accessors too, which a
+        # backend uses on its tick (an injected stiffness step sets the parameters):
+        # compiled on their first call, they held the CAN emulator's first SYNC 0.7 s
         # (the host's PDO timeout) in a fresh checkout.
-        rebox(self._params, unbox(self._params))
-        rebox(self._state, unbox(self._state))
+        scratch = box(Held(params, stage_at_rest(params, start_mm), self.ring.copy(), noise))
+        step_and_sense(scratch, start_mm, 0.0, 1, 1)
+        with_params(scratch, params_of(scratch))
+        state_of(scratch)
 
     @property
     def params(self) -> StageParams:
-        params: StageParams = unbox(self._params)
+        """The stage's parameters (made into Python objects: µs each time; off the
+        tick's path)."""
+        params: StageParams = params_of(self._held)
         return params
 
     @params.setter
     def params(self, params: StageParams) -> None:
-        rebox(self._params, params)
+        with_params(self._held, params)
 
     @property
     def state(self) -> StageState:
-        state: StageState = unbox(self._state)
+        """The stage's state (made into Python objects: µs each time; off the tick's
+        path)."""
+        state: StageState = state_of(self._held)
         return state
 
     def step_and_sense(
@@ -137,14 +156,7 @@ class SimRig:
         held, then the sensors and the truth: the backend's read in one call."""
         reading = RigReading(
             *step_and_sense(
-                self._params,
-                self._state,
-                self.ring,
-                self.noise,
-                target_mm,
-                feed_velocity_mm_per_s,
-                self.periods + 1,
-                periods,
+                self._held, target_mm, feed_velocity_mm_per_s, self.periods + 1, periods
             )
         )
         self.periods += periods
@@ -161,4 +173,4 @@ class SimRig:
 
     @property
     def time_s(self) -> float:
-        return self.periods * self.params.period_s
+        return self.periods * self.period_s

@@ -43,6 +43,15 @@ class EmulatedNode:
         self._pending: set[PdoMap] = set()  # synchronous RPDOs received since the last SYNC
         for m in self.node.rpdo.values():
             m.add_callback(self._on_rpdo)
+        # settings(): read each SYNC, changed only by a write (SDO or RPDO) or a reset
+        self._settings: dict[tuple[int, int], int] = {}
+        store = self.node.set_data
+
+        def set_data(index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:
+            store(index, subindex, data, check_writable)
+            self._settings.pop((index, subindex), None)
+
+        self.node.set_data = set_data  # type: ignore[method-assign]
 
     def boot(self) -> None:
         self.node.nmt.state = "INITIALISING"  # sends the boot-up message
@@ -67,6 +76,16 @@ class EmulatedNode:
     def stored(self, index: int, sub: int) -> int:
         """An object's value as the master would read it (unsigned, little-endian)."""
         return int.from_bytes(self.node.get_data(index, sub), "little")
+
+    def setting(self, index: int, sub: int) -> int:
+        """:meth:`stored`, for an object whose value only the master sets (no read hook
+        of the device's gives it): kept until it is written or the node resets. Read at
+        every SYNC (0x6065, 0x6066), canopen's lookup cost the rig 6 µs each."""
+        key = (index, sub)
+        value = self._settings.get(key)
+        if value is None:
+            value = self._settings[key] = self.stored(index, sub)
+        return value
 
     def stored_signed(self, index: int, sub: int) -> int:
         """A signed object's value (INTEGER8/16/32: 0x6098, 0x607C)."""
@@ -109,6 +128,7 @@ class EmulatedNode:
         PRE-OPERATIONAL, as a device does. canopen's LocalNode stops at INITIALISING,
         its heartbeat saying 0x00 for good."""
         store = self.node.data_store
+        self._settings.clear()
         for index in list(store):
             if application or 0x1000 <= index <= 0x1FFF:
                 del store[index]

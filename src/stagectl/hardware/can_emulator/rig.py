@@ -36,7 +36,7 @@ from stagectl.hardware.can_emulator.force404 import EmulatedForceNode
 from stagectl.hardware.can_emulator.node import EmulatedNode
 from stagectl.hardware.can_emulator.wire import open_wire
 from stagectl.sim.homing import HomingRun
-from stagectl.sim.rig import SimRig
+from stagectl.sim.rig import RigReading, SimRig
 
 BRINGUP_KINDS = frozenset({"refuse_enable", "sdo_abort"})
 HERE_METHODS = frozenset({35, 37})  # homing methods that take the present position as home
@@ -61,6 +61,8 @@ class EmulatedRig:
         self.network = canopen.Network(self.bus)
         self.period_s = 1.0 / cfg.run.rate_hz
         self.physics = SimRig(stage_params(cfg), cfg.run.start_position_mm, sensor_noise(cfg))
+        # the stage and its sensor as the last SYNC's step left them (none yet: at rest)
+        self._reading: RigReading = self.physics.step_and_sense(0.0, 0.0, 0)
         self.scale_z, self.scale_x = _scale(c.z), _scale(c.x)
         self.z = EmulatedDrive(self.network, c.z.node_id, c.z.eds)
         self.x = EmulatedDrive(self.network, c.x.node_id, c.x.eds)
@@ -113,13 +115,13 @@ class EmulatedRig:
     # -- lifecycle ----------------------------------------------------------
     def start(self) -> None:
         self.network.connect()
-        st = self.physics.state
-        self.z.boot(self.scale_z.to_counts(float(st.z.position_mm)) + self.z.zero_counts)
-        self._x_last_counts = self.scale_x.to_counts(float(st.feed_mm))
+        r = self._reading
+        self.z.boot(self.scale_z.to_counts(r.position_mm) + self.z.zero_counts)
+        self._x_last_counts = self.scale_x.to_counts(r.feed_position_mm)
         self.x.boot(self._x_last_counts + self.x.zero_counts)
         if isinstance(self.sensor, EmulatedForceNode):
             self.sensor.boot()
-        self.sensor.sample(self.physics.sense()[0])
+        self.sensor.sample(r.force_n)
         self._watching.set()
         self._watchdog.start()
 
@@ -297,7 +299,7 @@ class EmulatedRig:
     # -- per SYNC -------------------------------------------------------------
     def _window(self, drive: EmulatedDrive) -> tuple[int, int]:
         """0x6065 following error window (counts) and 0x6066 timeout (ms)."""
-        return drive.stored(p.FOLLOWING_ERROR_WINDOW, 0), drive.stored(0x6066, 0)
+        return drive.setting(p.FOLLOWING_ERROR_WINDOW, 0), drive.setting(0x6066, 0)
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         now_ns = time.monotonic_ns()
@@ -305,8 +307,9 @@ class EmulatedRig:
             if self._t0_ns is None:
                 self._t0_ns = now_ns
             self._apply_faults(self.time_s)
-            st = self.physics.state
-            z_true, x_true = float(st.z.position_mm), float(st.feed_mm)
+            # the stage as the last SYNC's step left it (nothing else moves it)
+            r = self._reading
+            z_true, x_true = r.position_mm, r.feed_position_mm
             self.z.actual_counts = self.scale_z.to_counts(z_true) + self.z.zero_counts
             self.x.actual_counts = self.scale_x.to_counts(x_true) + self.x.zero_counts
             z_goal = self.z.on_sync(*self._window(self.z), now_ns)
@@ -317,8 +320,7 @@ class EmulatedRig:
             x_goal = self._homing(self.x, self._home_mm[1], x_true, steps, x_goal)
             self.z.transmit()
             self.x.transmit()
-            force, _sample = self.physics.sense()
-            self.sensor.sample(force)
+            self.sensor.sample(r.force_n)
             if isinstance(self.sensor, EmulatedForceNode):
                 self.sensor.on_sync()
             x_goal -= self.x.zero_counts  # the physics' frame
@@ -326,7 +328,8 @@ class EmulatedRig:
                 steps * self.period_s
             )
             self._x_last_counts = x_goal
-            self.physics.step(self.scale_z.to_mm(z_goal - self.z.zero_counts), feed_mm_per_s, steps)
+            z_goal_mm = self.scale_z.to_mm(z_goal - self.z.zero_counts)
+            self._reading = self.physics.step_and_sense(z_goal_mm, feed_mm_per_s, steps)
 
     def _homing(
         self, drive: EmulatedDrive, switch_mm: float, true_mm: float, steps: int, goal: int

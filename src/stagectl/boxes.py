@@ -1,8 +1,8 @@
 """One-element boxes that a compiled function reads and writes in place.
 
 Handing numba a NamedTuple of many fields costs a field's unboxing each, on every
-call; a box costs a pointer. The boxes are numba's typed lists, made, read and
-written only by the compiled (and cached) functions here: a typed list used from
+call; a box costs a pointer. The boxes are numba's typed lists, made here and read and
+written only by compiled (and cached) functions: a typed list used from
 the interpreter compiles its own methods for each item type in every process, which
 cost each new process that made a rig 2 s. Interpreted (``STAGECTL_NO_JIT=1``),
 a box is a plain list.
@@ -19,14 +19,6 @@ def _plain_box(value: Any) -> Any:
     return [value]
 
 
-def _first(b: Any) -> Any:
-    return b[0]
-
-
-def _set_first(b: Any, value: Any) -> None:
-    b[0] = value
-
-
 if JIT_DISABLED or not HAVE_NUMBA:
     box = _plain_box
 else:
@@ -38,8 +30,3 @@ else:
         return b
 
     box = compile_loop(_typed_box)
-
-unbox = compile_loop(_first)
-"""The box's value."""
-rebox = compile_loop(_set_first)
-"""Put a new value (of the box's type) in the box."""
