@@ -2,30 +2,50 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 from conftest import ROOT
 
+#: A plugin that names each collected test's tier, after the suite's conftest marked it.
+TIER_REPORT = """
+def pytest_collection_finish(session):
+    for item in session.items:
+        tier = "realtime" if item.get_closest_marker("realtime") else "logic"
+        print("TIER", tier, item.nodeid)
+"""
 
-def _collected(marks: str) -> list[str]:
-    args = ["--collect-only", "-q", "-m", marks, "-n", "0", "-p", "no:cacheprovider", "tests"]
+
+def _tiers(tmp: Path) -> tuple[list[str], list[str]]:
+    """The tests ``-m "not realtime"`` and ``-m realtime`` select, from one collection
+    (the selection is pytest's own, by the marker named here)."""
+    (tmp / "tier_report.py").write_text(TIER_REPORT)
+    args = ["--collect-only", "-q", "-n", "0", "-p", "no:cacheprovider", "-p", "tier_report"]
+    path = os.pathsep.join([str(tmp), os.environ.get("PYTHONPATH", "")])
     r = subprocess.run(
-        [sys.executable, "-m", "pytest", *args],
+        [sys.executable, "-m", "pytest", *args, "tests"],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=120,
         check=False,
+        env={**os.environ, "PYTHONPATH": path},
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    return [line for line in r.stdout.splitlines() if "::" in line]
+    tiers: dict[str, list[str]] = {"logic": [], "realtime": []}
+    for line in r.stdout.splitlines():
+        if line.startswith("TIER "):
+            _, tier, nodeid = line.split(" ", 2)
+            tiers[tier].append(nodeid)
+    return tiers["logic"], tiers["realtime"]
 
 
-def test_the_logic_tier_runs_nothing_on_the_machines_clock_and_the_real_time_tier_the_rest() -> (
-    None
-):
-    logic, real = _collected("not realtime"), _collected("realtime")
+def test_the_logic_tier_runs_nothing_on_the_machines_clock_and_the_real_time_tier_the_rest(
+    tmp_path: Path,
+) -> None:
+    logic, real = _tiers(tmp_path)
     assert len(logic) > 500 and len(real) > 50
     assert not set(logic) & set(real)
     # what must run in real time is there, named by what it starts

@@ -115,21 +115,21 @@ def _status(
 ) -> None:
     """This tick's status; the stage table too when ``table`` (it changed, or the first
     tick: it changes only by an operator's edit, and rewriting it costs a µs a tick)."""
-    status.put(
-        run_state=sup.state,
-        fault=sup.fault,
-        stage=sup.stage,
-        run_active=1.0 if sup.run_active else 0.0,
-        overruns=overruns.total,
-        overrun_streak_max=overruns.longest,
-        finished=1.0 if sup.finished else 0.0,
-        ticks=ticks,
-        homed=1.0 if sup.homed else 0.0,
-    )
     if table:
         t = sup.table
         status.put_stage_table((t.force_desired_n, t.generator, t.ilc, t.feed_velocity_mm_per_s))
-    status.put(tick_ns=tick_ns)  # last: the bridge's sign that this tick's status is whole
+    status.put_tick(
+        sup.state,
+        sup.fault,
+        sup.stage,
+        1.0 if sup.run_active else 0.0,
+        overruns.total,
+        overruns.longest,
+        1.0 if sup.finished else 0.0,
+        ticks,
+        1.0 if sup.homed else 0.0,
+        tick_ns,  # last: the bridge's sign that this tick's status is whole
+    )
 
 
 def _health(status: StatusBlock, driver: Driver) -> None:

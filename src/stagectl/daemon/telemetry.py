@@ -128,10 +128,24 @@ class StatusBlock:
     )
 
     HEALTH_SLOTS = MAX_HEALTH_FIELDS  # the driver's health values
+    #: what put_tick writes, in its order
+    TICK_FIELDS = (
+        "run_state",
+        "fault",
+        "stage",
+        "run_active",
+        "overruns",
+        "overrun_streak_max",
+        "finished",
+        "ticks",
+        "homed",
+        "tick_ns",
+    )
 
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
         self._index = {name: i for i, name in enumerate(self.FIELDS)}
+        self._tick_slots = tuple(self._index[name] for name in self.TICK_FIELDS)
         self.n = len(self.FIELDS) + 4 * stages + self.HEALTH_SLOTS
         self.shm = shared_memory.SharedMemory(
             name=name, create=create, size=8 * self.n if create else 0
@@ -146,6 +160,33 @@ class StatusBlock:
 
     def field(self, name: str) -> float:
         return float(self.values[self.FIELDS.index(name)])
+
+    def put_tick(
+        self,
+        run_state: float,
+        fault: float,
+        stage: float,
+        run_active: float,
+        overruns: float,
+        overrun_streak_max: float,
+        finished: float,
+        ticks: float,
+        homed: float,
+        tick_ns: float,
+    ) -> None:
+        """The loop's fields of one tick, ``tick_ns`` last (the bridge's sign that the
+        rest is this tick's): by position, as :meth:`put` by name costs the tick 1 µs."""
+        v, i = self.values, self._tick_slots
+        v[i[0]] = run_state
+        v[i[1]] = fault
+        v[i[2]] = stage
+        v[i[3]] = run_active
+        v[i[4]] = overruns
+        v[i[5]] = overrun_streak_max
+        v[i[6]] = finished
+        v[i[7]] = ticks
+        v[i[8]] = homed
+        v[i[9]] = tick_ns
 
     def put(self, **values: float) -> None:
         """Set fields by name (a misspelt name is an error, not a silent slot)."""
