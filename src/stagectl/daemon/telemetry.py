@@ -128,19 +128,8 @@ class StatusBlock:
     )
 
     HEALTH_SLOTS = MAX_HEALTH_FIELDS  # the driver's health values
-    #: what put_tick writes, in its order
-    TICK_FIELDS = (
-        "run_state",
-        "fault",
-        "stage",
-        "run_active",
-        "overruns",
-        "overrun_streak_max",
-        "finished",
-        "ticks",
-        "homed",
-        "tick_ns",
-    )
+    #: what put_tick writes, in its order (lost_rows and rejected: not the loop's)
+    TICK_FIELDS = tuple(f for f in FIELDS if f not in ("lost_rows", "rejected"))
 
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
