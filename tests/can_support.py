@@ -35,14 +35,21 @@ from stagectl.hardware.registry import create_driver
 DRIVERS = ROOT / "drivers"
 
 
-def can_demo(seconds_per_stage: float = 2.0, faults: list[dict[str, Any]] | None = None) -> dict:  # type: ignore[type-arg]
-    """configs/can-emulated.toml, stages shortened, its own channel, absolute device paths."""
-    data = short(config_dict("can-emulated"), seconds_per_stage)
+def can_demo(
+    seconds_per_stage: float = 2.0,
+    faults: list[dict[str, Any]] | None = None,
+    config: str = "can-emulated",
+) -> dict:  # type: ignore[type-arg]
+    """configs/<config>.toml, stages shortened, its own channel, absolute device paths."""
+    data = short(config_dict(config), seconds_per_stage)
     can = data["can"]
     can["channel"] = f"test-{uuid.uuid4().hex[:8]}"
     for axis in ("z", "x"):
         can[axis]["eds"] = str(DRIVERS / "stagectl-cia402.eds")
-    can["sensor"]["dbc"] = str(DRIVERS / "sensors" / "ati-canoem.dbc")
+    if can["sensor"]["kind"] == "canopen":
+        can["sensor"]["eds"] = str(DRIVERS / "sensors" / "stagectl-force404.eds")
+    else:
+        can["sensor"]["dbc"] = str(DRIVERS / "sensors" / "ati-canoem.dbc")
     can["emulator"]["faults"] = copy.deepcopy(faults or [])
     data["safety"]["overrun_streak_max"] = 1000  # these tests are about the bus, not stalls
     # The emulator answers over a loopback WebSocket through Python threads in a second

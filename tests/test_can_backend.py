@@ -78,6 +78,18 @@ def test_bring_up_follows_targets_and_reads_the_force() -> None:
         driver.close()  # twice is fine
 
 
+def test_the_1_khz_config_runs_its_recipe_through_the_can_path_with_a_cia_404_sensor() -> None:
+    """configs/can-emulated-1khz.toml: the recipe at 1 kHz, the force from the CiA 404
+    sensor's TPDO, at 61 % of the bus."""
+    data = can_demo(1.0, config="can-emulated-1khz")
+    assert data["run"]["rate_hz"] == 1000 and data["can"]["sensor"]["kind"] == "canopen"
+    run = run_can(data, 3 * 1000)
+    assert run.sup.fault is Fault.NONE, run.fault_events()
+    assert RunState.IN_CONTACT in run.rows[:, ROW["run_state"]]
+    assert abs(np.mean(run.rows[-1000:, ROW["force_n"]]) - 20.0) < 1.0
+    assert run.health["bus_load_pct"] == pytest.approx(61, abs=1)
+
+
 def test_a_recipe_runs_through_the_can_path() -> None:
     run = run_can(can_demo(1.0), 3 * RATE_HZ)
     assert run.sup.fault is Fault.NONE, run.fault_events()

@@ -26,11 +26,12 @@ def _serve(tmp_path: Path, data: dict) -> tuple[int, str]:  # type: ignore[type-
     return proc.returncode, proc.stderr.strip()
 
 
+@pytest.mark.parametrize("name", ["can-emulated", "can-emulated-1khz"])
 def test_the_shipped_can_config_finds_its_device_files_from_any_folder(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str
 ) -> None:
     monkeypatch.chdir(tmp_path)  # paths are relative to the config file, not the cwd
-    cfg = load_config(ROOT / "configs" / "can-emulated.toml")
+    cfg = load_config(ROOT / "configs" / f"{name}.toml")
     assert cfg.can is not None and Path(cfg.can.z.eds) == DRIVERS / "stagectl-cia402.eds"
     preflight(cfg)  # the EDS and DBC pass the backend's checks, the bus load fits
 

@@ -345,7 +345,8 @@ def test_a_can_config_with_an_infinite_window_is_refused() -> None:
 
 
 def test_the_demo_and_every_shipped_config_pass_the_rules() -> None:
-    for name in ("sim", "paper-fig4", "paper-fig5", "paper-fig6", "paper-fig8", "can-emulated"):
+    shipped = ("paper-fig4", "paper-fig5", "paper-fig6", "paper-fig8", "plant-rig")
+    for name in ("sim", *shipped, "can-emulated", "can-emulated-1khz"):
         parse_config(config_dict(name), name)
 
 

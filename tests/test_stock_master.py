@@ -181,14 +181,25 @@ def test_an_option_code_the_drive_has_not_is_refused(
     assert node.sdo[index].raw == 2  # the EDS's default stands
 
 
-def test_losing_the_masters_heartbeat_quick_stops_the_drive_for_good(
-    drive: tuple[canopen.Network, canopen.BaseNode402],
+@pytest.mark.parametrize(
+    ("code", "ends_in"),
+    [
+        (0, "OPERATION ENABLED"),  # no action: the EMCY says it, the drive goes on
+        (1, "FAULT"),  # fault signal
+        (2, "SWITCH ON DISABLED"),  # disable voltage
+        (3, "SWITCH ON DISABLED"),  # quick stop, which 0x605A = 2 (the EDS's) ends there
+    ],
+)
+def test_a_lost_heartbeat_does_what_the_abort_connection_code_says(
+    drive: tuple[canopen.Network, canopen.BaseNode402], code: int, ends_in: str
 ) -> None:
-    """0x6007 = 3 with 0x605A = 2 (the EDS's): the quick stop ends in SWITCH ON DISABLED,
-    and the master's periodic RPDO, still saying "enable operation" on every cycle,
-    cannot bring it back: that takes the enable sequence anew."""
+    """The consumer's EMCY 0x8130 within its time, then what 0x6007 says: no action, a
+    fault, the voltage off, or a quick stop. The master's periodic RPDO, still saying
+    "enable operation" on every cycle, brings none of them back: a quick stop with
+    0x605A = 2 ends in SWITCH ON DISABLED, and leaving that takes the enable sequence
+    anew."""
     network, node = drive
-    node.sdo[0x6007].raw = 3  # abort connection: quick stop
+    node.sdo[0x6007].raw = code
     node.sdo[0x1016][1].raw = (100 << 16) | 100  # watch node 100, 100 ms
     beating = network.send_periodic(0x700 + 100, [0x05], 0.02)  # the master's heartbeat
     _enable_csp(network, node, sync_s=0.002)
@@ -197,8 +208,8 @@ def test_losing_the_masters_heartbeat_quick_stops_the_drive_for_good(
     stopped = time.monotonic()
     emcy = node.emcy.wait(0x8130, timeout=1.0)
     assert emcy is not None and time.monotonic() - stopped < 0.1 + 0.05
-    until(lambda: node.state == "SWITCH ON DISABLED", 1.0, "SWITCH ON DISABLED")
-    assert _states_over(node, 0.3) == {"SWITCH ON DISABLED"}  # 150 RPDOs of 0x000F later
+    until(lambda: node.state == ends_in, 1.0, ends_in)
+    assert _states_over(node, 0.3) == {ends_in}  # and stays there under the periodic RPDO
 
 
 def test_in_nmt_stopped_the_drive_serves_no_sdo_until_it_leaves_it(
