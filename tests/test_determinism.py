@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -60,3 +63,33 @@ def test_the_kernel_cache_is_keyed_on_every_source_a_kernel_reads(tmp_path: Path
     web.write_text(web.read_text() + "\n# a change no kernel reads\n")
     jit.source_digest.cache_clear()
     assert jit._cache_dir(copy) == changed
+
+
+def test_a_second_copy_of_the_sources_loads_the_kernels_the_first_compiled(
+    tmp_path: Path,
+) -> None:
+    """A fresh clone, a wheel's install: the same sources elsewhere share the cache
+    (numba alone files it by the sources' absolute folder, and compiled them all again).
+    A changed source still compiles afresh: its digest names another folder."""
+    from stagectl import jit
+
+    cache = tmp_path / "cache"
+    script = "from stagectl.boxes import box; box(1.5)"  # a kernel's compile and its save
+
+    def files() -> dict[str, int]:
+        return {str(p): p.stat().st_mtime_ns for p in cache.rglob("*.nb*")}
+
+    def run(copy: Path) -> None:
+        env = {**os.environ, "XDG_CACHE_HOME": str(cache), "PYTHONPATH": str(copy)}
+        env.pop("STAGECTL_NO_JIT", None)
+        subprocess.run([sys.executable, "-c", script], env=env, check=True, timeout=120)
+
+    root = Path(jit.__file__).parent
+    copies = [tmp_path / name for name in ("clone", "install")]
+    for copy in copies:
+        shutil.copytree(root, copy / "stagectl", ignore=shutil.ignore_patterns("__pycache__"))
+    run(copies[0])
+    first = files()
+    assert any(name.endswith(".nbc") for name in first), first  # compiled and saved
+    run(copies[1])
+    assert files() == first  # loaded: nothing compiled, nothing written

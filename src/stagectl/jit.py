@@ -97,8 +97,44 @@ def compile_loop(func: F) -> F:
         _Marks.registered = True
 
     numba.config.CACHE_DIR = str(_cache_dir())  # type: ignore[attr-defined]
+    _locate_by_package()
     compiled: F = numba.njit(cache=True, nogil=True)(func)  # type: ignore[assignment]
     return compiled
+
+
+@functools.cache
+def _locate_by_package(root: Path = Path(__file__).parent) -> None:
+    """Let every copy of these sources share one cache.
+
+    numba files a function's cache under a folder named by the absolute path of its
+    source's folder, so a fresh clone, a wheel's install or a second checkout of the
+    very same sources compiled every kernel again (a minute of CPU a CI run). Our cache
+    folder is already keyed by the digest of every source a kernel reads
+    (:func:`_cache_dir`), and numba checks each source file's content hash besides; so a
+    stagectl function's subfolder is named by its module's place in the package
+    instead. numba has no public hook for this: where its locator list is not what
+    this expects, the default (by absolute path) stays."""
+    from numba.core import caching, config
+
+    classes = getattr(getattr(caching, "CacheImpl", None), "_locator_classes", None)
+    base = getattr(caching, "UserProvidedCacheLocator", None)
+    if not isinstance(classes, list) or base is None:
+        return
+
+    class PackageLocator(base):  # type: ignore[misc, valid-type]
+        def __init__(self, py_func: Any, py_file: str) -> None:
+            super().__init__(py_func, py_file)
+            place = Path(py_file).resolve().parent.relative_to(root.resolve())
+            folder = "_".join(("stagectl", *place.parts))
+            self._cache_path = os.path.join(str(config.CACHE_DIR), folder)  # type: ignore[attr-defined]
+
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            if not Path(py_file).resolve().is_relative_to(root.resolve()):
+                return None  # not ours: numba's own locators
+            return super().from_function(py_func, py_file)
+
+    classes.insert(0, PackageLocator)
 
 
 def _cache_dir(root: Path = Path(__file__).parent) -> Path:
