@@ -66,6 +66,24 @@ def test_a_python_can_periodic_task_changes_its_data_on_the_wire(
     assert all(m is not None for m in seen) and seen[-1].data == bytearray([2])
 
 
+def test_a_bus_shut_down_after_its_master_stopped_a_periodic_task_waits_for_its_thread() -> None:
+    """canopen's disconnect stops its PDOs' tasks, then shuts the bus down: a task's
+    thread still in its last send met a closed socket (a traceback in that thread)."""
+    owner = open_wire(0)
+    try:
+        for _ in range(5):
+            bus = can.Bus(interface="stagectl-udp", channel=owner.port)
+            task = bus.send_periodic(
+                can.Message(arbitration_id=0x201, data=[1], is_extended_id=False), 0.05
+            )
+            assert owner.recv(2.0) is not None
+            task.stop()  # the master's own stop: python-can forgets the task
+            bus.shutdown()
+            assert not task.thread.is_alive()  # type: ignore[attr-defined]
+    finally:
+        owner.shutdown()
+
+
 @pytest.mark.parametrize(
     ("channel", "says"),
     [("vcan0", "is not a port number"), ("70000", "out of 0..65535"), ("-1", "out of 0..65535")],

@@ -185,6 +185,7 @@ class UdpWireBus(can.BusABC):
             raise
         self.port: int = port
         self._sender = int.from_bytes(os.urandom(8), "little")
+        self._cyclic: list[Any] = []  # every periodic task started here, stopped or not
         self.channel_info = str(self.port)
         self.dropped = 0  # datagrams on the port that were no frame of this wire
         super().__init__(channel=self.channel_info, can_filters=can_filters, **kwargs)
@@ -224,10 +225,17 @@ class UdpWireBus(can.BusABC):
     def fileno(self) -> int:
         return self._sock.fileno()
 
+    def _send_periodic_internal(self, *args: Any, **kwargs: Any) -> Any:
+        task = super()._send_periodic_internal(*args, **kwargs)
+        self._cyclic = [*(c for c in self._cyclic if _alive(c)), task]
+        return task
+
     def shutdown(self) -> None:
         # python-can stops the periodic tasks without waiting for their threads; one
-        # still in its send would meet a closed socket (and end with a traceback)
-        tasks = list(self._periodic_tasks)
+        # still in its send would meet a closed socket (and end with a traceback). The
+        # tasks a master stopped itself are waited for too: canopen's disconnect stops
+        # its PDOs' tasks (which leaves python-can's list) before it shuts the bus down.
+        tasks = [*self._periodic_tasks, *self._cyclic]
         super().shutdown()
         for task in tasks:
             thread = getattr(task, "thread", None)
@@ -236,6 +244,11 @@ class UdpWireBus(can.BusABC):
         self._sock.close()
         if self._claim is not None:
             self._claim.close()
+
+
+def _alive(task: Any) -> bool:
+    thread = getattr(task, "thread", None)
+    return thread is None or thread.is_alive()
 
 
 def open_wire(port: int = 0) -> UdpWireBus:
