@@ -47,7 +47,7 @@ class Held(NamedTuple):
 
 
 def _step(
-    held: Any, stage: int, force_n: float, position_mm: float
+    held: list[Held], stage: int, force_n: float, position_mm: float
 ) -> tuple[float, bool, bool, bool]:
     h = held[0]
     settings = stage_settings(h.table, stage)
@@ -80,8 +80,6 @@ class BoxedController:
         self, params: ControllerParams, state: ControllerState, memory: np.ndarray, table: Schedule
     ) -> None:
         self._held = box(Held(params, state, memory, table))
-        self.memory = memory
-        self.table = table
         # the first calls compile (or load): on a copy, so nothing is stepped
         scratch = box(Held(params, state, memory.copy(), Schedule(*map(np.copy, table))))
         _compiled_step(scratch, 0, 0.0, 0.0)

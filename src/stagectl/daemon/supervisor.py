@@ -130,15 +130,13 @@ class Supervisor:
         self._home_request = False  # HOME applied this tick: the driver starts homing after it
         self._homing_seen = False  # the driver has answered the Home request
         # compiled, or loaded from the cache, here: before a driver is brought up
-        self.controller = BoxedController(
-            self.params,
-            initial_controller(self.params, first_settings(cfg)),
-            ilc_memory(self.params.ilc),
-            self.table,
-        )
-        self.memory = self.controller.memory
-        self.in_contact = False  # the controller's word after its last step
+        self.memory = ilc_memory(self.params.ilc)
+        first = initial_controller(self.params, first_settings(cfg))
+        self.controller = BoxedController(self.params, first, self.memory, self.table)
+        # the controller's word after its last step (its state stays in the box)
+        self.in_contact = False
         self._touched = False  # first contact has happened (the estimator is ready)
+        self._controller_mm = first.command_mm  # x_c
         # the row's writer compiled, or loaded (3 ms), now: not on a tick
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
@@ -328,15 +326,17 @@ class Supervisor:
 
     @property
     def ctrl(self) -> ControllerState:
-        """The controller's state after its last step."""
+        """The controller's state after its last step (unboxed: off the tick's path)."""
         return self.controller.state
 
     def _reset_controller(self, start_mm: float | None = None) -> None:
         """A fresh controller for stage 1 as the operator has it now, the tool at ``start_mm``."""
         settings = stage_settings(self.table, 0)
-        self.controller.reset(initial_controller(self.params, settings, start_mm))
+        fresh = initial_controller(self.params, settings, start_mm)
+        self.controller.reset(fresh)
         self.in_contact = False
         self._touched = False
+        self._controller_mm = fresh.command_mm
 
     def _stop(self) -> None:
         """STOP (and a shutdown): a run retracts; an operator's move halts where it is."""
@@ -654,11 +654,12 @@ class Supervisor:
             self._emit(EventKind.STAGE, stage)
         if paused and not self._touched and self.params.contact_strategy == CONTACT_APPROACH:
             # a paused approach holds where it is; in contact, pause holds the force
-            return self.ctrl.command_mm, 0.0
+            return self._controller_mm, 0.0
         was_in_contact = self.in_contact
         step = self.controller.step(stage, r.force_n, r.position_mm)
         self._touched = step.touched
         self.in_contact = step.in_contact
+        self._controller_mm = step.command_mm
         if step.frozen:
             self.raise_fault(Fault.ESTIMATOR)
             return self._retract(r), 0.0
