@@ -199,9 +199,9 @@ def run_loop(
 ) -> None:
     period_ns = round(1e9 / cfg.run.rate_hz)
     overruns = Overruns()
-    nan = float("nan")
     deadline = clock.now_ns() + period_ns
     ticks = 0
+    nan = float("nan")
     _health(status, driver)  # the status has the backend's figures before the first tick
     last_fault = sup.fault
     stop_reported = False
