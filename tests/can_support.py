@@ -33,6 +33,15 @@ from stagectl.hardware.interface import Driver
 from stagectl.hardware.registry import create_driver
 
 DRIVERS = ROOT / "drivers"
+#: the CiA 402 states, by the names canopen's BaseNode402 and the drives' statuswords use
+SOD, RTSO, SO, OE, QSA, FAULT = (
+    "SWITCH ON DISABLED",
+    "READY TO SWITCH ON",
+    "SWITCHED ON",
+    "OPERATION ENABLED",
+    "QUICK STOP ACTIVE",
+    "FAULT",
+)
 
 
 def can_demo(

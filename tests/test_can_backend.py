@@ -101,6 +101,18 @@ def test_a_recipe_runs_through_the_can_path() -> None:
     assert run.health["bus_load_pct"] == pytest.approx(41.8, abs=0.1)  # 830 bits + heartbeats
 
 
+def test_a_configured_fault_fires_at_its_at_s_of_the_loops_clock() -> None:
+    """The driver's pace check sends SYNCs before the loop's first tick, and the rig
+    steps on each: its configured faults still count ``at_s`` from that first tick, so a
+    run sees its fault when its config says (0.5 s, not 0.25 s before)."""
+    data = can_demo(2.0, [{"kind": "drive_fault", "at_s": 0.5, "value": 0x2310}])
+    run = run_can(data, int(0.8 * RATE_HZ))
+    assert run.fault_events() == [Fault.DRIVE_FAULT]
+    [at] = np.flatnonzero(np.diff(run.rows[:, ROW["fault"]]) != 0)[:1] + 1
+    # the EMCY of the rig's tick at 0.5 s is read at the host's next tick, or one after
+    assert 0.5 <= run.rows[at, ROW["t_s"]] <= 0.5 + 3 / RATE_HZ, run.rows[at, ROW["t_s"]]
+
+
 def _faulted(kind: str, expect: Fault, quick_stop: str = "hold", **fault: float | str) -> CanRun:
     data = can_demo(2.0, [{"kind": kind, "at_s": 0.6, **fault}])
     for axis in ("z", "x"):

@@ -1,14 +1,19 @@
-"""The daemon over the CAN backend: a drive's EMCY fault, in the status and in the MCAP."""
+"""The daemon over the CAN backend: a drive's EMCY fault, in the status and in the MCAP;
+an emulated rig that cannot keep up, said before the run."""
 
 from __future__ import annotations
 
 import functools
+import re
+import signal
 from pathlib import Path
 
+import httpx
 import pytest
 
 from can_support import can_demo
-from conftest import until
+from conftest import until, write_toml
+from daemon_process import Daemon
 from stagectl.config import parse_config
 from stagectl.daemon.events import Source
 from stagectl.daemon.motion import ARRIVED_TOLERANCE_MM
@@ -81,3 +86,40 @@ def test_a_driver_error_says_why_in_the_mcap(tmp_path: Path) -> None:
     assert any("refused ENABLE OPERATION" in n for n in notes), notes
     journal = rt.recorder.journal_path.read_text()  # the session's record has it too
     assert '"kind": "note"' in journal and "refused ENABLE OPERATION" in journal
+
+
+def test_a_rig_that_cannot_keep_up_is_said_in_one_line_before_the_run_and_nothing_starts(
+    tmp_path: Path,
+) -> None:
+    """An emulated rig that answers late (its sensor 60 ms behind, injected here; on a
+    loaded machine, its process) is found at bring-up: `stagectl serve` says so in one
+    line before any run and does not start its recipe, so no run ends in a fault it
+    could not help; the stage stays enabled and idle, and goes down cleanly."""
+    data = can_demo(2.0, [{"kind": "sensor_late", "at_s": 0.0, "value": 0.06}])
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=True)
+    cfg = write_toml(tmp_path / "late.toml", data)
+    d = Daemon(tmp_path, "--config", str(cfg), "--port", "0", "--api-port", "0")
+    line = d.wait_for(r"[^\n]*cannot keep up[^\n]*").group(0)
+    said_what = r"with 500 Hz on this machine: before the run its sensor sent nothing new in \d+ of"
+    assert re.search(said_what, line)
+    assert "nothing is started" in line and "run.rate_hz" in line
+    status = httpx.get(d.api_url() + "/api/status", timeout=10.0).json()
+    assert status["state"] == "IDLE" and status["fault"] is None and not status["run_active"]
+    said = d.output()
+    assert "starting recipe" not in said and "run started" not in said
+    assert said.index("cannot keep up") < said.index("/api/status")  # before the dashboard's lines
+    assert d.stop(signal.SIGINT) == 0
+    assert not list((tmp_path / "runs").glob("*.mcap"))  # no run: nothing recorded as one
+
+
+def test_a_rig_that_keeps_up_says_its_pace_and_the_recipe_starts(tmp_path: Path) -> None:
+    """The same check on the rig as shipped: its figures in one start-up line, then the
+    recipe (the control for the test above)."""
+    data = can_demo(2.0)
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=True)
+    cfg = write_toml(tmp_path / "demo.toml", data)
+    d = Daemon(tmp_path, "--config", str(cfg), "--port", "0", "--api-port", "0")
+    d.wait_for("run started")
+    pace = d.wait_for(r"emulated rig at 500 Hz: (\d+) cycles, quiet: drive z \d+ .*sensor (\d+)")
+    assert int(pace.group(1)) >= 100 and "cannot keep up" not in d.output()
+    assert d.stop(signal.SIGINT) == 0

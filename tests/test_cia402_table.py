@@ -10,18 +10,10 @@ from collections.abc import Iterator
 import canopen
 import pytest
 
-from can_support import DRIVERS
+from can_support import DRIVERS, FAULT, OE, QSA, RTSO, SO, SOD
 from stagectl.hardware.can_emulator.drive402 import EmulatedDrive
 from stagectl.hardware.can_emulator.wire import open_wire
 
-SOD, RTSO, SO, OE, QSA, FAULT = (
-    "SWITCH ON DISABLED",
-    "READY TO SWITCH ON",
-    "SWITCHED ON",
-    "OPERATION ENABLED",
-    "QUICK STOP ACTIVE",
-    "FAULT",
-)
 SHUTDOWN, SWITCH_ON, ENABLE, DISABLE_VOLTAGE, QUICK_STOP = 0x06, 0x07, 0x0F, 0x00, 0x02
 
 #: (state, controlword) → the state after it; switch on is also "disable operation"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 from conftest import ROOT, run_cli
@@ -73,3 +75,60 @@ def test_the_readme_layout_lists_every_module_and_no_other() -> None:
     }
     listed = _layout_paths()
     assert sorted(actual - listed) == [] and sorted(listed - actual) == []
+
+
+def test_every_test_the_docs_name_exists_with_the_cases_they_name() -> None:
+    """A table row that names its test is a promise only while that test exists: each
+    `test_…` a doc names is a test pytest collects (in the file it names, when it names
+    one), and each case it names, `[case-…]`, begins one of that test's ids."""
+    sources = {p.name: p.read_text() for p in (ROOT / "tests").glob("test_*.py")}
+    named: list[tuple[str, str | None, str, str | None]] = []
+    for doc in sorted((ROOT / "docs").glob("*.md")):
+        full: list[tuple[str | None, str]] = []  # the doc's whole names so far
+        for line in doc.read_text().splitlines():
+            last: tuple[str | None, str] | None = None  # the row's last whole name: `[case-…]`
+            for cell in re.findall(r"`([^`]*test_[^`]*|…[^`]*|\[[^`\]]*-…\])`", line):
+                whole = re.fullmatch(
+                    r"(?:tests/(test_\w+\.py)::)?(test_\w+)(?:\[([^\]…]*)…?\])?", cell
+                )
+                short_ = re.fullmatch(r"…(\w+)…?\[([^\]…]*)…?\]", cell)  # `…part…[case]`
+                if whole is not None:
+                    last = whole.group(1), whole.group(2)
+                    full.append(last)
+                    named.append((doc.name, *whole.groups()))
+                elif short_ is not None:
+                    part, case = short_.groups()
+                    hit = next((n for n in reversed(full) if part in n[1]), None)
+                    assert hit is not None, f"{doc.name}: {cell} follows no test it abbreviates"
+                    last = hit
+                    named.append((doc.name, *hit, case))
+                elif cell.startswith("[") and last is not None:
+                    named.append((doc.name, *last, cell.strip("[]").rstrip("…")))
+    assert len(named) > 35  # the CAN table alone names more: the pattern still reads them
+    files = sorted(
+        {
+            f
+            for _, file, name, _ in named
+            for f in sources
+            if f == file or (file is None and re.search(rf"^def {name}\(", sources[f], re.M))
+        }
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:randomly"]
+        + [f"tests/{f}" for f in files],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    ids = [line for line in out.splitlines() if "::" in line]
+    for doc, file, name, case in named:
+        prefix = f"tests/{file}::{name}" if file else None
+        mine = [i for i in ids if (i.startswith(prefix) if prefix else f"::{name}" in i)]
+        assert any(i.split("::")[-1].split("[")[0] == name for i in mine), (
+            f"{doc}: {name} is no test"
+        )
+        if case:
+            assert any(f"::{name}[{case}" in i for i in mine), (
+                f"{doc}: {name}[{case}…]: no such case"
+            )

@@ -334,7 +334,9 @@ def control_main(
         shutdown = Shutdown(driver)
         driver.configure()
         driver.activate()
-        if cfg.daemon.autostart:
+        behind = driver.falls_behind()  # said before the run, not met as a fault in it
+        started = cfg.daemon.autostart and behind is None
+        if started:
             sup.submit(Command(Op.START, Source.DAEMON))
         if in_process:
             rt = RealtimeSetup(None, None, [])  # simulated time: no deadline to keep
@@ -348,8 +350,9 @@ def control_main(
             # the receive threads fell behind (benchmarks/can_path.py).
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         fields = tuple(driver.HEALTH_FIELDS[: StatusBlock.HEALTH_SLOTS])
-        notes_at_start = driver.startup_report()
-        _reply(replies, Ready(rt.warnings, rt.fifo_priority, rt.cpu, fields, notes_at_start))
+        notes_at_start = driver.startup_report() + ([] if behind is None else [behind])
+        hello = Ready(rt.warnings, rt.fifo_priority, rt.cpu, fields, notes_at_start, started)
+        _reply(replies, hello)
         run_loop(
             cfg,
             driver,

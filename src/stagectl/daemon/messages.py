@@ -40,6 +40,7 @@ class Ready(NamedTuple):
     cpu: int | None  # the CPU the loop is pinned to, if any
     health_fields: tuple[str, ...]  # names of the backend's health values, in order
     notes: list[str]  # the backend's start-up lines (bus load, say)
+    started: bool  # the recipe was started (daemon.autostart, and the stage keeps up)
 
 
 class Failed(NamedTuple):

@@ -139,7 +139,7 @@ def serve(
         )
         if attach is not None:
             detach = attach(runtime)
-        if cfg.daemon.autostart:
+        if hello.started:
             say(f"starting recipe {cfg.run.name} (daemon.autostart)")
         exit_code = _supervise(runtime, say)
     except Exception as exc:  # noqa: BLE001 - whatever failed, stop the stage first

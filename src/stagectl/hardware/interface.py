@@ -143,6 +143,12 @@ class Driver(ABC):
         only."""
         return {}
 
+    def falls_behind(self) -> str | None:
+        """A line saying the stage cannot keep the loop's rate on this machine, found at
+        activation, before any run (an emulated rig on a loaded machine), or None. The
+        daemon then starts no recipe by itself."""
+        return None
+
     def startup_report(self) -> list[str]:
         """Lines for the daemon to print once the backend is up (bus load, say)."""
         return []

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -32,6 +33,7 @@ from stagectl.hardware.can.cia402 import Cia402Axis
 from stagectl.hardware.can.eds import EdsError, check_drive_od, load_od
 from stagectl.hardware.can.homing import HomingJob, write_homing
 from stagectl.hardware.can.host_heartbeat import HostHeartbeat
+from stagectl.hardware.can.pace import Pace, check_pace
 from stagectl.hardware.can.sensors import ForceSensor, load_dbc, make_sensor
 from stagectl.hardware.interface import (
     Driver,
@@ -51,6 +53,7 @@ class Companion(Protocol):
     def start(self) -> None: ...
     def stop(self) -> None: ...
     def inject(self, kind: str, **params: float) -> None: ...
+    def start_run_clock(self) -> None: ...
     def endpoint(self) -> tuple[str, str]:
         """The python-can interface and channel its bus is reached by, once started."""
         ...
@@ -164,10 +167,14 @@ class CanDriver(Driver):
         self._fault_code = 0
         self._heartbeat: HostHeartbeat | None = None
         self._homing: HomingJob | None = None
+        self.pace: Pace | None = None  # the emulated rig's, measured at activation
+        self._behind: str | None = None
 
     def startup_report(self) -> list[str]:
         c = self._can
         lines = [self.load.describe()]
+        if self.pace is not None:
+            lines.append(self.pace.describe())
         if self.load.fraction > c.bus_load_warn:
             lines.append(
                 f"warning: bus load above {100 * c.bus_load_warn:.0f} %: frames may be late"
@@ -227,10 +234,39 @@ class CanDriver(Driver):
         with self._blocking():
             for axis in self._axes:
                 axis.enable()
+            if self._companion is not None and self.pace is None:
+                # once, before the loop's first tick: a Reset's enable comes from a tick
+                self._check_pace()
+                self._companion.start_run_clock()
+            for axis in self._axes:
                 axis.restart_watchdogs()
         self._feed_target_mm = self._x.position_mm
         self._feed_velocity = 0.0
         self._fault_code = 0
+
+    def _check_pace(self) -> None:
+        """The emulated rig's answers at the loop's rate, the axes held where they are."""
+        assert self._network is not None
+        network, sensor = self._network, self._sensor
+
+        def hold() -> None:
+            for axis in self._axes:
+                axis.target_counts = axis.position_counts
+                axis.send()
+            network.sync.transmit()
+            sensor.request()
+
+        def tpdos_of(axis: Cia402Axis) -> Callable[[], int]:
+            return lambda: axis.tpdos
+
+        answers = [(f"drive {a.name}", tpdos_of(a)) for a in self._axes]
+        answers.append(("sensor", lambda: sensor.samples))
+        self.pace = check_pace(self._cfg.run.rate_hz, hold, answers)
+        tolerated = min(self._can.pdo_timeout_ticks, self._cfg.safety.sensor_timeout_ticks)
+        self._behind = self.pace.behind(tolerated)
+
+    def falls_behind(self) -> str | None:
+        return self._behind
 
     def _deactivate(self) -> None:
         """Disable voltage: from any state but FAULT, back to SWITCH ON DISABLED."""

@@ -32,6 +32,10 @@ class Snapshot(NamedTuple):
     pass
 
 
+class RunClock(NamedTuple):
+    """The host's check is over, its loop's first tick next: the faults' clock starts."""
+
+
 class Injection(NamedTuple):
     kind: str
     params: dict[str, float]
@@ -53,7 +57,7 @@ class Broke(NamedTuple):
     error: str  # why the rig could not start or went down
 
 
-Request = Stop | Snapshot | Injection
+Request = Stop | Snapshot | RunClock | Injection
 Reply = Started | Answer | Took | Broke
 
 START_TIMEOUT_S = 30.0  # a cold interpreter importing canopen and numpy, on a busy machine
@@ -85,6 +89,9 @@ def _child(cfg: RunConfig, conn: Connection) -> None:
                     return
                 case Snapshot():
                     conn.send(Took(emulator.rig.snapshot()))
+                case RunClock():
+                    emulator.rig.start_run_clock()
+                    conn.send(Answer())
                 case Injection(kind=kind, params=params):
                     try:
                         emulator.inject(kind, **params)
@@ -159,6 +166,12 @@ class EmulatorProcess:
                 return
             case other:
                 raise DriverError(f"can: the emulator answered an injection with {other!r}")
+
+    def start_run_clock(self) -> None:
+        """The configured faults' ``at_s`` count from now (EmulatedRig.start_run_clock)."""
+        reply = self._ask(RunClock())
+        if not isinstance(reply, Answer):
+            raise DriverError(f"can: the emulator answered the run's clock with {reply!r}")
 
     def snapshot(self) -> dict[str, Any]:
         """The rig's own view of itself (EmulatedRig.snapshot), from its process."""

@@ -205,6 +205,16 @@ class EmulatedRig:
                 return
             self.faults.append(fault)
 
+    def start_run_clock(self) -> None:
+        """The loop's first tick is next: the faults that have not fired yet count their
+        ``at_s`` from here, not from the SYNCs of the host's check before it."""
+        with self._lock:
+            now = self.time_s
+            self.faults = [
+                f if i in self._fired else f.model_copy(update={"at_s": f.at_s + now})
+                for i, f in enumerate(self.faults)
+            ]
+
     @property
     def time_s(self) -> float:
         return self.physics.time_s
