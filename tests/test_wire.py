@@ -4,11 +4,13 @@ each kind of frame arrives as it was sent, and a bad channel says so in one line
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import can
 import pytest
 
+from conftest import until
 from stagectl.hardware.can_emulator.wire import open_wire
 
 
@@ -82,6 +84,26 @@ def test_a_bus_shut_down_after_its_master_stopped_a_periodic_task_waits_for_its_
             assert not task.thread.is_alive()  # type: ignore[attr-defined]
     finally:
         owner.shutdown()
+
+
+def test_a_stopped_notifier_is_not_held_by_its_read_and_a_long_read_still_hears_frames(
+    wire: tuple[can.BusABC, can.BusABC, can.BusABC],
+) -> None:
+    """canopen's notifier reads with a timeout (1 s) and looks whether it was stopped
+    only between reads: every disconnect waited that out. A read on the wire ends once
+    its notifier has stopped; until then a long read hears a frame as any read does."""
+    owner, a, b = wire
+    heard: list[can.Message] = []
+    notifier = can.Notifier(b, [heard.append], timeout=30.0)  # a read far longer than any wait
+    a.send(FRAMES[0])
+    until(lambda: len(heard) == 1, 5.0, "the frame, within a 30 s read")
+    started = time.monotonic()
+    notifier.stop(timeout=60.0)
+    # far below the read's 30 s (a read the stop had to wait out); a loaded machine's
+    # scheduling delays are milliseconds, the margin is seconds
+    assert time.monotonic() - started < 10.0
+    assert heard[0].arbitration_id == FRAMES[0].arbitration_id
+    assert owner.recv(5.0) is not None  # and the owner heard it as every bus did
 
 
 @pytest.mark.parametrize(

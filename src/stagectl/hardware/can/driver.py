@@ -53,7 +53,7 @@ class Companion(Protocol):
     def start(self) -> None: ...
     def stop(self) -> None: ...
     def inject(self, kind: str, **params: float) -> None: ...
-    def start_run_clock(self) -> None: ...
+    def start_run_clock(self, after_syncs: int) -> None: ...
     def endpoint(self) -> tuple[str, str]:
         """The python-can interface and channel its bus is reached by, once started."""
         ...
@@ -236,15 +236,15 @@ class CanDriver(Driver):
                 axis.enable()
             if self._companion is not None and self.pace is None:
                 # once, before the loop's first tick: a Reset's enable comes from a tick
-                self._check_pace()
-                self._companion.start_run_clock()
+                pace = self._check_pace()
+                self._companion.start_run_clock(pace.cycles)  # its only SYNCs so far
             for axis in self._axes:
                 axis.restart_watchdogs()
         self._feed_target_mm = self._x.position_mm
         self._feed_velocity = 0.0
         self._fault_code = 0
 
-    def _check_pace(self) -> None:
+    def _check_pace(self) -> Pace:
         """The emulated rig's answers at the loop's rate, the axes held where they are."""
         assert self._network is not None
         network, sensor = self._network, self._sensor
@@ -261,9 +261,10 @@ class CanDriver(Driver):
 
         answers = [(f"drive {a.name}", tpdos_of(a)) for a in self._axes]
         answers.append(("sensor", lambda: sensor.samples))
-        self.pace = check_pace(self._cfg.run.rate_hz, hold, answers)
+        self.pace = pace = check_pace(self._cfg.run.rate_hz, hold, answers)
         tolerated = min(self._can.pdo_timeout_ticks, self._cfg.safety.sensor_timeout_ticks)
-        self._behind = self.pace.behind(tolerated)
+        self._behind = pace.behind(tolerated)
+        return pace
 
     def falls_behind(self) -> str | None:
         return self._behind

@@ -33,7 +33,9 @@ class Snapshot(NamedTuple):
 
 
 class RunClock(NamedTuple):
-    """The host's check is over, its loop's first tick next: the faults' clock starts."""
+    """The host's check sent ``syncs`` SYNCs; its loop's first tick is the next."""
+
+    syncs: int
 
 
 class Injection(NamedTuple):
@@ -89,8 +91,8 @@ def _child(cfg: RunConfig, conn: Connection) -> None:
                     return
                 case Snapshot():
                     conn.send(Took(emulator.rig.snapshot()))
-                case RunClock():
-                    emulator.rig.start_run_clock()
+                case RunClock(syncs=syncs):
+                    emulator.rig.start_run_clock(syncs)
                     conn.send(Answer())
                 case Injection(kind=kind, params=params):
                     try:
@@ -167,9 +169,10 @@ class EmulatorProcess:
             case other:
                 raise DriverError(f"can: the emulator answered an injection with {other!r}")
 
-    def start_run_clock(self) -> None:
-        """The configured faults' ``at_s`` count from now (EmulatedRig.start_run_clock)."""
-        reply = self._ask(RunClock())
+    def start_run_clock(self, after_syncs: int) -> None:
+        """The configured faults' ``at_s`` count from the SYNC after ``after_syncs``
+        (EmulatedRig.start_run_clock)."""
+        reply = self._ask(RunClock(after_syncs))
         if not isinstance(reply, Answer):
             raise DriverError(f"can: the emulator answered the run's clock with {reply!r}")
 

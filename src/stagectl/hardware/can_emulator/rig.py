@@ -88,6 +88,8 @@ class EmulatedRig:
             )
         self.faults: list[CanFaultInjection] = []
         self._fired: set[int] = set()
+        self._syncs = 0  # SYNCs heard
+        self._run_clock_after: int | None = None  # the faults' clock starts after this SYNC
         self._t0_ns: int | None = None
         self._x_last_counts = 0  # the feed's last goal, in true counts
         self._homing_runs: dict[int, HomingRun] = {}  # by node-ID, while one runs
@@ -205,15 +207,19 @@ class EmulatedRig:
                 return
             self.faults.append(fault)
 
-    def start_run_clock(self) -> None:
-        """The loop's first tick is next: the faults that have not fired yet count their
-        ``at_s`` from here, not from the SYNCs of the host's check before it."""
+    def start_run_clock(self, after_syncs: int) -> None:
+        """The host's check sent ``after_syncs`` SYNCs: the faults that have not fired
+        yet count their ``at_s`` from the one after them (the loop's first tick). Counted,
+        not timed: the check's last SYNCs may still be on their way to this rig."""
         with self._lock:
-            now = self.time_s
-            self.faults = [
-                f if i in self._fired else f.model_copy(update={"at_s": f.at_s + now})
-                for i, f in enumerate(self.faults)
-            ]
+            self._run_clock_after = after_syncs
+
+    def _start_run_clock(self, now_s: float) -> None:
+        self._run_clock_after = None
+        self.faults = [
+            f if i in self._fired else f.model_copy(update={"at_s": f.at_s + now_s})
+            for i, f in enumerate(self.faults)
+        ]
 
     @property
     def time_s(self) -> float:
@@ -316,6 +322,13 @@ class EmulatedRig:
         with self._lock:
             if self._t0_ns is None:
                 self._t0_ns = now_ns
+            due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
+            steps = max(1, due)
+            self._syncs += 1
+            if self._run_clock_after is not None and self._syncs > self._run_clock_after:
+                # this SYNC's time: the periods it catches up (the host's pause between its
+                # check and its loop) lie before it
+                self._start_run_clock(self.time_s + (steps - 1) * self.period_s)
             self._apply_faults(self.time_s)
             # the stage as the last SYNC's step left it (nothing else moves it)
             r = self._reading
@@ -324,8 +337,6 @@ class EmulatedRig:
             self.x.actual_counts = self.scale_x.to_counts(x_true) + self.x.zero_counts
             z_goal = self.z.on_sync(*self._window(self.z), now_ns)
             x_goal = self.x.on_sync(*self._window(self.x), now_ns)
-            due = round((now_ns - self._t0_ns) / 1e9 / self.period_s) + 1 - self.physics.periods
-            steps = max(1, due)
             z_goal = self._homing(self.z, self._home_mm[0], z_true, steps, z_goal)
             x_goal = self._homing(self.x, self._home_mm[1], x_true, steps, x_goal)
             self.z.transmit()

@@ -46,6 +46,8 @@ _HEADER = struct.Struct("<4sQdIBB")
 _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI = (1 << i for i in range(6))
 _MAX_DATA = 64
 RECEIVE_QUEUE_BYTES = 8 << 20
+#: a long read looks this often whether the notifier reading it has stopped
+STOP_LOOK_S = 0.02
 
 
 def _port(channel: Any) -> int:
@@ -197,6 +199,23 @@ class UdpWireBus(can.BusABC):
             self._sock.sendto(encode(self._sender, msg, time.time()), (GROUP, self.port))
         except OSError as exc:
             raise can.CanOperationError(f"{INTERFACE}: send failed: {exc}") from exc
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's read, which also ends once the notifier reading it has stopped.
+
+        canopen's notifier reads with a 1 s timeout and looks whether it was stopped only
+        between reads, so every disconnect (the daemon's way down, the rig's, each test's)
+        waited up to a second for a read that could never matter."""
+        if timeout is not None and timeout <= STOP_LOOK_S:
+            return super().recv(timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = STOP_LOOK_S if deadline is None else deadline - time.monotonic()
+            msg = super().recv(max(0.0, min(STOP_LOOK_S, left)))
+            if msg is not None or left <= STOP_LOOK_S:
+                return msg
+            if any(n.stopped for n in can.Notifier.find_instances(self)):
+                return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
