@@ -101,6 +101,18 @@ def test_a_recipe_runs_through_the_can_path() -> None:
     assert run.health["bus_load_pct"] == pytest.approx(41.8, abs=0.1)  # 830 bits + heartbeats
 
 
+def test_the_run_starts_where_the_config_put_the_tool_after_the_check() -> None:
+    """The driver's check before the run holds the axes where enabling left them: the
+    paper's start, 3 µm into the plate (run.start_position_mm = 0.103), is still where
+    the run begins, not pushed back to the surface by a target that followed the axis."""
+    data = can_demo(2.0)
+    run = run_can(data, 10)
+    start_mm = data["run"]["start_position_mm"]
+    # the servo gives under the plate's 3 N by 3 / kp = 0.6 µm
+    assert abs(run.rows[0, ROW["position_mm"]] - start_mm) < 0.0015
+    assert run.rows[0, ROW["force_n"]] > 1.5  # pressing, as the paper's run begins
+
+
 def test_a_configured_fault_fires_at_its_at_s_of_the_loops_clock() -> None:
     """The driver's pace check sends SYNCs before the loop's first tick, and the rig
     steps on each: its configured faults still count ``at_s`` from that first tick, so a

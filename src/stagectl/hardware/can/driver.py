@@ -250,8 +250,9 @@ class CanDriver(Driver):
         network, sensor = self._network, self._sensor
 
         def hold() -> None:
+            # the targets enable() set, where the axes stood: a target that followed the
+            # measured position would let the plate push the tool back, cycle by cycle
             for axis in self._axes:
-                axis.target_counts = axis.position_counts
                 axis.send()
             network.sync.transmit()
             sensor.request()
