@@ -4,10 +4,15 @@ an emulated rig that cannot keep up, said before the run."""
 from __future__ import annotations
 
 import functools
+import itertools
 import re
 import signal
+import socket
+import threading
+import time
 from pathlib import Path
 
+import can
 import httpx
 import pytest
 
@@ -123,3 +128,47 @@ def test_a_rig_that_keeps_up_says_its_pace_and_the_recipe_starts(tmp_path: Path)
     pace = d.wait_for(r"emulated rig at 500 Hz: (\d+) cycles, quiet: drive z \d+ .*sensor (\d+)")
     assert int(pace.group(1)) >= 100 and "cannot keep up" not in d.output()
     assert d.stop(signal.SIGINT) == 0
+
+
+def test_the_hosts_heartbeat_never_pauses_from_bring_up_into_the_run(tmp_path: Path) -> None:
+    """The drives watch the host's heartbeat (0x1016, 200 ms) from bring-up on. The
+    control process's step into real time (every page locked, one full collection: no
+    other of its threads runs meanwhile) once came between the drives' enabling and the
+    first tick, and silenced the heartbeat for 120-240 ms: now and then a drive
+    quick-stopped before the run (heartbeat_lost at Start). Heard on the wire, as a
+    drive hears it: no gap of three heartbeat periods, the host's own grace."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))  # a free port for the rig's wire, known before it starts
+    port = probe.getsockname()[1]
+    probe.close()
+    data = can_demo(2.0)
+    data["can"]["emulator"]["port"] = port
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=True)
+    cfg = parse_config(data)
+    assert cfg.can is not None
+    beats: list[float] = []
+    listening = threading.Event()
+    stop = threading.Event()
+
+    def listen() -> None:
+        bus = can.Bus(interface="stagectl-udp", channel=port)  # a node on the wire, early
+        listening.set()
+        while not stop.is_set():
+            msg = bus.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x700 + cfg.can.host_node_id:
+                beats.append(time.monotonic())
+        bus.shutdown()
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    assert listening.wait(5.0)
+    try:
+        with DaemonRuntime(cfg, lambda _m: None) as rt:
+            _until(lambda: rt.bridge.status().state == "IN_CONTACT")
+            assert rt.bridge.status().fault is None
+    finally:
+        stop.set()
+        listener.join(5.0)
+    gaps = [b - a for a, b in itertools.pairwise(beats)]
+    assert len(beats) > 10, beats
+    assert max(gaps) < 3 * cfg.can.host_heartbeat_ms / 1000, max(gaps)

@@ -48,6 +48,7 @@ from stagectl.daemon.timing import (
     RealtimeSetup,
     make_realtime,
     realtime_helpers,
+    settle_memory,
 )
 from stagectl.hardware.interface import Driver, DriverError, StageReading
 from stagectl.hardware.registry import create_driver
@@ -330,6 +331,9 @@ def control_main(
         # first: its compiled parts load (or compile) here, not between a drive's
         # enabling and the first tick, where the drives watch the host's heartbeat
         sup = Supervisor(cfg)
+        # and its pages locked, its garbage collected, before the drives watch its
+        # heartbeat: the collection stops every thread of this process, the heartbeat's too
+        settled = None if in_process else settle_memory()
         driver = create_driver(cfg)
         shutdown = Shutdown(driver)
         driver.configure()
@@ -341,7 +345,7 @@ def control_main(
         if in_process:
             rt = RealtimeSetup(None, None, [])  # simulated time: no deadline to keep
         else:
-            rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu)
+            rt = make_realtime(cfg.daemon.realtime_priority, cfg.daemon.cpu, settled)
             if rt.fifo_priority is not None:
                 rt.warnings.extend(realtime_helpers(rt.fifo_priority))
             # Threads that deliver the backend's frames share the GIL with the loop; the

@@ -117,6 +117,7 @@ class Supervisor:
         self._stop_in_place = False  # a fault after which the axes must not move, until reset
         self._retract_done = False  # FAULT or a lifting ESTOP: the tool reached the safe height
         self._hold_mm: float | None = None
+        self._found_mm = math.nan  # where the first tick found Z, and the command held it
         self._command_mm = math.nan
         self._velocity = 0.0
         self._last_sample = -(1 << 62)
@@ -289,8 +290,13 @@ class Supervisor:
         self._emit(EventKind.STAGE, 0)
         self._set_state(RunState.ARMED)
         z_goal, x_goal = cfg.run.start_position_mm, cfg.run.start_feed_position_mm
+        # A command nothing has moved since the first tick holds Z where it was found,
+        # which under a load (the tool on the plate: the servo gives by F / kp) is not
+        # the start to a tenth of a µm though the axis stands there: then the reading
+        # alone decides, within the tolerance of an axis under load.
+        found_here = self._command_mm == self._found_mm
         at_start = (
-            abs(self._command_mm - z_goal) < AT_START_MM
+            (found_here or abs(self._command_mm - z_goal) < AT_START_MM)
             and abs(reading.position_mm - z_goal) < ARRIVED_TOLERANCE_MM
             and abs(reading.feed_position_mm - x_goal) < FEED_ARRIVED_MM
         )
@@ -508,7 +514,7 @@ class Supervisor:
     def _step(self, r: StageReading, overrun_streak: int, judge: bool) -> TickOutput:
         if self._hold_mm is None:
             self._hold_mm = r.position_mm
-            self._command_mm = r.position_mm
+            self._command_mm = self._found_mm = r.position_mm
         for cmd in self.pending:
             self._apply(cmd, r)
         self.pending.clear()

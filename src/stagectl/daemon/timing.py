@@ -33,8 +33,25 @@ class RealtimeSetup(NamedTuple):
     warnings: list[str]
 
 
-def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
-    """Ask for SCHED_FIFO and a CPU; fall back with a warning where not permitted."""
+def settle_memory() -> list[str]:
+    """Lock every page (later ones as they come) and collect once, the collector frozen
+    and off from here: the long part of going real-time (~0.1 s each here), in which no
+    other thread of this process runs. A daemon on a CAN rig does it before its drives
+    watch its heartbeat: done after, it silenced the heartbeat thread for 150-240 ms,
+    against the drives' 200 ms. Warnings where not permitted."""
+    warnings = [] if _lock_memory() else ["mlockall not permitted; page faults may add latency"]
+    # No collector pauses on the timed path: everything allocated per tick is acyclic.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    return warnings
+
+
+def make_realtime(
+    priority: int, cpu: int | None, settled: list[str] | None = None
+) -> RealtimeSetup:
+    """Ask for SCHED_FIFO and a CPU; fall back with a warning where not permitted.
+    ``settled``: settle_memory() has run, with these warnings; None: it runs here."""
     warnings: list[str] = []
     pinned: int | None = None
     if cpu is not None and hasattr(os, "sched_setaffinity"):
@@ -48,15 +65,9 @@ def make_realtime(priority: int, cpu: int | None) -> RealtimeSetup:
                 pinned = target
         except OSError as exc:
             warnings.append(f"could not pin the control process to cpu {cpu}: {exc.strerror}")
-    # The long set-up (locking every page: ~0.1 s for this process; a full collection)
-    # runs before SCHED_FIFO: at SCHED_FIFO it held its CPU that long, and a second
-    # daemon starting beside a running one stalled the first's loop into an overrun.
-    if not _lock_memory():
-        warnings.append("mlockall not permitted; page faults may add latency")
-    # No collector pauses on the timed path: everything allocated per tick is acyclic.
-    gc.collect()
-    gc.freeze()
-    gc.disable()
+    # The long set-up runs before SCHED_FIFO: at SCHED_FIFO it held its CPU that long,
+    # and a second daemon starting beside a running one stalled the first's loop.
+    warnings.extend(settle_memory() if settled is None else settled)
     granted: int | None = None
     if priority > 0:
         try:
