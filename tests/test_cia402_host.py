@@ -89,7 +89,7 @@ class Host:
             while self._ticking.is_set():
                 self.tick()
                 next_s += PERIOD_S
-                time.sleep(max(0.0, next_s - time.monotonic()))
+                time.sleep(max(0.0, next_s - time.monotonic()))  # pacing: the host's cycle
 
         self._ticking.set()
         self._ticker = threading.Thread(target=run, daemon=True)
@@ -146,7 +146,7 @@ def _put_in(h: Host, state: str) -> None:
         a.write(p.TARGET_POSITION, None, a.read(p.POSITION_ACTUAL) + 10**7, check=False)
         for _ in range(20):  # SYNCs, 2 ms apart: the drive steps on them
             h.network.sync.transmit()
-            time.sleep(PERIOD_S)
+            time.sleep(PERIOD_S)  # pacing: a SYNC cycle, as the host's loop sends them
         until(lambda: h.state() == FAULT, 2.0, "a following-error fault")
         return
     if state == QSA:
