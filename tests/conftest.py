@@ -1,4 +1,4 @@
-"""Shared helpers: configs from the repo, edited copies, and the CLI as a subprocess."""
+"""Shared helpers: configs from the repo, edited copies, and the CLI as its entry point runs it."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import contextlib
 import copy
 import gc
 import inspect
+import io
 import json
 import os
 import re
@@ -224,17 +225,53 @@ def free_ports(n: int) -> list[int]:
             sock.close()
 
 
+#: The commands that run as servers (signal handlers, ports, a process tree of their own):
+#: always a subprocess, as a user starts them.
+SERVERS = frozenset({"serve", "emulate", "replay"})
+
+
 def run_cli(
-    *args: str, cwd: Path | None = None, timeout: float = 300
+    *args: str, cwd: Path | None = None, timeout: float = 300, process: bool = False
 ) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "stagectl", *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        timeout=timeout,
-        check=False,
-    )
+    """``stagectl *args`` as its ``__main__`` runs it: the exit status, stdout and stderr.
+    A one-shot command runs in this process (``main`` with its output captured, from
+    ``cwd``): a subprocess would prove nothing more and cost an interpreter and the
+    compiled kernels' load each time. A server, or ``process=True``, is a subprocess
+    (``timeout`` applies to that)."""
+    if process or args[0] in SERVERS:
+        return subprocess.run(
+            [sys.executable, "-m", "stagectl", *args],
+            capture_output=True,
+            text=True,
+            cwd=cwd,
+            timeout=timeout,
+            check=False,
+        )
+    from stagectl.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with (
+        contextlib.chdir(cwd or Path.cwd()),
+        contextlib.redirect_stdout(out),
+        contextlib.redirect_stderr(err),
+    ):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's usage errors, as the interpreter exits
+            code = _exit_status(exc.code, err)
+    command = [sys.executable, "-m", "stagectl", *args]
+    return subprocess.CompletedProcess(command, code, out.getvalue(), err.getvalue())
+
+
+def _exit_status(code: object, err: io.StringIO) -> int:
+    """What the interpreter makes of ``sys.exit(code)``: an int is the status, None is 0,
+    anything else is printed to stderr and is 1."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=err)
+    return 1
 
 
 def write_toml(path: Path, data: dict[str, Any]) -> Path:

@@ -103,7 +103,8 @@ def test_cli_exits_2_with_one_line(
 def test_cli_rejects_unparseable_files(tmp_path: Path, text: str) -> None:
     cfg = tmp_path / "bad.toml"
     cfg.write_bytes(text.encode("latin-1"))
-    proc = run_cli("sim", str(cfg), "--quiet", cwd=tmp_path)
+    # as a user runs it: the interpreter's whole stderr, import-time warnings included
+    proc = run_cli("sim", str(cfg), "--quiet", cwd=tmp_path, process=True)
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
 

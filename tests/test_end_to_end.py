@@ -154,3 +154,23 @@ def test_report_on_garbage_gives_one_clear_line(tmp_path: Path, content: bytes) 
 def test_report_on_a_missing_file(tmp_path: Path) -> None:
     proc = run_cli("report", str(tmp_path / "none.mcap"))
     assert proc.returncode == 2 and "cannot open" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "command",
+    [("report", "{run}", "--json"), ("report", "{run}.missing"), ("sim", "--no-such-option")],
+    ids=["a-report", "a-missing-file", "a-usage-error"],
+)
+def test_the_cli_in_process_says_what_its_process_says(
+    recorded: Path, command: tuple[str, ...]
+) -> None:
+    """The tests call one-shot commands in process (conftest.run_cli): the status,
+    stdout and stderr are those of ``python -m stagectl`` run as a user runs it."""
+    args = [a.format(run=recorded) for a in command]
+    inside, outside = run_cli(*args), run_cli(*args, process=True)
+    assert (inside.returncode, inside.stdout, inside.stderr) == (
+        outside.returncode,
+        outside.stdout,
+        outside.stderr,
+    )
+    assert outside.stdout or outside.stderr  # each says something to compare

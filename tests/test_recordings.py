@@ -84,7 +84,7 @@ def test_a_flipped_byte_is_named_and_skipped_never_read_as_data(
     kept = np.isin(t_good, t_bad)
     for name in ("force_n", "position_mm", "stiffness_estimate_n_per_mm"):
         np.testing.assert_array_equal(log.states[name], good.states[name][kept])
-    proc = run_cli("report", str(bad), "--json")
+    proc = run_cli("report", str(bad), "--json", process=True)  # the whole stderr a user sees
     assert proc.returncode == 0 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "damaged chunk" in proc.stderr
     report = json.loads(proc.stdout)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from typing import TextIO
 
 
 class _Prefixed(logging.Formatter):
@@ -19,12 +20,26 @@ class _Prefixed(logging.Formatter):
         return f"{source}: {record.levelname.lower()}: {record.getMessage()}"
 
 
+class _Stderr(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to the ``sys.stderr`` of the moment a line is logged, not the one of the
+    moment the handler was made: the CLI's ``main`` run where stderr is redirected (a
+    caller capturing it) says its library lines there too."""
+
+    @property
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _: object) -> None:
+        pass  # StreamHandler sets it once; the property above answers instead
+
+
 def route_logs(level: int = logging.WARNING) -> None:
     """One prefixed stderr handler on the root logger (idempotent)."""
     root = logging.getLogger()
     if any(isinstance(h.formatter, _Prefixed) for h in root.handlers):
         return
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _Stderr()
     handler.setFormatter(_Prefixed())
     root.addHandler(handler)
     root.setLevel(level)
