@@ -17,4 +17,8 @@ tables = st.lists(st.tuples(finite, finite), min_size=1, max_size=8, unique_by=l
 @given(tables, finite)
 def test_interp_is_numpys_for_one_point(points: list[tuple[float, float]], x: float) -> None:
     xp, fp = (np.array(v) for v in zip(*sorted(points), strict=True))
-    assert interp(x, xp, fp) == np.interp(x, xp, fp)
+    # Two points a subnormal apart give a slope that overflows: numpy's own interp does so
+    # silently in C; the same sums on numpy scalars here (interp is not compiled in a
+    # test) warn. The numbers are still compared, whatever they are.
+    with np.errstate(over="ignore"):
+        assert interp(x, xp, fp) == np.interp(x, xp, fp)
