@@ -54,11 +54,21 @@ def interp(x: float, xp: np.ndarray, fp: np.ndarray) -> float:
         return float(fp[0])
     if x >= xp[n - 1]:
         return float(fp[n - 1])
+    # numpy's own steps: the segment with xp[j] <= x < xp[j + 1] (a scan: the tables are
+    # a handful of points), a table point's own value at it (the slope's round trip
+    # gave 0.9999999999999999 for 1), and an overflowing slope tried from the other end
     j = 0
-    while xp[j + 1] < x:  # the tables are a handful of points: a scan beats bisection
+    while xp[j + 1] <= x:
         j += 1
+    if xp[j] == x:
+        return float(fp[j])
     slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
-    return float(slope * (x - xp[j]) + fp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if math.isnan(value):
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if math.isnan(value) and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return float(value)
 
 
 @jitable_inline
