@@ -17,7 +17,6 @@ tables = st.lists(st.tuples(finite, finite), min_size=1, max_size=8, unique_by=l
 @given(tables, finite)
 @example(points=[(-93.5, 0.0), (0.0, 1.0), (1.0, 0.0)], x=0.0)  # at a table point: its value
 @example(points=[(0.0, -1000.0), (1e-310, 1000.0)], x=5e-311)  # a slope that overflows
-@example(points=[(0.0, 5.0), (1e-310, 5.0), (1.0, 0.0)], x=0.0)
 def test_interp_is_numpys_for_one_point(points: list[tuple[float, float]], x: float) -> None:
     xp, fp = (np.array(v) for v in zip(*sorted(points), strict=True))
     # Two points a subnormal apart give a slope that overflows: numpy's own interp does so

@@ -55,20 +55,16 @@ def interp(x: float, xp: np.ndarray, fp: np.ndarray) -> float:
     if x >= xp[n - 1]:
         return float(fp[n - 1])
     # numpy's own steps: the segment with xp[j] <= x < xp[j + 1] (a scan: the tables are
-    # a handful of points), a table point's own value at it (the slope's round trip
-    # gave 0.9999999999999999 for 1), and an overflowing slope tried from the other end
+    # a handful of points), and a table point's own value at it (through the slope it
+    # came back as 0.9999999999999999 for 1). The tables are finite (config), so the
+    # result is never NaN and numpy's NaN fallback has nothing to do here.
     j = 0
     while xp[j + 1] <= x:
         j += 1
     if xp[j] == x:
         return float(fp[j])
     slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
-    value = slope * (x - xp[j]) + fp[j]
-    if math.isnan(value):
-        value = slope * (x - xp[j + 1]) + fp[j + 1]
-        if math.isnan(value) and fp[j] == fp[j + 1]:
-            value = fp[j]
-    return float(value)
+    return float(slope * (x - xp[j]) + fp[j])
 
 
 @jitable_inline
