@@ -235,11 +235,14 @@ def test_jogs_between_runs_are_charted(chromium: Browser, stage: Stage) -> None:
         _until(rt, ("IDLE", "DONE"))
 
         def charted() -> bool:
+            # in the data and in the y range: a busy browser can keep a window short of
+            # the newest samples for a moment, until the page's chart guard mends it
             z = _z_chart_now(page)
             xs = [x for x in z["x"] if x is not None]
-            return bool(z["t"]) and z["t"][-1] > before["t"][-1] + 0.5 and min(xs) < -0.9
+            in_data = bool(z["t"]) and z["t"][-1] > before["t"][-1] + 0.5 and min(xs) < -0.9
+            return in_data and z["ymin"] is not None and z["ymin"] < -0.9
 
-        until(charted, 15, "the jogs charted")
+        until(charted, 15, "the jogs charted, in the data and the y range")
         after = _z_chart(page)
         assert after["t"][-1] > before["t"][-1] + 0.5, (before["t"][-1], after["t"][-1])
         shot(page, "z-chart-jogs-between-runs")

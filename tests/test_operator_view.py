@@ -352,12 +352,47 @@ def test_a_page_opened_before_the_run_draws_the_run(chromium: Browser, idle: Ser
     page.context.close()
 
 
-def test_a_chart_whose_window_was_lost_finds_its_data_again(
+WINDOWS = """() => Object.values(window.__viserTestpoints.uplots).map(e => {
+  const c = e.chart; const xs = c.data[0];
+  return {min: c.scales.x.min, max: c.scales.x.max, lo: xs[0], hi: xs[xs.length - 1],
+          force: c.series.some(s => s.label === 'f (N)')};
+})"""
+
+
+def _windows(page: Page) -> list[dict[str, float]]:
+    """Each chart's time window and its data's time span."""
+    found: list[dict[str, float]] = page.evaluate(WINDOWS)
+    return found
+
+
+def _force_window(page: Page) -> dict[str, float]:
+    (found,) = [w for w in _windows(page) if w["force"]]
+    return found
+
+
+def _whole(w: dict[str, float]) -> bool:
+    tol = 1e-6 * (w["hi"] - w["lo"])  # viser's proportional window drifts by an ulp or so
+    return abs(w["min"] - w["lo"]) <= tol and abs(w["max"] - w["hi"]) <= tol
+
+
+def _guard_looks(page: Page, looks: int) -> None:
+    """Wait until the chart guard has looked at the charts ``looks`` more times."""
+    start = page.evaluate("() => window.__stagectlChartGuardLooks")
+    until(
+        lambda: page.evaluate("() => window.__stagectlChartGuardLooks") >= start + looks,
+        10,
+        f"{looks} looks of the chart guard",
+    )
+
+
+def test_a_chart_whose_window_was_lost_or_fell_behind_finds_its_data_again(
     chromium: Browser, served: Served
 ) -> None:
     """What a busy browser does to a chart now and then (viser's client computes its
-    time window from a scale uPlot has not set yet), done on purpose: the window
-    comes back to the data within a couple of seconds, and the line is drawn."""
+    time window from a scale uPlot has not set yet), done on purpose: a window off the
+    data, and one that ends short of the newest samples, come back to the data's whole
+    span, and the line is drawn. A window the user zoomed to stays theirs; a double
+    click gives the whole span back, and the guard keeps it whole from then on."""
     page = page_at(chromium, served.dashboard)
     chart = page.locator(".uplot canvas").first
     expect(chart).to_be_visible(timeout=20_000)
@@ -366,17 +401,47 @@ def test_a_chart_whose_window_was_lost_finds_its_data_again(
         "() => { for (const e of Object.values(window.__viserTestpoints.uplots))"
         " e.chart.setScale('x', {min: -30, max: -29}); }"
     )
-
-    def window() -> list[list[float]]:
-        found: list[list[float]] = page.evaluate(
-            "() => Object.values(window.__viserTestpoints.uplots).map(e =>"
-            " [e.chart.scales.x.min, e.chart.data[0][e.chart.data[0].length - 1]])"
-        )
-        return found
-
     # within a couple of seconds the window is back on the data (the run's time)
-    until(lambda: all(lo > -1.0 for lo, _ in window()), 3, "the window back on the data")
+    until(lambda: all(w["min"] > -1.0 for w in _windows(page)), 3, "the window back on the data")
     until(lambda: drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, 10, "the line drawn")
+
+    # the window a busy browser can keep: short of the newest samples (the guard may
+    # look at any moment, so the window set is read back in the same script)
+    behind = """async (share) => {
+      const charts = Object.values(window.__viserTestpoints.uplots).map(e => e.chart);
+      for (const c of charts) {
+        const xs = c.data[0]; const lo = xs[0], hi = xs[xs.length - 1];
+        c.setScale('x', {min: lo, max: lo + share * (hi - lo)});
+      }
+      await new Promise(done => queueMicrotask(done));  // uPlot applies it in a microtask
+      return charts.map(c => (c.scales.x.max - c.data[0][0]) /
+                             (c.data[0][c.data[0].length - 1] - c.data[0][0]));
+    }"""
+    assert page.evaluate(behind, 0.8) == pytest.approx([0.8, 0.8]), "nothing was put behind"
+    until(lambda: all(_whole(w) for w in _windows(page)), 3, "the windows on the newest samples")
+
+    # a zoom the user drags on the force chart is the user's: the guard leaves it
+    over = page.locator(".uplot", has=page.get_by_text("Force", exact=True)).locator(".u-over")
+    box = over.bounding_box()
+    assert box is not None
+    y = box["y"] + box["height"] / 2
+    page.mouse.move(box["x"] + 0.3 * box["width"], y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 0.6 * box["width"], y, steps=8)
+    page.mouse.up()
+    zoomed = _force_window(page)
+    assert not _whole(zoomed) and zoomed["lo"] < zoomed["min"] < zoomed["max"] < zoomed["hi"]
+    _guard_looks(page, 3)
+    kept = _force_window(page)
+    assert not _whole(kept), "the guard undid the user's zoom"
+    shot(page, "chart-zoomed-by-the-user")
+
+    # a double click is the whole span again, and a window that falls behind is mended
+    over.dblclick(position={"x": box["width"] / 2, "y": box["height"] / 2})
+    until(lambda: _whole(_force_window(page)), 3, "the double click's whole span")
+    _guard_looks(page, 2)  # the guard has seen the double click's window
+    assert page.evaluate(behind, 0.7) == pytest.approx([0.7, 0.7])
+    until(lambda: all(_whole(w) for w in _windows(page)), 3, "behind again, and mended")
     page.context.close()
 
 
