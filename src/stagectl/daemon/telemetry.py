@@ -119,8 +119,6 @@ class StatusBlock:
         "overrun_streak_max",
         "finished",
         "ticks",
-        "lost_rows",
-        "rejected",
         "homed",  # 1: the axes' positions are the stage's (absolute, or homed)
         # the deadline of the tick these values are of, written last: a reader that sees
         # it at or past an event's time sees the rest as that tick left it
@@ -128,8 +126,9 @@ class StatusBlock:
     )
 
     HEALTH_SLOTS = MAX_HEALTH_FIELDS  # the driver's health values
-    #: what put_tick writes, in its order (lost_rows and rejected: not the loop's)
-    TICK_FIELDS = tuple(f for f in FIELDS if f not in ("lost_rows", "rejected"))
+    #: what put_tick writes, in its order: every field is the loop's (the recorder's
+    #: lost rows reach the status from the recorder, in the daemon's own process)
+    TICK_FIELDS = FIELDS
 
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
