@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -30,6 +31,7 @@ from stage_support import live_demo
 from stagectl.config import parse_config
 from stagectl.daemon.events import Source
 from stagectl.daemon.runtime import DaemonRuntime
+from stagectl.web.dashboard.app import Dashboard
 from stagectl.web.server import live_dashboard
 
 TOKEN = "browser-test-token-0123456789"  # browser_fixtures' become_operator types it
@@ -40,6 +42,7 @@ X_C_ORANGE = (0xFF, 0x7F, 0x0E)  # x_c's, drawn over x where the two agree (a jo
 class Stage(NamedTuple):
     rt: DaemonRuntime
     url: str
+    dashboard: Dashboard
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +55,7 @@ def stage(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stage]:
         dash = live_dashboard(rt.bridge, "127.0.0.1", 0, TOKEN, scene_hz=1.0, open_estop=True)
         dash.start()
         try:
-            yield Stage(rt, f"http://127.0.0.1:{dash.port}/")
+            yield Stage(rt, f"http://127.0.0.1:{dash.port}/", dash)
         finally:
             dash.stop()
 
@@ -252,6 +255,42 @@ def test_jogs_between_runs_are_charted(chromium: Browser, stage: Stage) -> None:
         assert drawn_pixels(png, X_BLUE) + drawn_pixels(png, X_C_ORANGE) > 300, "and drawn"
     finally:
         page.context.close()
+
+
+def test_a_refresh_that_meets_a_browser_that_left_warns_of_nothing(
+    chromium: Browser, stage: Stage
+) -> None:
+    """viser closes a browser's connection before the dashboard hears that it left, so a
+    refresh can update a browser that is gone: those writes are dropped, and no warning
+    of a handle nobody cleans up goes to the operator's terminal."""
+    dash = stage.dashboard
+    before = set(dash.browsers)
+    page = page_at(chromium, stage.url, (1280, 720))
+    until(lambda: set(dash.browsers) - before, 15, "the browser connected")
+    (client_id,) = set(dash.browsers) - before
+    gone = dash.browsers[client_id]
+    page.context.close()
+    until(lambda: client_id not in dash.browsers, 15, "the browser gone")
+    dash.browsers[client_id] = gone  # as a refresh's copy of the browsers, taken before
+    try:
+        with warnings.catch_warnings(record=True) as seen:  # every thread's, the refresh's
+            warnings.simplefilter("always")
+            # a move between runs: the refreshes update that browser's buttons
+            refreshes = dash.refreshes
+            stage.rt.bridge.jog("z", -1.0, source=Source.CLI)  # up, away from the plate
+            _until(stage.rt, ("MOVING",))
+            until(lambda: dash.refreshes > refreshes + 2, 10, "refreshes during the move")
+            _until(stage.rt, ("IDLE", "DONE"))
+            stage.rt.bridge.jog("z", 1.0, source=Source.CLI)  # and back down
+            _until(stage.rt, ("IDLE", "DONE"))
+            said = [str(w.message) for w in seen]
+            assert not [m for m in said if "closed connection" in m], said
+            # the control: a write to that browser outside a refresh is one viser warns of
+            gone.client.gui.add_markdown("written after the browser left")
+            said = [str(w.message) for w in seen]
+            assert [m for m in said if "closed connection" in m], "nothing was written"
+    finally:
+        dash.browsers.pop(client_id, None)
 
 
 OPEN_EVERYTHING = """() => {

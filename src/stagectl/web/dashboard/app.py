@@ -28,6 +28,7 @@ from stagectl.web.dashboard.drawing import stage_drawing
 from stagectl.web.dashboard.frame import Frame
 from stagectl.web.dashboard.geometry import StageGeometry
 from stagectl.web.dashboard.views import ClientView
+from stagectl.web.dashboard.viser_compat import writes_that_may_outlive
 from stagectl.web.guard import Guard, GuardError
 
 #: 10 Hz: a 10 s chart window moves in 1 % steps, smooth to the eye. At 20 Hz a
@@ -68,12 +69,14 @@ class _Browser:
 
     def __init__(
         self,
+        client: viser.ClientHandle,
         controls: ClientControls,
         view: ClientView,
         events: EventList,
         feed: BrowserFeed | None = None,
         displays: Displays | None = None,
     ) -> None:
+        self.client = client
         self.controls = controls
         self.view = view
         self.events = events
@@ -195,7 +198,9 @@ class Dashboard:
             controls.update(frame)
             events.update(frame)
             view.update(frame, stage_drawing(frame, self.geometry))
-            self.browsers[client.client_id] = _Browser(controls, view, events, feed, displays)
+            self.browsers[client.client_id] = _Browser(
+                client, controls, view, events, feed, displays
+            )
             watching = len(self.browsers)
         log.info("browser %d connected (%d watching)", client.client_id + 1, watching)
 
@@ -227,19 +232,23 @@ class Dashboard:
             if scene and frame is not None and any(b.view.shows_drawing for b in browsers):
                 shared = stage_drawing(frame, self.geometry)
             for b in browsers:
-                mine = self._frame if b.feed is None else b.feed.frame()
-                if b.displays is not None:
-                    b.displays.update(mine, self.backend, panels=panels)
-                if scene:
-                    drawing = shared
-                    if b.feed is not None and b.view.shows_drawing:
-                        drawing = stage_drawing(mine, self.geometry)
-                    b.view.update(mine, drawing)
-                b.controls.update(mine)
-                if panels:
-                    b.events.update(mine)
+                with writes_that_may_outlive(b.client):  # it may have left since the copy
+                    self._refresh_one(b, scene, panels, shared)
         self.server.flush()  # do not wait for viser's 16 ms send window
         self.refreshes += 1
+
+    def _refresh_one(self, b: _Browser, scene: bool, panels: bool, shared: str | None) -> None:
+        mine = self._frame if b.feed is None else b.feed.frame()
+        if b.displays is not None:
+            b.displays.update(mine, self.backend, panels=panels)
+        if scene:
+            drawing = shared
+            if b.feed is not None and b.view.shows_drawing:
+                drawing = stage_drawing(mine, self.geometry)
+            b.view.update(mine, drawing)
+        b.controls.update(mine)
+        if panels:
+            b.events.update(mine)
 
     def _run(self) -> None:
         period = 1.0 / REFRESH_HZ

@@ -14,6 +14,8 @@ guard) and ``devSettings`` (the device pixel ratio, for software renderers).
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import viser
@@ -42,6 +44,18 @@ def update_callbacks(handle: object) -> list[object]:
     return list(handle._impl.update_cb)  # type: ignore[attr-defined]
 
 
+@contextlib.contextmanager
+def writes_that_may_outlive(client: viser.ClientHandle) -> Iterator[None]:
+    """Updates of ``client``'s GUI that may meet its connection closed: a browser that
+    left between a refresh's copy of the browsers and its update of this one. viser
+    closes the connection before its disconnect callback runs, so no lock of ours
+    closes that gap. Such writes are dropped, as they should be; viser's warning of
+    them is meant for handles nobody cleans up, and the callback cleans these up."""
+    buffer = client.gui._websock_interface.get_message_buffer()
+    with buffer.sanctioned_dead_writes():
+        yield
+
+
 def problems() -> list[str]:
     """What of the above the installed viser lacks (empty: all there)."""
     found: list[str] = []
@@ -56,6 +70,11 @@ def problems() -> list[str]:
 
     if "_websock_interface" not in Path(_gui_api.__file__).read_text():
         found.append("GuiApi._websock_interface")
+    from viser.infra import _async_message_buffer
+
+    buffer = getattr(_async_message_buffer, "AsyncMessageBuffer", None)
+    if not hasattr(buffer, "sanctioned_dead_writes"):
+        found.append("AsyncMessageBuffer.sanctioned_dead_writes")
     fields = getattr(_gui_handles._GuiHandleState, "__dataclass_fields__", {})
     for name in ("uuid", "update_cb"):
         if name not in fields:
