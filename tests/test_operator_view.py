@@ -128,7 +128,7 @@ def _burn() -> None:
 
 @pytest.fixture
 def long_run(tmp_path: Path) -> Iterator[Served]:
-    """A run that outlasts three page loads on a machine with both CPUs busy (each
+    """A run that outlasts two page loads on a machine with both CPUs busy (each
     load can take 40 s there): a chart that stops because the run ended proves nothing."""
     data = on_the_plate(live_demo(tmp_path / "runs", 150.0, autostart=True))
     with serving(tmp_path, data) as s:
@@ -143,7 +143,9 @@ def test_charts_draw_on_fresh_pages_with_both_cpus_busy(
     for b in burners:
         b.start()
     try:
-        for load in range(3):
+        # Two loads: each costs both CPUs up to a minute in CI. That a window lost on
+        # a busy page comes back is tested on purpose, deterministically, below.
+        for load in range(2):
             page = page_at(chromium, served.dashboard)
             chart = page.locator(".uplot canvas").first
             expect(chart).to_be_visible(timeout=20_000)
