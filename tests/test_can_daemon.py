@@ -110,6 +110,7 @@ def test_a_rig_that_cannot_keep_up_is_said_in_one_line_before_the_run_and_nothin
     assert "nothing is started" in line and "run.rate_hz" in line
     status = httpx.get(d.api_url() + "/api/status", timeout=10.0).json()
     assert status["state"] == "IDLE" and status["fault"] is None and not status["run_active"]
+    assert line in status["startup_lines"]  # the browser and `ctl status` have it too
     said = d.output()
     assert "starting recipe" not in said and "run started" not in said
     assert said.index("cannot keep up") < said.index("/api/status")  # before the dashboard's lines
@@ -127,7 +128,26 @@ def test_a_rig_that_keeps_up_says_its_pace_and_the_recipe_starts(tmp_path: Path)
     d.wait_for("run started")
     pace = d.wait_for(r"emulated rig at 500 Hz: (\d+) cycles, quiet: drive z \d+ .*sensor (\d+)")
     assert int(pace.group(1)) >= 100 and "cannot keep up" not in d.output()
+    status = httpx.get(d.api_url() + "/api/status", timeout=10.0).json()
+    assert pace.group(0) in "\n".join(status["startup_lines"])  # as the terminal said it
     assert d.stop(signal.SIGINT) == 0
+
+
+def test_what_the_daemon_said_at_start_up_is_in_its_status_and_the_dashboards_frame(
+    tmp_path: Path,
+) -> None:
+    """The start-up lines (the bus load, the rig's pace) reach an operator who sees only
+    the browser or `ctl status`: the same lines, in the order the terminal has them."""
+    from stagectl.web.dashboard.live import LiveFeed
+
+    data = can_demo(2.0)
+    data["daemon"].update(runs_dir=str(tmp_path / "runs"), autostart=False)
+    said: list[str] = []
+    with DaemonRuntime(parse_config(data), said.append) as rt:
+        lines = rt.bridge.status().startup_lines
+        assert any(line.startswith("bus load") for line in lines), lines
+        assert any(line.startswith("emulated rig at 500 Hz") for line in lines), lines
+        assert LiveFeed(rt.bridge).frame().startup_lines == lines
 
 
 def test_the_hosts_heartbeat_never_pauses_from_bring_up_into_the_run(tmp_path: Path) -> None:
@@ -166,6 +186,10 @@ def test_the_hosts_heartbeat_never_pauses_from_bring_up_into_the_run(tmp_path: P
         with DaemonRuntime(cfg, lambda _m: None) as rt:
             _until(lambda: rt.bridge.status().state == "IN_CONTACT")
             assert rt.bridge.status().fault is None
+            # into the run, and enough beats to judge: a quick machine is in contact
+            # within ten of them
+            heard = len(beats)
+            _until(lambda: len(beats) > max(10, heard + 3))
     finally:
         stop.set()
         listener.join(5.0)

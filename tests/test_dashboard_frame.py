@@ -77,6 +77,22 @@ def test_backend_counters_read_as_an_operator_reads_them() -> None:
     assert health_text("sim_time_s", 2.0) == "2.00"  # a time is not a counter
 
 
+def test_the_backend_panel_says_what_the_daemon_said_at_start_up() -> None:
+    """An operator who sees only the browser reads the terminal's start-up lines in the
+    Backend folder, as text: a line is never taken for markup."""
+    from stagectl.web.dashboard.displays import backend_panel
+    from stagectl.web.dashboard.frame import Frame
+
+    lines = [
+        "emulated rig at 500 Hz: 125 cycles, quiet: sensor 0 (0 in a row)",
+        "warning: SCHED_FIFO 80 not permitted (<no CAP_SYS_NICE>); running SCHED_OTHER",
+    ]
+    panel = backend_panel(Frame(startup_lines=lines), "can")
+    assert "**at start-up**" in panel and f"- {lines[0]}" in panel
+    assert "&lt;no CAP_SYS_NICE&gt;" in panel and "<no CAP" not in panel
+    assert "start-up" not in backend_panel(Frame(), "sim")  # nothing said, nothing shown
+
+
 def test_a_chart_window_is_the_newest_samples_last_seconds_not_a_count() -> None:
     """The charts skip the stretches where the stage rests: a jog long after a run is
     not drawn beside that run's last seconds."""

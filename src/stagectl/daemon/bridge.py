@@ -87,6 +87,7 @@ class StageBridge:
         self.event_ring = events
         #: names of the driver's health values, from the control process's hello
         self.health_fields: tuple[str, ...] = ()
+        self.startup_lines: list[str] = []  # set once the control process has started
         self._commands = commands
         self._lock = threading.Lock()  # one writer on the pipe at a time
         self._order = threading.Lock()  # one command judged at a time (the E-stop excepted)
@@ -372,6 +373,7 @@ class StageBridge:
             if latest is None
             else {name: _plain(latest[i]) for i, name in enumerate(ROW_FIELDS)},
             recording=recording,
+            startup_lines=list(self.startup_lines),
         )
 
 

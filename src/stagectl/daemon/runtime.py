@@ -54,6 +54,12 @@ def _free_cpu(cfg: RunConfig, say: Callable[[str], None]) -> RunConfig:
     return cfg.model_copy(update={"daemon": d.model_copy(update={"cpu": cpu})})
 
 
+def startup_lines(hello: Ready) -> list[str]:
+    """The control process's start-up lines as the daemon says them: the backend's, then
+    each real-time set-up that fell back as a warning."""
+    return [*hello.notes, *(f"warning: {w}" for w in hello.warnings)]
+
+
 class _ControlThread(threading.Thread):
     """The control loop on simulated time, on a thread of this process: what the
     runtime asks of its control process (start, is_alive, join), and a kill it cannot do."""
@@ -157,6 +163,7 @@ class DaemonRuntime:
                 self.control_cpu = hello.cpu
                 self._keep_off(hello.cpu)
                 self.bridge.health_fields = hello.health_fields
+                self.bridge.startup_lines = startup_lines(hello)
                 self.recorder.start()
                 return hello
             case Failed(error=error):

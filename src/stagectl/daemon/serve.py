@@ -125,10 +125,8 @@ def serve(
 
     try:
         hello = runtime.start()
-        for note in hello.notes:
-            say(note)
-        for warning in hello.warnings:
-            say(f"warning: {warning}")
+        for line in bridge.startup_lines:
+            say(line)
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
         say(

@@ -75,6 +75,9 @@ class Status(_Model):
     backend_health: dict[str, float | None]  # the backend's own counters, by name
     telemetry: dict[str, float | None] | None  # the newest tick's row by column name
     recording: RecordingStatus | None = None
+    #: what the daemon said as it started, as `stagectl serve` printed it: the backend's
+    #: lines (bus load, the emulated rig's pace) and the real-time set-up's warnings
+    startup_lines: list[str] = []
 
     @field_validator("state")
     @classmethod

@@ -397,6 +397,11 @@ def backend_panel(frame: Frame, backend: str) -> str:
         lines.append(f"| {key} | {health_text(key, value)} |")
     if any(k.startswith("active_") for k in frame.health):
         lines.append(f"| injected now | {', '.join(active) or 'none'} |")
+    if frame.startup_lines:
+        # what the terminal said at start (the rig's pace, a real-time fallback), for an
+        # operator who sees only the browser
+        lines += ["", "**at start-up**", ""]
+        lines += [f"- {html.escape(line)}" for line in frame.startup_lines]
     return "\n".join(lines)
 
 

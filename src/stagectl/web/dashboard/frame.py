@@ -56,6 +56,7 @@ class Frame:
     charted_from_ns: float | None = None
     surface: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (feed, x_e) mm
     sample_wall_ms: float | None = None  # wall time of the newest sample (latency probe)
+    startup_lines: list[str] = field(default_factory=list)  # what the daemon said at start
 
 
 class RollingWindow:

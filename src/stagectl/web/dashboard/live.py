@@ -151,6 +151,7 @@ class LiveFeed:
             surface=self.surface.points(),
             sample_wall_ms=wall_ms,
             charted_from_ns=self._charted_from_ns,
+            startup_lines=status.startup_lines,
         )
 
     def _rate(self, latest: dict[str, float], status: Status) -> float:
