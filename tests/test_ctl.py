@@ -94,6 +94,16 @@ def test_stages_are_numbered_from_1_in_what_a_client_reads(served: tuple[str, Pa
     assert "from 0" not in r.json()["detail"].split("(")[0]
 
 
+def test_status_says_what_the_daemon_said_at_start_up() -> None:
+    """The start-up lines of the daemon's status (its terminal's, the CAN rig's pace in
+    tests/test_can_daemon.py) are in what `ctl status` prints, as the API gives them."""
+    from stagectl.web.ctl import summary
+
+    lines = ["bus load 41.8 % at 500 Hz", "warning: SCHED_FIFO 80 not permitted"]
+    shown = json.loads(summary({"stage": 1, "stages": [], "startup_lines": lines}))
+    assert shown["startup_lines"] == lines
+
+
 def test_status_from_something_that_is_no_daemon_is_named_not_printed(tmp_path: Path) -> None:
     """`ctl status` reads the answer by the daemon's Status model: another program on the
     port that answers JSON of its own is an error naming what is wrong, exit 1."""

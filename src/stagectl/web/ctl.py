@@ -212,7 +212,17 @@ def _detail(answer: dict[str, Any]) -> str:
 def summary(answer: dict[str, Any]) -> str:
     if "stages" not in answer:
         return json.dumps(answer)
-    keep = ("recipe", "backend", "state", "homed", "fault", "fault_help", "run_active")
+    # startup_lines: what the daemon's terminal said at start, for a user in another shell
+    keep = (
+        "recipe",
+        "backend",
+        "state",
+        "homed",
+        "fault",
+        "fault_help",
+        "run_active",
+        "startup_lines",
+    )
     out = {k: answer.get(k) for k in keep}
     out["stage"] = int(answer.get("stage", 1))  # the stage's number, from 1, as the API gives it
     out["stages"] = [
