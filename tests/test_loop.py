@@ -285,3 +285,21 @@ def test_a_stop_that_went_out_reports_nothing() -> None:
     down = Shutdown(driver)
     down()
     assert down.stop_problem is None and down.errors == []
+
+
+def test_a_ticks_status_lands_in_the_fields_it_names() -> None:
+    """put_tick writes by position: its parameters are FIELDS, in their order, and each
+    value is read back under its own name (a field added to one and not the other, or
+    moved, reads another field's value)."""
+    import inspect
+
+    params = list(inspect.signature(StatusBlock.put_tick).parameters)[1:]
+    assert params == list(StatusBlock.FIELDS)
+    status = StatusBlock(None, 2, create=True)
+    try:
+        values = {name: float(i + 1) for i, name in enumerate(params)}
+        status.put_tick(**values)
+        assert {name: status.field(name) for name in params} == values
+    finally:
+        status.close()
+        status.unlink()

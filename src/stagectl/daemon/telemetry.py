@@ -126,14 +126,10 @@ class StatusBlock:
     )
 
     HEALTH_SLOTS = MAX_HEALTH_FIELDS  # the driver's health values
-    #: what put_tick writes, in its order: every field is the loop's (the recorder's
-    #: lost rows reach the status from the recorder, in the daemon's own process)
-    TICK_FIELDS = FIELDS
 
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
         self._index = {name: i for i, name in enumerate(self.FIELDS)}
-        self._tick_slots = tuple(self._index[name] for name in self.TICK_FIELDS)
         self.n = len(self.FIELDS) + 4 * stages + self.HEALTH_SLOTS
         self.shm = shared_memory.SharedMemory(
             name=name, create=create, size=8 * self.n if create else 0
@@ -163,18 +159,19 @@ class StatusBlock:
         tick_ns: float,
     ) -> None:
         """The loop's fields of one tick, ``tick_ns`` last (the bridge's sign that the
-        rest is this tick's): by position, as :meth:`put` by name costs the tick 1 µs."""
-        v, i = self.values, self._tick_slots
-        v[i[0]] = run_state
-        v[i[1]] = fault
-        v[i[2]] = stage
-        v[i[3]] = run_active
-        v[i[4]] = overruns
-        v[i[5]] = overrun_streak_max
-        v[i[6]] = finished
-        v[i[7]] = ticks
-        v[i[8]] = homed
-        v[i[9]] = tick_ns
+        rest is this tick's). By position, FIELDS' order (every field is the loop's): a
+        write by name (:meth:`put`) costs the tick 1 µs."""
+        v = self.values
+        v[0] = run_state
+        v[1] = fault
+        v[2] = stage
+        v[3] = run_active
+        v[4] = overruns
+        v[5] = overrun_streak_max
+        v[6] = finished
+        v[7] = ticks
+        v[8] = homed
+        v[9] = tick_ns
 
     def put(self, **values: float) -> None:
         """Set fields by name (a misspelt name is an error, not a silent slot)."""
