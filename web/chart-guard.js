@@ -40,8 +40,6 @@
         state.from = [chart.scales.x.min, chart.scales.x.max];
       });
       over.addEventListener("dblclick", settle);
-      over.addEventListener("wheel", settle, { passive: true });
-      over.addEventListener("touchend", settle, { passive: true });
     }
     // a drag may end outside the chart
     document.addEventListener("mouseup", () => { if (state.pressedAt) settle(); });
