@@ -458,7 +458,12 @@ def test_the_fixed_reference_says_where_it_settles(chromium: Browser, stage: Sta
         shot(page, "fixed-reference-note")
         for other in ("adaptive", "seraji", "integral"):
             _pick(page, "generator (stage 2)", other)
+            # the note is gone for each of these alike: wait for the daemon's word first
+            until(
+                lambda other=other: rt.bridge.status().stages[1].generator == other,
+                10,
+                f"stage 2's generator {other}",
+            )
             expect(_note_of(page, 2)).to_have_count(0, timeout=10_000)
-        assert rt.bridge.status().stages[1].generator == "integral"
     finally:
         page.context.close()
