@@ -63,6 +63,26 @@ def demo(seconds_per_stage: float = 2.0, **sections: dict[str, Any]) -> dict[str
     return data
 
 
+def under(generator: str, strategy: str, seconds_per_stage: float) -> dict[str, Any]:
+    """The demo with every stage under ``generator`` and the contact by ``strategy``."""
+    data = demo(seconds_per_stage)
+    data.setdefault("contact", {})["strategy"] = strategy
+    for stage in data["stages"]:
+        stage["generator"] = generator
+    return data
+
+
+#: Each kind of injected fault, with what makes it bite in the demo's run.
+INJECTED = {
+    "drive_fault": {},
+    "sensor_nan": {"duration_s": 0.05},
+    "force_spike": {"value": 1000.0},  # above safety.force_max_n
+    "sensor_dropout": {"duration_s": 0.2},
+    "axis_stall": {"duration_s": 0.2},
+    "stiffness_step": {"value": 2.0},
+}
+
+
 def on_the_plate(data: dict[str, Any], travel_mm: float = 150.0) -> dict[str, Any]:
     """Slow the demo's feed so a long run stays on its plate (``travel_mm`` of X at most).
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from stage_support import demo, drive
+from stage_support import INJECTED, demo, drive, under
 from stagectl.config import parse_config
 from stagectl.core.controller import CONTACT_STRATEGIES
 from stagectl.core.generators import GENERATOR_NAMES
@@ -63,14 +63,6 @@ def _assert_same(
             np.testing.assert_array_equal(a, b, err_msg=name)
 
 
-def _recipe(generator: str, strategy: str) -> dict[str, Any]:
-    data = demo(SECONDS_PER_STAGE)
-    data.setdefault("contact", {})["strategy"] = strategy
-    for stage in data["stages"]:
-        stage["generator"] = generator
-    return data
-
-
 #: Where a daemon rule ends the recipe: with the paper's contact strategy the adaptive
 #: generator steps x_r to eq 7's value at its first estimate (as the paper prints it),
 #: faster than safety.velocity_max_mm_per_s lets a command move.
@@ -92,7 +84,7 @@ def test_every_generator_and_contact_strategy_is_the_sim_tick_bit_for_bit(
     """Four stages (still, ILC, feeding with and without it) under each generator and
     each contact strategy: the whole recipe, every field, equal; where a daemon rule
     ends it (RULED), every tick before the rule acts, and the tick it acted on as read."""
-    data = _recipe(generator, strategy)
+    data = under(generator, strategy, SECONDS_PER_STAGE)
     theirs = _headless(data)
     trace = drive(data, len(theirs) + 2000)
     ours = trace.rows[trace.rows[:, ROW["run_active"]] > 0.5]
@@ -109,23 +101,13 @@ def test_every_generator_and_contact_strategy_is_the_sim_tick_bit_for_bit(
     _assert_read_alike(ours, theirs, k)
 
 
-FAULTS = {
-    "drive_fault": {},
-    "sensor_nan": {"duration_s": 0.05},
-    "force_spike": {"value": 1000.0},  # above safety.force_max_n
-    "sensor_dropout": {"duration_s": 0.2},
-    "axis_stall": {"duration_s": 0.2},
-    "stiffness_step": {"value": 2.0},
-}
-
-
-@pytest.mark.parametrize("kind", FAULTS)
+@pytest.mark.parametrize("kind", INJECTED)
 def test_an_injected_fault_leaves_every_tick_before_it_as_the_sim_tick(kind: str) -> None:
     """A fault injected at 1.5 s (in the ILC stage): equal up to the tick before it; at
     that tick the backend reads what the fault made, and the run is no longer the
     recipe's (a fault is the supervisor's: it retracts and ends the run)."""
     at_s = 1.5
-    data = demo(SECONDS_PER_STAGE, sim={"faults": [{"at_s": at_s, "kind": kind, **FAULTS[kind]}]})
+    data = demo(SECONDS_PER_STAGE, sim={"faults": [{"at_s": at_s, "kind": kind, **INJECTED[kind]}]})
     clean = copy.deepcopy(data)
     clean["sim"]["faults"] = []
     theirs = _headless(clean)

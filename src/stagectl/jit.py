@@ -24,6 +24,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 #: Packages whose functions compiled loops may call (their sources key the cache).
 NUMERIC_PACKAGES = ("core", "sim", "headless")
+#: Modules outside them that compile a kernel of their own: the supervisor's steady tick.
+NUMERIC_MODULES = ("daemon/steady.py",)
 
 JIT_DISABLED = os.environ.get("STAGECTL_NO_JIT", "") not in ("", "0")
 
@@ -151,10 +153,11 @@ def _cache_dir(root: Path = Path(__file__).parent) -> Path:
 
 
 def kernel_sources(root: Path) -> list[Path]:
-    """The numeric packages' modules and every stagectl module they import, at any
-    depth (a function's own imports too), read from the source: the files whose
-    change can change a compiled kernel. ``root`` is the package's folder."""
+    """The numeric packages' modules, NUMERIC_MODULES, and every stagectl module they
+    import, at any depth (a function's own imports too), read from the source: the
+    files whose change can change a compiled kernel. ``root`` is the package's folder."""
     todo = [root / "jit.py", *[p for d in NUMERIC_PACKAGES for p in (root / d).rglob("*.py")]]
+    todo += [root / m for m in NUMERIC_MODULES]
     seen = set(todo)
     while todo:
         for found in _imported(root, todo.pop()):

@@ -210,6 +210,7 @@ def run_loop(
     # One poll object for the loop's life: Connection.poll(0) builds a selector on every
     # call (2 µs a tick here, against 0.3 µs for this).
     row = np.zeros(len(ROW_FIELDS))  # the tick's row, written in place each tick
+    sup.record_into(row)  # a steady tick writes its recorded fields in its own call
     table_edits = -1  # the operators' edits of the stage table the status has: none yet
     waiting = select.poll()
     waiting.register(commands.fileno(), select.POLLIN)

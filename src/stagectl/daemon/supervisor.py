@@ -28,7 +28,7 @@ from stagectl.core.controller import (
     ControllerState,
     initial_controller,
 )
-from stagectl.core.controller_box import BoxedController
+from stagectl.core.controller_box import BoxedController, StepOutcome
 from stagectl.core.ilc import ilc_memory
 from stagectl.core.run_state import CONTROLLING, STARTABLE, RunState
 from stagectl.core.schedule import stage_at, stage_settings
@@ -63,6 +63,14 @@ from stagectl.daemon.motion import (
     MoveEnd,
     path,
 )
+from stagectl.daemon.steady import (
+    BEFORE,
+    STEADY,
+    SafetyLimits,
+    command_fault,
+    reading_fault,
+    steady_tick,
+)
 from stagectl.hardware.fault_codes import fault_class
 from stagectl.hardware.interface import Homing, StageCommand, StageReading
 from stagectl.recording.schema import STATE_NAMES
@@ -95,8 +103,8 @@ class Supervisor:
         self.table = schedule(cfg)  # per-stage settings; operators edit this copy
         self.table_edits = 0  # counts the operators' edits of it (the status rewrites it then)
         self.period_s = 1.0 / cfg.run.rate_hz
-        sf = cfg.safety
-        self.contact_lost_ticks = max(1, round(sf.contact_lost_s * cfg.run.rate_hz))
+        self.safety = SafetyLimits.from_config(cfg)  # what the checks read, as numbers
+        self.contact_lost_ticks = self.safety.contact_lost_ticks
         self.limits = MotionLimits.from_config(cfg)
         self.state = RunState.IDLE
         self.fault = Fault.NONE
@@ -138,14 +146,52 @@ class Supervisor:
         self.in_contact = False
         self._touched = False  # first contact has happened (the estimator is ready)
         self._controller_mm = first.command_mm  # x_c
+        # The loop's row, which a steady tick writes in its compiled call; None: the
+        # supervisor steps every tick itself (record_into gives it the row).
+        self._row: np.ndarray | None = None
+        self._row_written = False  # this tick's row is written, and nothing changed since
         # the row's writer compiled, or loaded (3 ms), now: not on a tick
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
+        # the steady tick compiled, or loaded, now: on a reading that is not a number,
+        # which it finds at once and so changes nothing
+        steady_tick(
+            self.controller.held,
+            np.zeros(len(STATE_NAMES)),
+            self.safety,
+            True,
+            0,
+            0,
+            -1,
+            0,
+            0,
+            0.0,
+            0.0,
+            False,
+            0,
+            0.0,
+            0.0,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            0,
+        )
+
+    def record_into(self, row: np.ndarray) -> None:
+        """The loop's row (at least len(STATE_NAMES) long), rewritten every tick: a
+        steady tick writes its recorded fields there in the step's own compiled call."""
+        self._row = row
 
     def write_row(self, row: np.ndarray, r: StageReading, command_mm: float) -> None:
         """This tick's recorded fields into ``row`` (its first len(STATE_NAMES)), by
-        `stagectl sim`'s own writer, compiled. Each value of the type it was compiled
-        for: another type would compile it again, on a tick."""
+        `stagectl sim`'s own writer, compiled; nothing to do where this tick's steady
+        step wrote them already. Each value of the type it was compiled for: another
+        type would compile it again, on a tick."""
+        if self._row_written and row is self._row:
+            return
         write_boxed_state_row(
             row,
             float(self.run_time_s),
@@ -204,6 +250,7 @@ class Supervisor:
 
     def _set_state(self, state: RunState) -> None:
         if state is not self.state:
+            self._row_written = False  # the row records the state
             self.state = state
             self._emit(EventKind.STATE, state)
 
@@ -449,7 +496,6 @@ class Supervisor:
 
     # -- safety ------------------------------------------------------------
     def _check(self, r: StageReading, overrun_streak: int) -> Fault:
-        sf = self.cfg.safety
         if r.drive_fault:
             return _BACKEND_FAULTS[fault_class(r.drive_fault)]
         if r.force_sample == self._last_sample:
@@ -457,42 +503,29 @@ class Supervisor:
         else:
             self._stale_ticks = 0
             self._last_sample = r.force_sample
-        if self._stale_ticks >= sf.sensor_timeout_ticks:
-            return Fault.SENSOR_TIMEOUT
-        finite = math.isfinite(r.force_n) and math.isfinite(r.position_mm)
-        if not finite or not math.isfinite(r.feed_position_mm):
-            return Fault.SENSOR_INVALID
-        if r.force_n > sf.force_max_n:
-            return Fault.FORCE_LIMIT
-        if overrun_streak > sf.overrun_streak_max:
-            return Fault.OVERRUN
-        if not self.homed or self.state is RunState.HOMING:
-            return Fault.NONE  # the positions are not the stage's yet: nothing to judge them by
-        if not sf.position_min_mm <= r.position_mm <= sf.position_max_mm:
-            return Fault.POSITION_LIMIT
-        if not sf.feed_position_min_mm <= r.feed_position_mm <= sf.feed_position_max_mm:
-            return Fault.POSITION_LIMIT
+        # before homing, or while it runs, the positions are not the stage's yet
+        known = self.homed and self.state is not RunState.HOMING
         moving = self.state in CONTROLLING or self.state in (
             RunState.ARMED,
             RunState.RETRACT,
             RunState.MOVING,
         )
-        if moving and abs(self._command_mm - r.position_mm) > sf.tracking_error_max_mm:
-            return Fault.TRACKING_ERROR
-        return Fault.NONE
+        found = reading_fault(
+            self.safety,
+            self._stale_ticks,
+            r.force_n,
+            r.position_mm,
+            r.feed_position_mm,
+            overrun_streak,
+            known,
+            moving,
+            self._command_mm,
+        )
+        return Fault(found)
 
     def _limited(self, new_mm: float) -> Fault:
         """Check a controller command against the velocity and acceleration limits."""
-        sf = self.cfg.safety
-        v = (new_mm - self._command_mm) / self.period_s
-        a = (v - self._velocity) / self.period_s
-        if not math.isfinite(new_mm) or abs(v) > sf.velocity_max_mm_per_s:
-            return Fault.VELOCITY_LIMIT
-        if abs(a) > sf.acceleration_max_mm_per_s2:
-            return Fault.ACCELERATION_LIMIT
-        if not sf.position_min_mm <= new_mm <= sf.position_max_mm:
-            return Fault.POSITION_LIMIT
-        return Fault.NONE
+        return Fault(command_fault(self.safety, new_mm, self._command_mm, self._velocity))
 
     # -- the tick ----------------------------------------------------------
     def step(self, r: StageReading, overrun_streak: int = 0, judge: bool = True) -> TickOutput:
@@ -503,13 +536,64 @@ class Supervisor:
         self._reading = r
         self.homed = r.homing == Homing.HOMED
         self._ended_now = False
-        out = self._step(r, overrun_streak, judge)
+        self._row_written = False
+        out = self._steady(r, overrun_streak) if judge and self._may_be_steady(r) else None
+        if out is None:
+            out = self._step(r, overrun_streak, judge)
         if self._ended_now:
             out = out._replace(run_ended=True)  # once a run, not on every tick
         self._home_request = False  # sent with this tick's output, or dropped with its state
         # one clock for states and events: the time since Start, ARMED and pauses included
         self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
         return out
+
+    def _may_be_steady(self, r: StageReading) -> bool:
+        """Whether this tick may be a steady one (daemon/steady.py): controlling, unpaused,
+        homed, nothing pending, no shutdown, no Reset and nothing stopped in place."""
+        s = self.state
+        return (
+            (s is RunState.IN_CONTACT or s is RunState.APPROACH)
+            and self._row is not None
+            and self.homed
+            and not r.drive_fault
+            and not self.pending
+            and not self._shutdown
+            and not self._reactivate
+            and not self._stop_in_place
+            and self.move is None
+            and self._hold_mm is not None
+        )
+
+    def _steady(self, r: StageReading, overrun_streak: int) -> TickOutput | None:
+        """The tick in one compiled call where it is steady; None where the reading or
+        the stage is not (nothing was changed: :meth:`_step` steps it)."""
+        s = self.state
+        assert self._row is not None  # _may_be_steady
+        t_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
+        # of the types it was compiled for: another would compile it again, on a tick
+        t = steady_tick(
+            self.controller.held, self._row, self.safety, s is RunState.APPROACH, self.stage,
+            self.stage_tick, self._last_sample, self._stale_ticks, self._lost_ticks,
+            float(self._command_mm), float(self._velocity), self.in_contact,
+            int(overrun_streak), t_s, float(s), float(r.force_n), float(r.position_mm),
+            float(r.feed_position_mm), float(r.force_true_n), float(r.stiffness_true_n_per_mm),
+            float(r.location_true_mm), int(r.force_sample),
+        )  # fmt: skip
+        if t.found == BEFORE:
+            return None
+        self._last_sample, self._stale_ticks = t.last_sample, t.stale_ticks  # it was judged
+        x_c = t.command_mm
+        if t.found != STEADY:  # stepped, and what came of it is for the supervisor to handle
+            outcome = StepOutcome(x_c, t.in_contact, t.touched, t.frozen)
+            target, feed = self._after_step(r, self.stage, outcome, False)
+            return self._finish(r, s, target, feed, False)
+        self.stage_tick, self._lost_ticks = t.stage_tick, t.lost_ticks
+        self._touched = t.touched
+        self._controller_mm = x_c
+        self._velocity, self._command_mm = t.velocity_mm_per_s, x_c
+        self._hold_mm = x_c
+        self._row_written = True  # in self._row, by the same call
+        return TickOutput(StageCommand(x_c, t.feed_velocity_mm_per_s), False, False)
 
     def _step(self, r: StageReading, overrun_streak: int, judge: bool) -> TickOutput:
         if self._hold_mm is None:
@@ -552,6 +636,13 @@ class Supervisor:
             target = self._homing(r)
         elif s is RunState.FAULT or (s is RunState.ESTOP and self.cfg.safety.estop == "lift"):
             target = self._retract(r)
+        return self._finish(r, s, target, feed, reactivate)
+
+    def _finish(
+        self, r: StageReading, s: RunState, target: float, feed: float, reactivate: bool
+    ) -> TickOutput:
+        """The tick's output, for the command ``target`` and the feed the tick's state
+        ``s`` gave (unless the axes must stop where they are)."""
         if self._stop_in_place or (s is RunState.ESTOP and self.cfg.safety.estop == "hold"):
             self.move = None  # whatever was under way: the axes stop here
             self._end_run()
@@ -661,8 +752,15 @@ class Supervisor:
         if paused and not self._touched and self.params.contact_strategy == CONTACT_APPROACH:
             # a paused approach holds where it is; in contact, pause holds the force
             return self._controller_mm, 0.0
-        was_in_contact = self.in_contact
         step = self.controller.step(stage, r.force_n, r.position_mm)
+        return self._after_step(r, stage, step, paused)
+
+    def _after_step(
+        self, r: StageReading, stage: int, step: StepOutcome, paused: bool
+    ) -> tuple[float, float]:
+        """What a controlling tick does with the controller's step in ``stage``."""
+        sched = self.table
+        was_in_contact = self.in_contact
         self._touched = step.touched
         self.in_contact = step.in_contact
         self._controller_mm = step.command_mm
