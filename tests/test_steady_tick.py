@@ -36,8 +36,8 @@ def _both(
     data: dict[str, Any], ticks: int, at: dict[int, Command] | None = None, mostly: bool = True
 ) -> tuple[Trace, Trace]:
     """The run as the daemon runs it, and with the supervisor stepping every tick
-    itself; the first must have met every outcome of the steady call (a run's first
-    contact is handed back after the step, each next stage before it), and, ``mostly``,
+    itself. The first must have handed a tick back after the controller's step (a
+    run's first contact) and, ``mostly``, one before it (each next stage), among
     mostly steady ticks."""
     found: Counter[int] = Counter()
     compiled = supervisor.steady_tick
@@ -50,13 +50,14 @@ def _both(
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(supervisor, "steady_tick", counting)
         daemon = drive(copy.deepcopy(data), ticks, at)
-        assert found[steady.BEFORE] > 0 and found[steady.STEPPED] > 0, found
-        handed_back = found[steady.BEFORE] + found[steady.STEPPED]
-        assert found[steady.STEADY] > (10 * handed_back if mostly else 0), found
+        assert found[steady.STEPPED] > 0, found
+        if mostly:
+            handed_back = found[steady.BEFORE] + found[steady.STEPPED]
+            assert found[steady.BEFORE] > 0 and found[steady.STEADY] > 10 * handed_back, found
         stepped = found[steady.STEADY] + found[steady.STEPPED]
         mp.setattr(supervisor.Supervisor, "record_into", lambda self, row: None)
         itself = drive(copy.deepcopy(data), ticks, at)
-        # not one tick by the steady call (its warm-up at the start, on a NaN, finds at once)
+        # not one tick by the steady call: the supervisor stepped each itself
         assert found[steady.STEADY] + found[steady.STEPPED] == stepped
     return daemon, itself
 

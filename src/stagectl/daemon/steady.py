@@ -35,6 +35,7 @@ from stagectl.core.controller_box import Held
 from stagectl.core.schedule import stage_at, stage_settings
 from stagectl.daemon.events import Fault
 from stagectl.jit import compile_loop, jitable_inline
+from stagectl.recording.schema import STATE_NAMES
 from stagectl.recording.state_row import write_state_row
 
 # The faults as numbers, which numba compiles in.
@@ -237,3 +238,15 @@ def _steady_tick(
 
 
 steady_tick = compile_loop(_steady_tick)
+
+
+def compile_steady_tick(held: Any, lim: SafetyLimits) -> None:
+    """Compile :func:`steady_tick` (or load it from the cache), for ``held``'s controller,
+    before a loop starts: on a force that is not a number, which it finds at once, so
+    nothing of ``held`` changes."""
+    nan = math.nan
+    row = np.zeros(len(STATE_NAMES))
+    steady_tick(
+        held, row, lim, True, 0, 0, -1, 0, 0, 0.0, 0.0, False, 0, 0.0, 0.0, nan, 0.0, 0.0,
+        nan, nan, nan, 0,
+    )  # fmt: skip

@@ -68,6 +68,7 @@ from stagectl.daemon.steady import (
     STEADY,
     SafetyLimits,
     command_fault,
+    compile_steady_tick,
     reading_fault,
     steady_tick,
 )
@@ -153,32 +154,7 @@ class Supervisor:
         # the row's writer compiled, or loaded (3 ms), now: not on a tick
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
-        # the steady tick compiled, or loaded, now: on a reading that is not a number,
-        # which it finds at once and so changes nothing
-        steady_tick(
-            self.controller.held,
-            np.zeros(len(STATE_NAMES)),
-            self.safety,
-            True,
-            0,
-            0,
-            -1,
-            0,
-            0,
-            0.0,
-            0.0,
-            False,
-            0,
-            0.0,
-            0.0,
-            nan,
-            nan,
-            nan,
-            nan,
-            nan,
-            nan,
-            0,
-        )
+        compile_steady_tick(self.controller.held, self.safety)  # now: not on a tick
 
     def record_into(self, row: np.ndarray) -> None:
         """The loop's row (at least len(STATE_NAMES) long), rewritten every tick: a
