@@ -14,6 +14,9 @@ of a tick of the embedded default's run. Three figures, CPU time per tick
 The daemon benchmark (daemon_timing.py) measures the tick as (2) less (3), in a
 process at SCHED_FIFO; this one shows in seconds how much of it is the cold caches:
 (2) - (3) against (1).
+
+``--alone`` adds, in the same rounds, (1) and (2) with the supervisor stepping every
+tick itself (no steady tick: daemon/steady.py), the baseline that call is measured by.
 """
 
 from __future__ import annotations
@@ -48,14 +51,23 @@ def _config() -> RunConfig:
     return parse_config(tomllib.loads(text))
 
 
-def tick_us(cfg: RunConfig, clock: SimulatedClock, ticks: int) -> float:
+class SupervisorAlone(Supervisor):
+    """The supervisor stepping every tick itself: no row for a steady tick to write."""
+
+    def record_into(self, row: object) -> None:
+        pass
+
+
+def tick_us(
+    cfg: RunConfig, clock: SimulatedClock, ticks: int, supervisor: type[Supervisor] = Supervisor
+) -> float:
     """CPU µs per tick of the daemon's loop over ``ticks`` ticks of a started run."""
     from stagectl.hardware.sim import SimDriver
 
     driver = SimDriver(cfg)
     driver.configure()
     driver.activate()
-    sup = Supervisor(cfg)
+    sup = supervisor(cfg)
     sup.submit(Command(Op.START, Source.CLI))
     ring = Ring(None, 1 << 15, len(ROW_FIELDS), create=True)
     events = Ring(None, 1 << 14, len(EVENT_FIELDS), create=True)
@@ -84,9 +96,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--ticks", type=int, default=5000, help="sleeping ticks a round")
+    ap.add_argument("--alone", action="store_true", help="and without the steady tick")
     args = ap.parse_args()
     cfg = _config()
     tick_us(cfg, SimulatedClock(0), 2000)  # the compiled parts loaded, the caches warm
+    if args.alone:
+        tick_us(cfg, SimulatedClock(0), 2000, SupervisorAlone)
     for r in range(args.rounds):
         hot = tick_us(cfg, SimulatedClock(0), 4 * args.ticks)
         sleeping = tick_us(cfg, SleepingClock(0), args.ticks)
@@ -98,6 +113,16 @@ def main() -> None:
             f" = {beyond / hot:.2f}× the hot tick",
             flush=True,
         )
+        if args.alone:
+            hot_alone = tick_us(cfg, SimulatedClock(0), 4 * args.ticks, SupervisorAlone)
+            sleeping_alone = tick_us(cfg, SleepingClock(0), args.ticks, SupervisorAlone)
+            beyond_alone = sleeping_alone - bare_us(args.ticks)
+            print(
+                f"         the supervisor alone: hot {hot_alone:5.1f} µs, beyond the bare loop"
+                f" {beyond_alone:5.1f} µs; the steady tick's against it: hot"
+                f" {hot / hot_alone:.2f}, beyond the bare loop {beyond / beyond_alone:.2f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":
