@@ -7,10 +7,11 @@ functions compiled, so there is one implementation of each check.
 
 Most ticks of a run are steady: the stage controls (APPROACH or IN_CONTACT),
 nothing is pending, and the tick finds nothing: no fault, no contact change, no
-stage change. Stepped from the interpreter, such a tick cost the daemon a dozen
-Python calls and three compiled ones (the controller's step, the limits, the
-recorded row), and each call that hands numba a box pays most of a µs for it.
-:func:`steady_tick` does the check, the controller's step, the limits and the
+stage change. Stepped from the interpreter, such a tick takes a dozen Python
+calls and two compiled ones (the controller's step, the recorded row), each of
+which pays most of a µs for the box it hands numba; and after the loop's sleep,
+every Python call and object it touches comes from cold caches.
+:func:`steady_tick` does the checks, the controller's step, the limits and the
 recorded row in one call. What it finds decides what the supervisor does next:
 
 - ``BEFORE``: the reading or the stage is not steady (a finding, a stage's end,

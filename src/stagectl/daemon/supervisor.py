@@ -103,9 +103,7 @@ class Supervisor:
         self.recipe = schedule(cfg)  # the stage settings as the config gives them
         self.table = schedule(cfg)  # per-stage settings; operators edit this copy
         self.table_edits = 0  # counts the operators' edits of it (the status rewrites it then)
-        self.period_s = 1.0 / cfg.run.rate_hz
         self.safety = SafetyLimits.from_config(cfg)  # what the checks read, as numbers
-        self.contact_lost_ticks = self.safety.contact_lost_ticks
         self.limits = MotionLimits.from_config(cfg)
         self.state = RunState.IDLE
         self.fault = Fault.NONE
@@ -625,7 +623,7 @@ class Supervisor:
             self._finish_if_shutting_down()
             self._hold_mm = self._command_mm = r.position_mm
             return TickOutput(StageCommand(r.position_mm, 0.0), True, reactivate)
-        v = (target - self._command_mm) / self.period_s
+        v = (target - self._command_mm) / self.safety.period_s
         self._velocity, self._command_mm = v, target
         self._hold_mm = target
         self._finish_if_shutting_down()
@@ -751,7 +749,7 @@ class Supervisor:
                 self._set_state(RunState.IN_CONTACT)
         elif self.state is not RunState.APPROACH:
             self._lost_ticks += 1
-            if self._lost_ticks > self.contact_lost_ticks:
+            if self._lost_ticks > self.safety.contact_lost_ticks:
                 self.raise_fault(Fault.CONTACT_LOST)
                 return self._retract(r), 0.0
         x_c = step.command_mm
