@@ -50,6 +50,9 @@ def test_the_kernel_cache_is_keyed_on_every_source_a_kernel_reads(tmp_path: Path
     shutil.copytree(root, copy, ignore=shutil.ignore_patterns("__pycache__"))
     read = {p.relative_to(copy).as_posix() for p in jit.kernel_sources(copy)}
     assert {"headless/kernel.py", "recording/schema.py", "report/metrics.py"} <= read
+    # the supervisor's steady tick, outside the numeric packages, and the fault numbers
+    # it freezes in
+    assert {"daemon/steady.py", "daemon/events.py"} <= read
     assert not any(name.startswith("web/") for name in read)
     assert jit._cache_dir(copy) == jit._cache_dir(root)  # the same sources, the same cache
     metrics = copy / "report" / "metrics.py"
