@@ -132,3 +132,13 @@ def test_every_test_the_docs_name_exists_with_the_cases_they_name() -> None:
             assert any(f"::{name}[{case}" in i for i in mine), (
                 f"{doc}: {name}[{case}…]: no such case"
             )
+
+
+def test_ci_runs_exactly_the_readmes_test_command() -> None:
+    """The README's second command is what a fresh clone's CI runs, to the character: an
+    install step the README lacks would fail there, not on a user's machine."""
+    blocks = re.findall(r"```sh\n(.*?)\n```", README, flags=re.S)
+    test_command = blocks[1].strip()
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert ci[-1].strip() == test_command
+    assert "pytest" in test_command and "playwright" not in test_command  # no browser download

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from stagectl.core.impedance import (
+    ImpedanceFilter,
     ImpedanceState,
     design_impedance,
+    expm,
     impedance_step,
     steady_state_force_error_n,
 )
@@ -24,18 +26,48 @@ def analytic_step(m: float, b: float, k: float, df: float, t: np.ndarray) -> np.
     return df / k * (1 + (p2 * np.exp(p1 * t) - p1 * np.exp(p2 * t)) / (p1 - p2))
 
 
-@pytest.mark.parametrize("period_s", [1e-4, 1e-3, 0.05])
-def test_step_response_matches_analytic_solution_at_every_sample(period_s: float) -> None:
-    m, b, k, df = 50.0, 1500.0, 500.0, 20.0
-    filt = design_impedance(m, b, k, period_s)
-    n = int(10.0 / period_s)
+def filtered_step(
+    filt: ImpedanceFilter, df: float, seconds: float, period_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The sample times and e at each, for a step Δf from rest."""
+    n = int(seconds / period_s)
     e = np.empty(n)
     st = ImpedanceState(0.0, 0.0)
     for i in range(n):
         st = impedance_step(filt, st, df)
         e[i] = st.offset_mm
-    t = (np.arange(n) + 1) * period_s
+    return (np.arange(n) + 1) * period_s, e
+
+
+@pytest.mark.parametrize("period_s", [1e-4, 1e-3, 0.05])
+def test_step_response_matches_analytic_solution_at_every_sample(period_s: float) -> None:
+    m, b, k, df = 50.0, 1500.0, 500.0, 20.0
+    t, e = filtered_step(design_impedance(m, b, k, period_s), df, 10.0, period_s)
     np.testing.assert_allclose(e, analytic_step(m, b, k, df, t), rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("theta", [1e-6, 0.3, 2.0, 40.0, 1000.0])
+def test_the_exponential_of_a_rotation_is_its_cosine_and_sine(theta: float) -> None:
+    """A norm below 1 (no squaring) and far above it (squared up to ten times)."""
+    c, s = math.cos(theta), math.sin(theta)
+    got = expm(np.array([[0.0, theta], [-theta, 0.0]]))
+    np.testing.assert_allclose(got, [[c, s], [-s, c]], rtol=0, atol=4e-16 * max(1.0, theta))
+
+
+def test_the_exponential_of_a_nilpotent_block_ends_its_series() -> None:
+    """exp of a strictly upper triangular 3×3 is I + N + N²/2 exactly."""
+    n = np.array([[0.0, 3.0, -2.0], [0.0, 0.0, 5.0], [0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(expm(n), np.eye(3) + n + n @ n / 2, rtol=1e-15, atol=1e-15)
+
+
+@pytest.mark.parametrize("period_s", [1e-4, 1e-3, 0.05])
+def test_an_underdamped_filter_rings_as_its_analytic_solution(period_s: float) -> None:
+    """m = 0.5, b = 5, k = 20000: ω_d ≈ 200 rad/s, ζ ≈ 0.025, poles far from the paper's."""
+    m, b, k, df = 0.5, 5.0, 20000.0, 20.0
+    t, e = filtered_step(design_impedance(m, b, k, period_s), df, 2.0, period_s)
+    sigma, wd = b / (2 * m), math.sqrt(k / m - (b / (2 * m)) ** 2)
+    exact = df / k * (1 - np.exp(-sigma * t) * (np.cos(wd * t) + sigma / wd * np.sin(wd * t)))
+    np.testing.assert_allclose(e, exact, rtol=0, atol=1e-9 * df / k)
 
 
 def test_slow_pole_matches_notes() -> None:

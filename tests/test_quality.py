@@ -32,18 +32,18 @@ def test_import_layers_hold() -> None:
     assert "0 broken" in proc.stdout
 
 
-def test_the_cli_parser_leaves_numba_and_scipy_unimported() -> None:
-    """Every command builds the whole parser; numba's and scipy's imports (0.7 s) wait for
-    a command that compiles or builds a filter, and a compiled run still works after."""
+def test_the_cli_parser_leaves_numba_unimported() -> None:
+    """Every command builds the whole parser; numba's import (0.5 s) waits for a command
+    that compiles, and a compiled run still works after."""
     code = (
         "import sys\n"
         "from stagectl.cli import build_parser\n"
         "build_parser()\n"
-        "print('numba' in sys.modules, 'scipy.linalg' in sys.modules)\n"
+        "print('numba' in sys.modules)\n"
         "from stagectl.headless.kernel import run_ticks\n"
         "print(type(run_ticks).__module__.split('.')[0])\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout.split()
-    assert out == ["False", "False", "numba"], out
+    assert out == ["False", "numba"], out
