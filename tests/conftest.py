@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import compileall
 import contextlib
 import copy
 import gc
@@ -40,6 +41,18 @@ pytest_plugins = ("browser_fixtures", "can_support")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Byte-compile stagectl's sources once, in the run's first process (not in each
+    xdist worker). The suite starts some 300 Python processes (daemons, their control
+    processes, the CLI); where PYTHONDONTWRITEBYTECODE is set, as on this project's CI
+    machine, none of them caches what it compiles, and each compiled the package's
+    modules from source again: 0.4 s of CPU a daemon, about a minute of a run's wall
+    time. Python reads a current .pyc whatever that variable says; on a machine without
+    it this finds every file current and writes nothing."""
+    if not hasattr(config, "workerinput"):
+        compileall.compile_dir(ROOT / "src" / "stagectl", quiet=1)
 
 
 def daemons_beside() -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -47,3 +48,26 @@ def test_the_cli_parser_leaves_numba_unimported() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout.split()
     assert out == ["False", "numba"], out
+
+
+def test_every_module_is_byte_compiled_before_the_suites_processes_start() -> None:
+    """conftest compiles the package once: a daemon started by a test imports it from
+    current .pyc files even where PYTHONDONTWRITEBYTECODE keeps it from writing them."""
+    import importlib.util
+
+    src = ROOT / "src" / "stagectl"
+    stale = []
+    for path in src.rglob("*.py"):
+        cached = Path(importlib.util.cache_from_source(str(path)))
+        if not cached.exists() or cached.stat().st_mtime < path.stat().st_mtime:
+            stale.append(str(path.relative_to(src)))
+    assert not stale, f"compiled from source in every process: {sorted(stale)[:5]}"
+    code = "import sys, stagectl.daemon.serve; print(sys.dont_write_bytecode)"
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONVERBOSE": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env
+    )
+    loads = [ln for ln in proc.stderr.splitlines() if ln.startswith(f"# code object from '{src}")]
+    assert proc.stdout.split() == ["True"] and len(loads) > 20
+    from_source = [ln for ln in loads if ln.endswith(".py'")]
+    assert not from_source, from_source[:3]
