@@ -103,11 +103,14 @@ def live_demo(runs_dir: Path, seconds_per_stage: float, autostart: bool) -> dict
 
     This VM stalls for several ms now and then under a loaded test run; these
     tests are about processes, files and the API, and the overrun fault has
-    tests of its own, so they tolerate long streaks. The web server, where one
-    runs, takes any free port: tests may overlap a user's daemon on 8080.
+    tests of its own, so they tolerate long streaks. For the same reason their
+    loops sleep to each deadline without the last 100 µs of spin (daemon.spin_us
+    = 0): 4 % of a core less for each of the suite's daemons, on a machine the
+    suite keeps busy. The web server, where one runs, takes any free port: tests
+    may overlap a user's daemon on 8080.
     """
     data = demo(seconds_per_stage)
-    data["daemon"].update(autostart=autostart, runs_dir=str(runs_dir))
+    data["daemon"].update(autostart=autostart, runs_dir=str(runs_dir), spin_us=0)
     data["safety"]["overrun_streak_max"] = 1000
     data["web"] = {"port": 0, "api_port": 0}
     return data

@@ -13,7 +13,7 @@ from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
-from stagectl.daemon.loop import Shutdown, run_loop
+from stagectl.daemon.loop import Shutdown, machine_clock, run_loop
 from stagectl.daemon.supervisor import Supervisor
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import MONOTONIC, Overruns, SimulatedClock, make_realtime
@@ -153,6 +153,25 @@ def test_overrun_streaks() -> None:
     for missed in (0, 2, 3, 0, 1, 0):
         o.tick(missed)
     assert (o.total, o.longest, o.streak) == (6, 5, 0)
+
+
+@pytest.mark.parametrize("spin_us", [0, 100, 500])
+def test_the_control_processs_clock_spins_as_configured(spin_us: int) -> None:
+    data = demo(1.0)
+    data["daemon"]["spin_us"] = spin_us
+    clock = machine_clock(parse_config(data))
+    assert clock.spin_ns == spin_us * 1000
+    deadline = clock.now_ns() + 2_000_000
+    assert clock.wait_until(deadline) >= deadline  # a sleep alone never wakes early
+
+
+def test_the_spin_defaults_to_100_us_and_refuses_what_is_not_a_spin() -> None:
+    assert machine_clock(parse_config(demo(1.0))).spin_ns == 100_000
+    for bad in (-1, 501, 1.5, "fast"):
+        data = demo(1.0)
+        data["daemon"]["spin_us"] = bad
+        with pytest.raises(ValueError, match="spin_us"):
+            parse_config(data)
 
 
 def test_realtime_setup_warns_instead_of_failing() -> None:

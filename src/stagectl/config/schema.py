@@ -484,6 +484,10 @@ class DaemonSection(Strict):
     # SIGINT/SIGTERM: the retract gets this long, then the stage stops where it is
     stop_timeout_s: Annotated[float, Field(ge=1, le=30)] = 6.0
     record_lateness: bool = False  # every tick's lateness in /loop/stats (for benchmarks)
+    # the control loop spins on the clock this long before each deadline, after its sleep:
+    # on time at p50 under SCHED_FIFO for 4 % of a core at 1 kHz; 0 sleeps only (p50 55 µs
+    # late, p99 130-160 µs: daemon/timing.py)
+    spin_us: Annotated[int, Field(ge=0, le=500)] = 100
 
 
 class FaultInjection(Strict):

@@ -44,6 +44,7 @@ from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, Statu
 from stagectl.daemon.timing import (
     MONOTONIC,
     LoopClock,
+    MonotonicClock,
     Overruns,
     RealtimeSetup,
     make_realtime,
@@ -183,6 +184,12 @@ def _reply(replies: Connection, message: FromControl) -> None:
     """Tell the parent; if it is gone (killed), there is no one to tell: carry on down."""
     with contextlib.suppress(OSError, ValueError):
         replies.send(message)
+
+
+def machine_clock(cfg: RunConfig) -> MonotonicClock:
+    """The control process's clock on the machine: the timed wait, spinning the
+    configured ``daemon.spin_us`` before each deadline."""
+    return MonotonicClock(cfg.daemon.spin_us * 1000)
 
 
 def run_loop(
@@ -368,7 +375,7 @@ def control_main(
             commands,
             parent,
             notes=notes,
-            clock=MONOTONIC if clock is None else clock,
+            clock=machine_clock(cfg) if clock is None else clock,
         )
     except Exception as exc:  # noqa: BLE001 - report, then the shutdown path
         _reply(replies, Failed(f"{type(exc).__name__}: {exc}", traceback.format_exc()))

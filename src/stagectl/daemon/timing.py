@@ -141,13 +141,17 @@ class LoopClock(Protocol):
 
 
 class MonotonicClock:
-    """The production clock: the monotonic clock and the timed wait."""
+    """The production clock: the monotonic clock and the timed wait, spinning the last
+    ``spin_ns`` before each deadline (``daemon.spin_us``; 0: it sleeps only)."""
+
+    def __init__(self, spin_ns: int = SPIN_NS) -> None:
+        self.spin_ns = spin_ns
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
     def wait_until(self, deadline_ns: int) -> int:
-        return wait_until(deadline_ns)
+        return wait_until(deadline_ns, self.spin_ns)
 
 
 class SimulatedClock:
