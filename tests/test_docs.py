@@ -114,7 +114,8 @@ def test_every_test_the_docs_name_exists_with_the_cases_they_name() -> None:
         }
     )
     out = subprocess.run(
-        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:randomly"]
+        # -n0: the collection in this process, not in a worker per core (addopts' -n auto)
+        [sys.executable, "-m", "pytest", "--collect-only", "-q", "-n0", "-p", "no:randomly"]
         + [f"tests/{f}" for f in files],
         cwd=ROOT,
         capture_output=True,
