@@ -21,7 +21,11 @@ def test_ruff_is_clean() -> None:
 
 
 def test_mypy_strict_is_clean() -> None:
-    proc = _run(sys.executable, "-m", "mypy")
+    """In the user's cache, not the checkout's: a fresh clone's run checked all 141
+    modules again (11 s); mypy takes a cached module only where its source hashes the
+    same, so a changed file is checked again whichever clone wrote the cache."""
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stagectl" / "mypy"
+    proc = _run(sys.executable, "-m", "mypy", "--cache-dir", str(cache))
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 

@@ -2,7 +2,8 @@
 
 The wheel is built from this checkout and installed, without its
 dependencies, into a fresh venv that borrows this environment's packages
-(no download); the daemon then runs from that venv in a folder with no
+(no download), with uv, which the test environment has (a third of the
+time pip and venv took); the daemon then runs from that venv in a folder with no
 repository in sight, and the dashboard's renderer probe answers in Chromium.
 """
 
@@ -22,19 +23,21 @@ from conftest import ROOT
 from stage_support import live_demo
 
 ASSETS = sorted(p.name for p in (ROOT / "web").glob("*.js"))
+UV = str(Path(sys.executable).parent / "uv")
 
 
 def test_a_wheel_install_serves_the_dashboard_with_its_browser_scripts(
     chromium: Browser, tmp_path: Path
 ) -> None:
     built = tmp_path / "wheel"
-    pip_wheel = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(ROOT), "-w"]
-    subprocess.run([*pip_wheel, str(built)], check=True, capture_output=True)
+    subprocess.run(
+        [UV, "build", "-q", "--wheel", str(ROOT), "-o", str(built)], check=True, capture_output=True
+    )
     [wheel] = built.glob("stagectl-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     assert ASSETS and {f"stagectl/web/dashboard/assets/{n}" for n in ASSETS} <= names
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    subprocess.run([UV, "venv", "-q", "--python", sys.executable, str(venv)], check=True)
     python = str(venv / "bin" / "python")
     site = subprocess.run(
         [python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
@@ -44,7 +47,7 @@ def test_a_wheel_install_serves_the_dashboard_with_its_browser_scripts(
     ).stdout.strip()
     # the dependencies from here, after the venv's own packages: stagectl is the wheel's
     (Path(site) / "borrowed.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    install = [python, "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)]
+    install = [UV, "pip", "install", "-q", "--python", python, "--no-deps", "--offline", str(wheel)]
     subprocess.run(install, check=True, capture_output=True)
     home = tmp_path / "elsewhere"
     home.mkdir()
