@@ -27,6 +27,14 @@ CASES = [
         "number",
     ),
     ("zero mass", "impedance.mass_n_s2_per_mm", 0, "impedance.mass_n_s2_per_mm", "greater than 0"),
+    # positive, but b/m overflows a double: the design refuses, naming the mass
+    (
+        "subnormal mass",
+        "impedance.mass_n_s2_per_mm",
+        1e-310,
+        "impedance.mass_n_s2_per_mm",
+        "too small",
+    ),
     (
         "negative damping",
         "impedance.damping_n_s_per_mm",

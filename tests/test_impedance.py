@@ -115,3 +115,10 @@ def test_design_rejects_nonphysical_values() -> None:
         design_impedance(0.0, 1.0, 1.0, 1e-3)
     with pytest.raises(ValueError):
         design_impedance(1.0, -1.0, 1.0, 1e-3)
+
+
+def test_a_filter_that_overflows_is_refused_not_returned() -> None:
+    """b/m past a double's range: no NaN filter reaches a controller."""
+    assert np.isnan(expm(np.array([[0.0, math.inf], [0.0, 0.0]]))).all()
+    with pytest.raises(ValueError, match="too small"):
+        design_impedance(1e-310, 400.0, 60.0, 1e-3)

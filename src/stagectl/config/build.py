@@ -53,9 +53,15 @@ def controller_params(cfg: RunConfig) -> ControllerParams:
         check_gain_matrix(ad.lambda1, ad.lambda2, ad.lambda3)
     except ValueError as exc:
         raise FieldError("generator.adaptive.lambda2", str(exc)) from None
+    try:
+        filt = design_impedance(
+            imp.mass_n_s2_per_mm, imp.damping_n_s_per_mm, imp.stiffness_n_per_mm, ts
+        )
+    except ValueError as exc:
+        raise FieldError("impedance.mass_n_s2_per_mm", str(exc)) from None
     il = cfg.ilc
     return ControllerParams(
-        design_impedance(imp.mass_n_s2_per_mm, imp.damping_n_s_per_mm, imp.stiffness_n_per_mm, ts),
+        filt,
         AdaptiveGains(
             ad.lambda1,
             ad.lambda2,

@@ -57,6 +57,8 @@ def design_impedance(
     block[1, 1] = -b / m
     block[1, 2] = 1.0 / m
     phi = expm(block * period_s)
+    if not np.all(np.isfinite(phi)):
+        raise ValueError(f"m = {m:g} is too small beside b and k: the filter overflows")
     return ImpedanceFilter(
         float(phi[0, 0]),
         float(phi[0, 1]),
@@ -77,6 +79,8 @@ def expm(a: np.ndarray) -> np.ndarray:
     within 2e-13), and it spares each process that builds a filter SciPy's 0.2 s import.
     """
     norm = float(np.max(np.sum(np.abs(a), axis=0)))
+    if not math.isfinite(norm):
+        return np.full_like(a, math.nan)  # as a library's expm: no number to give
     squarings = max(0, math.ceil(math.log2(norm))) if norm > 1.0 else 0
     x = a / 2.0**squarings
     eye = np.eye(a.shape[0])
