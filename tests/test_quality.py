@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from conftest import ROOT
+from stagectl.jit import user_cache_dir
 
 
 def _run(*cmd: str) -> subprocess.CompletedProcess[str]:
@@ -24,8 +25,7 @@ def test_mypy_strict_is_clean() -> None:
     """In the user's cache, not the checkout's: a fresh clone's run checked all 141
     modules again (11 s); mypy takes a cached module only where its source hashes the
     same, so a changed file is checked again whichever clone wrote the cache."""
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stagectl" / "mypy"
-    proc = _run(sys.executable, "-m", "mypy", "--cache-dir", str(cache))
+    proc = _run(sys.executable, "-m", "mypy", "--cache-dir", str(user_cache_dir() / "mypy"))
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 

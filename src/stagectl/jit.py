@@ -139,6 +139,12 @@ def _locate_by_package(root: Path = Path(__file__).parent) -> None:
     classes.insert(0, PackageLocator)
 
 
+def user_cache_dir() -> Path:
+    """stagectl's folder in the user's cache (XDG_CACHE_HOME, else ~/.cache): what a
+    checkout, a clone or a wheel's install of the same sources can share."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "stagectl"
+
+
 def _cache_dir(root: Path = Path(__file__).parent) -> Path:
     """A cache folder keyed by the hash of every source a compiled kernel reads.
 
@@ -148,8 +154,7 @@ def _cache_dir(root: Path = Path(__file__).parent) -> Path:
     changes in a module of its own. Keying the folder on all of them makes a stale
     kernel impossible.
     """
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    return base / "stagectl" / "numba" / source_digest(root)[:16]
+    return user_cache_dir() / "numba" / source_digest(root)[:16]
 
 
 def kernel_sources(root: Path) -> list[Path]:
