@@ -11,7 +11,7 @@ from conftest import until
 from stage_support import live_demo, simulated_runtime
 from stagectl.config import parse_config
 from stagectl.daemon.bridge import CommandRejected
-from stagectl.daemon.events import Source
+from stagectl.daemon.events import Fault, Source
 from stagectl.daemon.runtime import DaemonRuntime
 from stagectl.recording.reader import read_run
 
@@ -78,6 +78,38 @@ def test_bridge_commands_status_and_the_recorded_actions(tmp_path: Path) -> None
     force = next(e for e in log.events if e["name"] == "set_force")
     assert force["detail"] == {"stage": 2, "force_desired_n": 25.0}  # the second stage, from 1
     assert any(e["kind"] == "state" and e["name"] == "ESTOP" for e in log.events)
+
+
+def test_every_message_the_bridge_sends_is_counted_where_the_loop_looks(
+    tmp_path: Path,
+) -> None:
+    """The loop polls its pipe when the parent's count of messages moves (test_loop's
+    posted-message test): each kind of message the bridge sends moves it by one, so
+    none waits for the loop's periodic look (50 ticks)."""
+    cfg = parse_config(live_demo(tmp_path / "runs", 2.0, autostart=False))
+    with simulated_runtime(cfg) as rt:
+        b = rt.bridge
+
+        def posted() -> float:
+            return float(rt.status.values[rt.status.posted_index])
+
+        until(lambda: b.status().ticks > 10)
+        sent = [
+            lambda: b.set_ilc(0, True, Source.API),
+            lambda: b.start(source=Source.CLI),
+            lambda: b.inject("force_spike", Source.API, value=1.0, duration_s=0.001),
+            lambda: b.estop(Source.DASHBOARD),
+            lambda: b.reset_fault(Source.API),
+            lambda: b.report_fault(Fault.RECORDING),
+            lambda: b.shutdown(Source.API),
+        ]
+        for send in sent:
+            before = posted()
+            send()
+            assert posted() == before + 1.0
+        with pytest.raises(CommandRejected):
+            b.pause()  # refused by the bridge: nothing sent, nothing counted
+        assert posted() == before + 1.0
 
 
 def test_the_runtime_gives_the_cpu_back_when_it_stops(tmp_path: Path) -> None:

@@ -41,7 +41,10 @@ def _loop(  # type: ignore[no-untyped-def]
     prepare=None,
     driver_type=SimDriver,
     notes=None,
+    make_clock=None,
 ) -> tuple:  # type: ignore[type-arg]
+    """``make_clock(send, status)``: a clock made with the command pipe's sending end and
+    the status block, as the parent holds them (instead of ``clock``)."""
     cfg = parse_config(data)
     ring, events = rings
     status = StatusBlock(None, len(cfg.stages), create=True)
@@ -52,7 +55,9 @@ def _loop(  # type: ignore[no-untyped-def]
     if prepare is not None:
         prepare(sup)
     sup.submit(Command(Op.START, Source.CLI))
-    recv, _send = mp.Pipe(duplex=False)
+    recv, send = mp.Pipe(duplex=False)
+    if make_clock is not None:
+        clock = make_clock(send, status)
     try:
         priority = cfg.daemon.realtime_priority if clock is MONOTONIC else 0
         with scheduled_as_the_control_process(priority):
@@ -322,3 +327,41 @@ def test_a_ticks_status_lands_in_the_fields_it_names() -> None:
     finally:
         status.close()
         status.unlink()
+
+
+class _PostingClock(SimulatedClock):
+    """Simulated time from tick 0 at 0 ns that, as the loop waits for tick ``at``, sends
+    a Pause down the command pipe as the parent would: counted (as the bridge posts a
+    message) or not."""
+
+    def __init__(self, pipe, status: StatusBlock, at: int, counted: bool) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(-1_000_000)
+        self.pipe, self.status, self.at, self.counted = pipe, status, at, counted
+
+    def wait_until(self, deadline_ns: int) -> int:
+        if deadline_ns == self.at * 1_000_000:
+            self.pipe.send(Command(Op.PAUSE, Source.API, ref=7))
+            if self.counted:
+                self.status.note_posted()
+        return super().wait_until(deadline_ns)
+
+
+@pytest.mark.parametrize(("counted", "applied_at"), [(True, 137), (False, 150)])
+def test_a_posted_message_is_read_on_its_tick_and_an_uncounted_one_within_the_parent_check(
+    rings,  # type: ignore[no-untyped-def]
+    counted: bool,
+    applied_at: int,
+) -> None:
+    """The loop polls its pipe on the tick the parent's count of messages moves, and
+    every PARENT_CHECK_TICKS (50) besides: a message the bridge posts at tick 137 is
+    applied on tick 137, one sent without counting on tick 150."""
+
+    def posting(send, status: StatusBlock) -> _PostingClock:  # type: ignore[no-untyped-def]
+        return _PostingClock(send, status, 137, counted)
+
+    sup, _, _, ev = _loop(demo(1.0), 300, rings, make_clock=posting)
+    ref, kind = EVENT_FIELDS.index("ref"), EVENT_FIELDS.index("kind")
+    paused = [e for e in ev if e[ref] == 7 and e[kind] == EventKind.OPERATOR]
+    assert len(paused) == 1
+    assert paused[0][EVENT_FIELDS.index("time_ns")] == applied_at * 1_000_000
+    assert sup.state is RunState.PAUSED

@@ -11,7 +11,11 @@ operators' changes that make a tick not steady.
 from __future__ import annotations
 
 import copy
+import os
+import subprocess
+import sys
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,15 +44,20 @@ def _both(
     run's first contact) and, ``mostly``, one before it (each next stage), among
     mostly steady ticks."""
     found: Counter[int] = Counter()
-    compiled = supervisor.steady_tick
+    compile_code = supervisor.compile_steady_tick
 
-    def counting(*args: Any) -> steady.SteadyTick:
-        t: steady.SteadyTick = compiled(*args)
-        found[t.found] += 1
-        return t
+    def compiling(*made_for: Any) -> Any:
+        code = compile_code(*made_for)
+
+        def counting(*args: Any) -> Any:
+            t = code(*args)
+            found[steady.SteadyTick._make(t).found] += 1
+            return t
+
+        return counting
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(supervisor, "steady_tick", counting)
+        mp.setattr(supervisor, "compile_steady_tick", compiling)
         daemon = drive(copy.deepcopy(data), ticks, at)
         assert found[steady.STEPPED] > 0, found
         if mostly:
@@ -126,3 +135,28 @@ def test_a_pause_and_operators_changes_mid_run() -> None:
     daemon, itself = _both(demo(SECONDS_PER_STAGE), RUN_TICKS + 600, at)
     _assert_equal(daemon, itself)
     assert daemon.sup.faults_seen == []
+
+
+def test_the_loop_runs_interpreted_too() -> None:
+    """STAGECTL_NO_JIT=1 (the benchmarks' baseline): a box is a list and the steady tick
+    and the rig's step are the plain functions, called the same way."""
+    script = (
+        "from stage_support import demo, drive\n"
+        "from stagectl.boxes import box\n"
+        "from stagectl.core.run_state import RunState\n"
+        "t = drive(demo(0.3), 500)\n"
+        "assert isinstance(box(1), list)\n"
+        "print(sorted({RunState(s).name for s in t.state}))\n"
+    )
+    tests = Path(__file__).parent
+    env = {**os.environ, "STAGECTL_NO_JIT": "1", "PYTHONPATH": str(tests)}
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "IN_CONTACT" in out.stdout

@@ -104,6 +104,27 @@ def compile_loop(func: F) -> F:
     return compiled
 
 
+def machine_code(compiled: F, *example: Any) -> F:
+    """``compiled``'s machine code for the argument types of ``example``, to be called
+    without numba's dispatcher (compiled or loaded from the cache now; nothing runs).
+
+    A dispatcher's call finds the types of its arguments first, to choose the machine
+    code: for a NamedTuple or a typed list it asks numba's ``typeof`` in Python, and it
+    boxes a NamedTuple it returns through its pickled class. After the control loop's
+    sleep that cost a steady tick some 7 µs an argument, more than the tick's
+    arithmetic. The machine code takes the arguments as they are, so the caller passes
+    the very types of ``example`` on every call (a float for a float, the same typed
+    list); a different NamedTuple or list type is not checked. Interpreted: the
+    function itself.
+    """
+    if JIT_DISABLED or not HAVE_NUMBA:
+        return compiled
+    dispatcher: Any = compiled
+    signature = tuple(dispatcher.typeof_pyval(a) for a in example)
+    code: F = dispatcher.compile(signature)
+    return code
+
+
 @functools.cache
 def _locate_by_package(root: Path = Path(__file__).parent) -> None:
     """Let every copy of these sources share one cache.

@@ -38,7 +38,7 @@ from stagectl.daemon.events import (
     Source,
     event_from_row,
 )
-from stagectl.daemon.messages import Inject, RaiseFault
+from stagectl.daemon.messages import Inject, RaiseFault, ToControl
 from stagectl.daemon.names import NamedEvent, describe_event
 from stagectl.daemon.recorder import Recorder, lateness_stats
 from stagectl.daemon.status import (
@@ -154,8 +154,14 @@ class StageBridge:
                 self._ref += 1
                 ref = self._ref
                 since = 0 if self.event_ring is None else self.event_ring.written
-                self._commands.send(cmd._replace(ref=ref))
+                self._post(cmd._replace(ref=ref))
             self._verdict(cmd, ref, since)
+
+    def _post(self, message: ToControl) -> None:
+        """Send the control process ``message`` (the caller holds ``_lock``), then count
+        it where the loop looks each tick (it polls the pipe when the count moves)."""
+        self._commands.send(message)
+        self.status_block.note_posted()
 
     def _refused(self, cmd: Command, reason: str) -> None:
         detail: dict[str, Any] = {"reason": reason}
@@ -271,7 +277,7 @@ class StageBridge:
                 self._ref += 1
                 ref = self._ref
                 since = 0 if self.event_ring is None else self.event_ring.written
-                self._commands.send(Inject(kind, dict(params), source, ref))
+                self._post(Inject(kind, dict(params), source, ref))
             self._verdict(Command(Op.INJECT, source, ref=ref), ref, since)
 
     def shutdown(self, source: Source = Source.API) -> None:
@@ -280,7 +286,7 @@ class StageBridge:
             return
         self.shutting_down = True
         with self._lock:
-            self._commands.send(Command(Op.SHUTDOWN, source))
+            self._post(Command(Op.SHUTDOWN, source))
 
     def log(self, kind: str, name: str, source: str, detail: dict[str, Any]) -> None:
         """An event the web layer saw (a refused token, say), into the session's journal."""
@@ -290,7 +296,7 @@ class StageBridge:
     def report_fault(self, fault: Fault) -> None:
         """A fault found outside the control process (the recorder's)."""
         with self._lock:
-            self._commands.send(RaiseFault(fault))
+            self._post(RaiseFault(fault))
 
     def _ticks_pass(self, count: int, timeout_s: float = 0.5) -> None:
         start = self.status_block.field("ticks")

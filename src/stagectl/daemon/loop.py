@@ -214,13 +214,19 @@ def run_loop(
     last_fault = sup.fault
     stop_reported = False
     last_read: StageReading | None = None
-    # One poll object for the loop's life: Connection.poll(0) builds a selector on every
-    # call (2 µs a tick here, against 0.3 µs for this).
     row = np.zeros(len(ROW_FIELDS))  # the tick's row, written in place each tick
     sup.record_into(row)  # a steady tick writes its recorded fields in its own call
     table_edits = -1  # the operators' edits of the stage table the status has: none yet
+    # One poll object for the loop's life: Connection.poll(0) builds a selector on every
+    # call (2 µs a tick here, against 0.3 µs for this).
     waiting = select.poll()
     waiting.register(commands.fileno(), select.POLLIN)
+    # The pipe is polled when the parent's count of its messages moves (the bridge posts
+    # every message so), and every PARENT_CHECK_TICKS besides: for the parent's end
+    # closing, and for a sender that does not count (a test's).
+    shared = status.values
+    posted_slot = status.posted_index
+    seen = -1.0
     while True:
         woke = clock.wait_until(deadline)
         lateness = woke - deadline
@@ -228,12 +234,15 @@ def run_loop(
         overruns.tick(missed)
         if missed:
             deadline += missed * period_ns  # skip, do not burst to catch up
-        while waiting.poll(0):  # a message, or the parent's end of the pipe closed
-            try:
-                _handle(commands.recv(), sup, driver)
-            except (EOFError, OSError):
-                sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
-                break
+        posted = shared[posted_slot]
+        if posted != seen or ticks % PARENT_CHECK_TICKS == 0:
+            seen = posted
+            while waiting.poll(0):  # a message, or the parent's end of the pipe closed
+                try:
+                    _handle(commands.recv(), sup, driver)
+                except (EOFError, OSError):
+                    sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
+                    break
         judge = True
         try:
             reading = last_read = driver.read(deadline)

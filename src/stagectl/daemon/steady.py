@@ -35,7 +35,7 @@ from stagectl.core.controller import controller_step
 from stagectl.core.controller_box import Held
 from stagectl.core.schedule import stage_at, stage_settings
 from stagectl.daemon.events import Fault
-from stagectl.jit import compile_loop, jitable_inline
+from stagectl.jit import compile_loop, jitable_inline, machine_code
 from stagectl.recording.schema import STATE_NAMES
 from stagectl.recording.state_row import write_state_row
 
@@ -105,6 +105,9 @@ class SteadyTick(NamedTuple):
     frozen: bool  # the estimator gave up
     feed_velocity_mm_per_s: float  # STEADY: the tick's feed
     velocity_mm_per_s: float  # STEADY: the command's velocity
+
+
+SteadyTickTuple = tuple[int, int, int, int, int, float, bool, bool, bool, float, float]
 
 
 @jitable_inline
@@ -185,9 +188,11 @@ def _steady_tick(
     stiffness_true_n_per_mm: float,
     location_true_mm: float,
     force_sample: int,
-) -> SteadyTick:
+) -> SteadyTickTuple:
     """A controlling tick (APPROACH when ``approach``, else IN_CONTACT), unpaused, homed,
-    judged, with nothing pending: see the module's docstring for what it finds."""
+    judged, with nothing pending: see the module's docstring for what it finds. Its
+    fields are SteadyTick's, in a plain tuple: numba boxes a NamedTuple it returns
+    through the class's pickle, µs a tick (``SteadyTick._make`` names them)."""
     nan = math.nan
     # the sensor watchdog's bookkeeping, as the supervisor keeps it
     if force_sample == last_sample:
@@ -203,7 +208,7 @@ def _steady_tick(
     )  # fmt: skip
     ends = stage_tick >= sched.end_tick[sched.end_tick.shape[0] - 1]
     if found != NONE or ends or stage_at(sched, stage, stage_tick) != stage:
-        return SteadyTick(
+        return (
             BEFORE, stage_tick, last_sample, stale_ticks, lost_ticks, nan, False, False, False,
             0.0, 0.0,
         )  # fmt: skip
@@ -218,7 +223,7 @@ def _steady_tick(
     if steady:
         steady = command_fault(lim, x_c, command_mm, velocity_mm_per_s) == NONE
     if not steady:
-        return SteadyTick(
+        return (
             STEPPED, stage_tick, last_sample, stale_ticks, lost_ticks, x_c, cs.in_contact,
             touched, frozen, 0.0, 0.0,
         )  # fmt: skip
@@ -232,7 +237,7 @@ def _steady_tick(
         feed_position_mm, stiffness_true_n_per_mm, location_true_mm, run_state,
     )  # fmt: skip
     v = (x_c - command_mm) / lim.period_s
-    return SteadyTick(
+    return (
         STEADY, stage_tick + 1, last_sample, stale_ticks, lost_ticks, x_c, in_contact, touched,
         False, feed, v,
     )  # fmt: skip
@@ -241,13 +246,14 @@ def _steady_tick(
 steady_tick = compile_loop(_steady_tick)
 
 
-def compile_steady_tick(held: Any, lim: SafetyLimits) -> None:
-    """Compile :func:`steady_tick` (or load it from the cache), for ``held``'s controller,
-    before a loop starts: on a force that is not a number, which it finds at once, so
-    nothing of ``held`` changes."""
+def compile_steady_tick(held: Any, lim: SafetyLimits) -> Any:
+    """:func:`steady_tick`'s machine code for ``held``'s controller (compiled, or loaded
+    from the cache), before a loop starts: called without numba's dispatcher
+    (jit.machine_code), so with the argument types of the call below on every tick."""
     nan = math.nan
     row = np.zeros(len(STATE_NAMES))
-    steady_tick(
+    return machine_code(
+        steady_tick,
         held, row, lim, True, 0, 0, -1, 0, 0, 0.0, 0.0, False, 0, 0.0, 0.0, nan, 0.0, 0.0,
         nan, nan, nan, 0,
     )  # fmt: skip

@@ -67,10 +67,10 @@ from stagectl.daemon.steady import (
     BEFORE,
     STEADY,
     SafetyLimits,
+    SteadyTick,
     command_fault,
     compile_steady_tick,
     reading_fault,
-    steady_tick,
 )
 from stagectl.hardware.fault_codes import fault_class
 from stagectl.hardware.interface import Homing, StageCommand, StageReading
@@ -152,7 +152,7 @@ class Supervisor:
         # the row's writer compiled, or loaded (3 ms), now: not on a tick
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
-        compile_steady_tick(self.controller.held, self.safety)  # now: not on a tick
+        self._steady_tick = compile_steady_tick(self.controller.held, self.safety)  # not on a tick
 
     def record_into(self, row: np.ndarray) -> None:
         """The loop's row (at least len(STATE_NAMES) long), rewritten every tick: a
@@ -544,14 +544,17 @@ class Supervisor:
         s = self.state
         assert self._row is not None  # _may_be_steady
         t_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
-        # of the types it was compiled for: another would compile it again, on a tick
-        t = steady_tick(
-            self.controller.held, self._row, self.safety, s is RunState.APPROACH, self.stage,
-            self.stage_tick, self._last_sample, self._stale_ticks, self._lost_ticks,
-            float(self._command_mm), float(self._velocity), self.in_contact,
-            int(overrun_streak), t_s, float(s), float(r.force_n), float(r.position_mm),
-            float(r.feed_position_mm), float(r.force_true_n), float(r.stiffness_true_n_per_mm),
-            float(r.location_true_mm), int(r.force_sample),
+        # its machine code (compile_steady_tick), which converts each number to the type
+        # it was compiled for as it takes it (a Python int for a float, say)
+        t = SteadyTick._make(
+            self._steady_tick(
+                self.controller.held, self._row, self.safety, s is RunState.APPROACH,
+                self.stage, self.stage_tick, self._last_sample, self._stale_ticks,
+                self._lost_ticks, self._command_mm, self._velocity, self.in_contact,
+                overrun_streak, t_s, s, r.force_n, r.position_mm, r.feed_position_mm,
+                r.force_true_n, r.stiffness_true_n_per_mm, r.location_true_mm,
+                r.force_sample,
+            )
         )  # fmt: skip
         if t.found == BEFORE:
             return None

@@ -130,7 +130,9 @@ class StatusBlock:
     def __init__(self, name: str | None, stages: int, *, create: bool) -> None:
         self.stages = stages
         self._index = {name: i for i, name in enumerate(self.FIELDS)}
-        self.n = len(self.FIELDS) + 4 * stages + self.HEALTH_SLOTS
+        # the last slot is the parent's own: the commands it has posted (note_posted)
+        self.posted_index = len(self.FIELDS) + 4 * stages + self.HEALTH_SLOTS
+        self.n = self.posted_index + 1
         self.shm = shared_memory.SharedMemory(
             name=name, create=create, size=8 * self.n if create else 0
         )
@@ -201,6 +203,12 @@ class StatusBlock:
     def health(self, count: int) -> np.ndarray:
         """The first ``count`` driver health values (their names come with the hello)."""
         return self.values[self.health_offset : self.health_offset + count].copy()
+
+    def note_posted(self) -> None:
+        """The parent has sent the control process a message (after the send, under the
+        sender's lock): the loop polls its pipe on the tick it sees this count change,
+        not on every tick (a poll is a system call, µs after the loop's sleep)."""
+        self.values[self.posted_index] += 1.0
 
     def close(self) -> None:
         del self.values

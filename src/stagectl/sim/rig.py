@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from stagectl.boxes import box
-from stagectl.jit import compile_loop, jitable
+from stagectl.jit import compile_loop, jitable, machine_code
 from stagectl.sim.sensor import force_ring, sensor_read
 from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
 
@@ -130,6 +130,9 @@ class SimRig:
         step_and_sense(scratch, start_mm, 0.0, 1, 1)
         with_params(scratch, params_of(scratch))
         state_of(scratch)
+        # the step's machine code, called without numba's dispatch (jit.machine_code):
+        # with these types on every call
+        self._step_and_sense = machine_code(step_and_sense, self._held, 0.0, 0.0, 1, 1)
 
     @property
     def params(self) -> StageParams:
@@ -154,8 +157,8 @@ class SimRig:
     ) -> RigReading:
         """``periods`` control periods (0: none) with the Z target and the X velocity
         held, then the sensors and the truth: the backend's read in one call."""
-        reading = RigReading(
-            *step_and_sense(
+        reading = RigReading._make(
+            self._step_and_sense(
                 self._held, target_mm, feed_velocity_mm_per_s, self.periods + 1, periods
             )
         )
