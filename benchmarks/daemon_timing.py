@@ -9,6 +9,10 @@ In one run, one after the other:
 3. `stagectl serve` on the simulated stage for the same time as (1), recording
    on, with every tick's lateness written to /loop/stats.
 
+(1) and (3) alternate ``--rounds`` times, each for its share of ``--minutes``: the
+machine's speed drifts over minutes, and the tick's cost is a difference of two
+processes' shares of a core. The tick's figure is the median of the rounds'.
+
 Prints lateness p50/p99/max, overruns, and the CPU use of each process.
 Goal: the daemon's p99 ≤ 1.5× the bare loop's and ≤ 200 µs; max ≤ 2 ms; the control
 process's CPU per tick ≤ 30 µs beyond the bare loop's.
@@ -78,33 +82,8 @@ def _stats(
     return {"p50": float(p50), "p99": float(p99), "max": mx}
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=10.0)
-    parser.add_argument("--neighbour-minutes", type=float, default=3.0)
-    args = parser.parse_args()
-    seconds = args.minutes * 60
-
-    ctx = mp.get_context("spawn")
-    q: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
-    p = ctx.Process(target=_bare, args=(seconds, q))
-    p.start()
-    late, missed, cpu, warnings = q.get()
-    p.join()
-    for w in warnings:
-        print("bare loop warning:", w)
-    bare = _stats("bare", late, missed, {"loop": cpu})
-
-    busy_s = args.neighbour_minutes * 60
-    burner = ctx.Process(target=_burn, args=(busy_s + 2.0,))
-    burner.start()
-    p = ctx.Process(target=_bare, args=(busy_s, q))
-    p.start()
-    late_b, missed_b, cpu_b, _ = q.get()
-    p.join()
-    burner.join()
-    _stats("bare+nb", late_b, missed_b, {"loop": cpu_b})
-
+def _daemon(seconds: float) -> tuple[np.ndarray, int, dict[str, float]]:
+    """`stagectl serve` for ``seconds`` of a run: its lateness, overruns and CPU shares."""
     from conftest import write_toml
     from daemon_process import Daemon, cpu_seconds
     from stage_support import demo
@@ -128,8 +107,67 @@ def main() -> int:
         run = read_run(next((Path(tmp) / "runs").glob("*.mcap")))
         stats = run.topics["/loop/stats"]
         lat = np.concatenate([np.asarray(s["lateness_us"]) for s in stats])
-        cpu_d = {k: (c1[k] - c0[k]) / wall for k in c0}
-        daemon = _stats("daemon", lat, int(stats[-1]["overruns"]), cpu_d)
+        return lat, int(stats[-1]["overruns"]), {k: (c1[k] - c0[k]) / wall for k in c0}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--neighbour-minutes", type=float, default=3.0)
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="the bare loop and the daemon alternate this many times, each for"
+        " minutes/rounds: the machine's speed drifts over minutes, and the tick's CPU is"
+        " a difference of two shares of a core",
+    )
+    args = parser.parse_args()
+    seconds = args.minutes * 60 / args.rounds
+
+    ctx = mp.get_context("spawn")
+    q: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
+    bare_late, daemon_late, beyond = [], [], []
+    bare_missed = daemon_missed = 0
+    bare_cpu, daemon_cpu = [], []
+    for r in range(args.rounds):
+        p = ctx.Process(target=_bare, args=(seconds, q))
+        p.start()
+        late, missed, cpu, warnings = q.get()
+        p.join()
+        for w in warnings if r == 0 else []:
+            print("bare loop warning:", w)
+        lat, overruns, cpu_d = _daemon(seconds)
+        # The tick's own cost: the control process's CPU beyond the bare loop's, which
+        # waits the same way and does nothing (both at 1 kHz: a share of 1 ms per tick).
+        beyond.append((cpu_d["control"] - cpu) * 1000.0)
+        print(
+            f"round {r + 1}: bare loop {cpu * 100:.1f} % of a core, daemon's control process"
+            f" {cpu_d['control'] * 100:.1f} %, main {cpu_d['main'] * 100:.1f} %: the tick"
+            f" {beyond[-1]:.1f} µs beyond the bare loop",
+            flush=True,
+        )
+        bare_late.append(late)
+        daemon_late.append(lat)
+        bare_missed += missed
+        daemon_missed += overruns
+        bare_cpu.append(cpu)
+        daemon_cpu.append(cpu_d)
+    bare_share = {"loop": float(np.mean(bare_cpu))}
+    bare = _stats("bare", np.concatenate(bare_late), bare_missed, bare_share)
+
+    busy_s = args.neighbour_minutes * 60
+    burner = ctx.Process(target=_burn, args=(busy_s + 2.0,))
+    burner.start()
+    p = ctx.Process(target=_bare, args=(busy_s, q))
+    p.start()
+    late_b, missed_b, cpu_b, _ = q.get()
+    p.join()
+    burner.join()
+    _stats("bare+nb", late_b, missed_b, {"loop": cpu_b})
+
+    mean_cpu = {k: float(np.mean([c[k] for c in daemon_cpu])) for k in daemon_cpu[0]}
+    daemon = _stats("daemon", np.concatenate(daemon_late), daemon_missed, mean_cpu)
     ratio = daemon["p99"] / bare["p99"] if bare["p99"] > 0 else float("inf")
     ok = (
         (ratio <= 1.5 or daemon["p99"] <= 1.5 * max(bare["p99"], 1.0))
@@ -140,14 +178,12 @@ def main() -> int:
         f"daemon p99 / bare p99 = {ratio:.2f} (goal ≤ 1.5); daemon p99 {daemon['p99']:.1f} µs "
         f"(goal ≤ 200); max {daemon['max']:.0f} µs (goal ≤ 2000): {'met' if ok else 'NOT met'}"
     )
-    # The tick's own cost: the control process's CPU beyond the bare loop's, which
-    # waits the same way and does nothing (both at 1 kHz: a share of 1 ms per tick).
-    beyond_us = (cpu_d["control"] - cpu) * 1000.0
-    tick_ok = beyond_us <= 30.0
+    median = float(np.median(beyond))
+    tick_ok = median <= 30.0
     print(
-        f"control tick: {beyond_us:.1f} µs of CPU per tick beyond the bare loop "
-        f"(control {cpu_d['control'] * 100:.1f} % of a core / bare {cpu * 100:.1f} % = "
-        f"{cpu_d['control'] / cpu:.2f}; goal ≤ 30 µs): {'met' if tick_ok else 'NOT met'}"
+        f"control tick: {median:.1f} µs of CPU per tick beyond the bare loop, the median of"
+        f" {args.rounds} rounds ({', '.join(f'{b:.1f}' for b in beyond)}; goal ≤ 30 µs):"
+        f" {'met' if tick_ok else 'NOT met'}"
     )
     return 0 if ok and tick_ok else 1
 

@@ -252,11 +252,11 @@ class _ReadFailsOnce(SimDriver):
 
     reads = 0
 
-    def _read(self, time_ns: int) -> StageReading:
+    def read(self, time_ns: int) -> StageReading:
         self.reads += 1
         if self.reads == 300:
             raise DriverError("the bus dropped a transfer")
-        return super()._read(time_ns)
+        return super().read(time_ns)
 
 
 def test_one_driver_error_is_one_fault(rings) -> None:  # type: ignore[no-untyped-def]

@@ -107,31 +107,11 @@ def apply_output(driver: Driver, out: TickOutput, time_ns: int) -> str | None:
     return stop_problem
 
 
-def _status(
-    status: StatusBlock,
-    sup: Supervisor,
-    overruns: Overruns,
-    ticks: int,
-    tick_ns: int,
-    table: bool,
-) -> None:
-    """This tick's status; the stage table too when ``table`` (it changed, or the first
-    tick: it changes only by an operator's edit, and rewriting it costs a µs a tick)."""
-    if table:
-        t = sup.table
-        status.put_stage_table((t.force_desired_n, t.generator, t.ilc, t.feed_velocity_mm_per_s))
-    status.put_tick(
-        sup.state,
-        sup.fault,
-        sup.stage,
-        1.0 if sup.run_active else 0.0,
-        overruns.total,
-        overruns.longest,
-        1.0 if sup.finished else 0.0,
-        ticks,
-        1.0 if sup.homed else 0.0,
-        tick_ns,  # last: the bridge's sign that this tick's status is whole
-    )
+def _put_table(status: StatusBlock, sup: Supervisor) -> None:
+    """The stage table into the status: on the first tick and after an operator's edit
+    only (rewriting it costs a µs a tick)."""
+    t = sup.table
+    status.put_stage_table((t.force_desired_n, t.generator, t.ilc, t.feed_velocity_mm_per_s))
 
 
 def _health(status: StatusBlock, driver: Driver) -> None:
@@ -231,7 +211,8 @@ def run_loop(
         woke = clock.wait_until(deadline)
         lateness = woke - deadline
         missed = lateness // period_ns  # whole periods lost before we woke
-        overruns.tick(missed)
+        if missed or overruns.streak:  # (a call less on a tick on time)
+            overruns.tick(missed)
         if missed:
             deadline += missed * period_ns  # skip, do not burst to catch up
         posted = shared[posted_slot]
@@ -280,7 +261,8 @@ def run_loop(
         for e in sup.events:
             events.push(e)  # an Event is a row of EVENT_FIELDS
         sup.events.clear()
-        sup.write_row(row, reading, out.command.z_target_mm)
+        if not sup.row_written:  # a steady tick wrote it in its own call
+            sup.write_row(row, reading, out.command.z_target_mm)
         row[TIME_NS] = deadline
         row[LATENESS_NS] = lateness
         row[OVERRUNS] = overruns.total
@@ -291,8 +273,22 @@ def run_loop(
         row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
         ring.push(row)
         ticks += 1
-        _status(status, sup, overruns, ticks, deadline, sup.table_edits != table_edits)
-        table_edits = sup.table_edits
+        if sup.table_edits != table_edits:  # an operator's edit, or the first tick
+            table_edits = sup.table_edits
+            _put_table(status, sup)
+        # this tick's status, in the loop itself (a call less a tick)
+        status.put_tick(
+            sup.state,
+            sup.fault,
+            sup.stage,
+            1.0 if sup.run_active else 0.0,
+            overruns.total,
+            overruns.longest,
+            1.0 if sup.finished else 0.0,
+            ticks,
+            1.0 if sup.homed else 0.0,
+            deadline,  # last: the bridge's sign that this tick's status is whole
+        )
         if sup.finished or (max_ticks is not None and ticks >= max_ticks):
             return
         if ticks % PARENT_CHECK_TICKS == 0:

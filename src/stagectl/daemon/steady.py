@@ -26,6 +26,7 @@ recorded row in one call. What it finds decides what the supervisor does next:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -192,7 +193,7 @@ def _steady_tick(
     """A controlling tick (APPROACH when ``approach``, else IN_CONTACT), unpaused, homed,
     judged, with nothing pending: see the module's docstring for what it finds. Its
     fields are SteadyTick's, in a plain tuple: numba boxes a NamedTuple it returns
-    through the class's pickle, µs a tick (``SteadyTick._make`` names them)."""
+    through the class's pickle, µs a tick (the supervisor unpacks them by name)."""
     nan = math.nan
     # the sensor watchdog's bookkeeping, as the supervisor keeps it
     if force_sample == last_sample:
@@ -246,7 +247,7 @@ def _steady_tick(
 steady_tick = compile_loop(_steady_tick)
 
 
-def compile_steady_tick(held: Any, lim: SafetyLimits) -> Any:
+def compile_steady_tick(held: Any, lim: SafetyLimits) -> Callable[..., SteadyTickTuple]:
     """:func:`steady_tick`'s machine code for ``held``'s controller (compiled, or loaded
     from the cache), before a loop starts: called without numba's dispatcher
     (jit.machine_code), so with the argument types of the call below on every tick."""

@@ -67,7 +67,6 @@ from stagectl.daemon.steady import (
     BEFORE,
     STEADY,
     SafetyLimits,
-    SteadyTick,
     command_fault,
     compile_steady_tick,
     reading_fault,
@@ -148,7 +147,9 @@ class Supervisor:
         # The loop's row, which a steady tick writes in its compiled call; None: the
         # supervisor steps every tick itself (record_into gives it the row).
         self._row: np.ndarray | None = None
-        self._row_written = False  # this tick's row is written, and nothing changed since
+        # this tick's row is written (in record_into's row, by the steady tick), and
+        # nothing changed since: the loop need not ask for it (write_row)
+        self.row_written = False
         # the row's writer compiled, or loaded (3 ms), now: not on a tick
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
@@ -164,7 +165,7 @@ class Supervisor:
         `stagectl sim`'s own writer, compiled; nothing to do where this tick's steady
         step wrote them already. Each value of the type it was compiled for: another
         type would compile it again, on a tick."""
-        if self._row_written and row is self._row:
+        if self.row_written and row is self._row:
             return
         write_boxed_state_row(
             row,
@@ -224,7 +225,7 @@ class Supervisor:
 
     def _set_state(self, state: RunState) -> None:
         if state is not self.state:
-            self._row_written = False  # the row records the state
+            self.row_written = False  # the row records the state
             self.state = state
             self._emit(EventKind.STATE, state)
 
@@ -510,23 +511,15 @@ class Supervisor:
         self._reading = r
         self.homed = r.homing == Homing.HOMED
         self._ended_now = False
-        self._row_written = False
-        out = self._steady(r, overrun_streak) if judge and self._may_be_steady(r) else None
-        if out is None:
-            out = self._step(r, overrun_streak, judge)
-        if self._ended_now:
-            out = out._replace(run_ended=True)  # once a run, not on every tick
-        self._home_request = False  # sent with this tick's output, or dropped with its state
-        # one clock for states and events: the time since Start, ARMED and pauses included
-        self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
-        return out
-
-    def _may_be_steady(self, r: StageReading) -> bool:
-        """Whether this tick may be a steady one (daemon/steady.py): controlling, unpaused,
-        homed, nothing pending, no shutdown, no Reset and nothing stopped in place."""
-        s = self.state
-        return (
-            (s is RunState.IN_CONTACT or s is RunState.APPROACH)
+        self.row_written = False
+        # may this tick be a steady one (daemon/steady.py)? Controlling, unpaused, homed,
+        # nothing pending, no shutdown, no Reset and nothing stopped in place. (Here, not
+        # in a method: each call on the tick costs µs after the loop's sleep.)
+        st = self.state
+        out = (
+            self._steady(r, overrun_streak)
+            if judge
+            and (st is RunState.IN_CONTACT or st is RunState.APPROACH)
             and self._row is not None
             and self.homed
             and not r.drive_fault
@@ -536,41 +529,53 @@ class Supervisor:
             and not self._stop_in_place
             and self.move is None
             and self._hold_mm is not None
+            else None
         )
+        if out is None:
+            out = self._step(r, overrun_streak, judge)
+        if self._ended_now:
+            out = out._replace(run_ended=True)  # once a run, not on every tick
+        self._home_request = False  # sent with this tick's output, or dropped with its state
+        # one clock for states and events: the time since Start, ARMED and pauses included
+        self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
+        return out
 
     def _steady(self, r: StageReading, overrun_streak: int) -> TickOutput | None:
         """The tick in one compiled call where it is steady; None where the reading or
         the stage is not (nothing was changed: :meth:`_step` steps it)."""
         s = self.state
-        assert self._row is not None  # _may_be_steady
+        assert self._row is not None  # step's test for a steady tick
         t_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
         # its machine code (compile_steady_tick), which converts each number to the type
         # it was compiled for as it takes it (a Python int for a float, say)
-        t = SteadyTick._make(
-            self._steady_tick(
-                self.controller.held, self._row, self.safety, s is RunState.APPROACH,
-                self.stage, self.stage_tick, self._last_sample, self._stale_ticks,
-                self._lost_ticks, self._command_mm, self._velocity, self.in_contact,
-                overrun_streak, t_s, s, r.force_n, r.position_mm, r.feed_position_mm,
-                r.force_true_n, r.stiffness_true_n_per_mm, r.location_true_mm,
-                r.force_sample,
-            )
+        # SteadyTick's fields, unpacked from the plain tuple: SteadyTick._make (a Python
+        # call) cost the tick 2-3 µs after the loop's sleep
+        (
+            found, stage_tick, last_sample, stale_ticks, lost_ticks, x_c, in_contact,
+            touched, frozen, feed, velocity,
+        ) = self._steady_tick(
+            self.controller.held, self._row, self.safety, s is RunState.APPROACH,
+            self.stage, self.stage_tick, self._last_sample, self._stale_ticks,
+            self._lost_ticks, self._command_mm, self._velocity, self.in_contact,
+            overrun_streak, t_s, s, r.force_n, r.position_mm, r.feed_position_mm,
+            r.force_true_n, r.stiffness_true_n_per_mm, r.location_true_mm, r.force_sample,
         )  # fmt: skip
-        if t.found == BEFORE:
+        if found == BEFORE:
             return None
-        self._last_sample, self._stale_ticks = t.last_sample, t.stale_ticks  # it was judged
-        x_c = t.command_mm
-        if t.found != STEADY:  # stepped, and what came of it is for the supervisor to handle
-            outcome = StepOutcome(x_c, t.in_contact, t.touched, t.frozen)
+        self._last_sample, self._stale_ticks = last_sample, stale_ticks  # it was judged
+        if found != STEADY:  # stepped, and what came of it is for the supervisor to handle
+            outcome = StepOutcome(x_c, in_contact, touched, frozen)
             target, feed = self._after_step(r, self.stage, outcome, False)
             return self._finish(r, s, target, feed, False)
-        self.stage_tick, self._lost_ticks = t.stage_tick, t.lost_ticks
-        self._touched = t.touched
+        self.stage_tick, self._lost_ticks = stage_tick, lost_ticks
+        self._touched = touched
         self._controller_mm = x_c
-        self._velocity, self._command_mm = t.velocity_mm_per_s, x_c
+        self._velocity, self._command_mm = velocity, x_c
         self._hold_mm = x_c
-        self._row_written = True  # in self._row, by the same call
-        return TickOutput(StageCommand(x_c, t.feed_velocity_mm_per_s), False, False)
+        self.row_written = True  # in self._row, by the same call
+        # the records made by tuple.__new__, without their Python __new__ (a call each)
+        command = tuple.__new__(StageCommand, (x_c, feed))
+        return tuple.__new__(TickOutput, (command, False, False, False, False))
 
     def _step(self, r: StageReading, overrun_streak: int, judge: bool) -> TickOutput:
         if self._hold_mm is None:

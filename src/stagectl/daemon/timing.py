@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import functools
 import gc
 import math
 import os
@@ -146,12 +147,12 @@ class MonotonicClock:
 
     def __init__(self, spin_ns: int = SPIN_NS) -> None:
         self.spin_ns = spin_ns
+        # the timed wait itself, its spin bound: no method of ours in between (a call
+        # less on the loop's tick)
+        self.wait_until: Callable[[int], int] = functools.partial(wait_until, spin_ns=spin_ns)
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
-
-    def wait_until(self, deadline_ns: int) -> int:
-        return wait_until(deadline_ns, self.spin_ns)
 
 
 class SimulatedClock:

@@ -92,9 +92,6 @@ class Driver(ABC):
         self._activate()
         self._lifecycle = Lifecycle.ACTIVE
 
-    def read(self, time_ns: int) -> StageReading:
-        return self._read(time_ns)
-
     def write(self, time_ns: int, command: StageCommand) -> None:
         if self._lifecycle is Lifecycle.ACTIVE and not self._stopped:
             self._write(time_ns, command)
@@ -197,7 +194,9 @@ class Driver(ABC):
     def _activate(self) -> None: ...
 
     @abstractmethod
-    def _read(self, time_ns: int) -> StageReading: ...
+    def read(self, time_ns: int) -> StageReading:
+        """The stage at ``time_ns`` (the tick's deadline). A backend's own, not wrapped:
+        a call less on the control loop's tick, where each costs µs after its sleep."""
 
     @abstractmethod
     def _write(self, time_ns: int, command: StageCommand) -> None: ...

@@ -35,10 +35,12 @@ from stagectl.hardware.interface import (
     StageReading,
 )
 from stagectl.sim.homing import HomingRun
-from stagectl.sim.rig import RigReading, SimRig
+from stagectl.sim.rig import SimRig
 from stagectl.sim.stage import StageParams
 
 DRIVE_FAULT_INJECTED = EMCY_POSITION_FEEDBACK  # as a drive would report its encoder
+#: the health field of each injection kind: whether one of that kind acts now
+_ACTIVE_FIELDS = tuple((f"active_{kind}", kind) for kind in INJECTION_KINDS)
 
 
 def _with_stiffness_steps(p: StageParams, faults: list[FaultInjection]) -> StageParams:
@@ -164,12 +166,6 @@ class SimDriver(Driver):
             self._homing = Homing.HOMED
 
     # -- per tick --------------------------------------------------------
-    def _run_time_s(self, time_ns: int) -> float:
-        if self._t0_ns is None:
-            self._t0_ns = time_ns
-            self._last_ns = time_ns
-        return (time_ns - self._t0_ns) / 1e9
-
     def _active(self, kind: str, now_s: float, tick: bool = True) -> FaultInjection | None:
         """The injection of ``kind`` acting at ``now_s``: from the first tick at or
         after its ``at_s`` to the end of its window, and on that first tick even when
@@ -183,35 +179,41 @@ class SimDriver(Driver):
                 return f
         return None
 
-    def _advance_to(self, time_ns: int) -> RigReading:
-        periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
-        reading = self._rig.step_and_sense(self._target_mm, self._feed_mm_per_s, periods)
-        self._last_ns += periods * self._period_ns
-        return reading
-
-    def _read(self, time_ns: int) -> StageReading:
-        now_s = self._now_s = self._run_time_s(time_ns)
+    def read(self, time_ns: int) -> StageReading:
+        # in one function: each call on the tick costs µs after the loop's sleep
+        if self._t0_ns is None:  # the first read starts the stage's clock
+            self._t0_ns = self._last_ns = time_ns
+        now_s = self._now_s = (time_ns - self._t0_ns) / 1e9
         injecting = bool(self._faults or self._injected)  # the common case: nothing is
         if injecting:
             self._before_step(now_s)
         if self._homing_runs:
             self._homing_step(max(1, round((time_ns - self._last_ns) / self._period_ns)))
-        rig = self._advance_to(time_ns)
-        force, sample = rig.force_n, rig.force_sample
+        # the physics to time_ns with the last target held: a period per elapsed tick
+        periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
+        # RigReading's fields, by name (SimRig.advance: no record made on the tick)
+        force, sample, z_mm, x_mm, contact_n, stiffness_n_per_mm, location_mm = self._rig.advance(
+            self._target_mm, self._feed_mm_per_s, periods
+        )
+        self._last_ns += periods * self._period_ns
         if injecting:
             force, sample = self._sensed(now_s, force, sample)
         self._last_force, self._last_sample = force, sample
-        return StageReading(
-            time_ns,
-            force,
-            sample,
-            rig.position_mm + self._zero_mm[0],
-            rig.feed_position_mm + self._zero_mm[1],
-            self._drive_fault,
-            rig.contact_force_n,
-            rig.stiffness_n_per_mm,
-            rig.location_mm,
-            self._homing,
+        # StageReading's fields in order, by tuple.__new__: its Python __new__ is a call
+        return tuple.__new__(
+            StageReading,
+            (
+                time_ns,
+                force,
+                sample,
+                z_mm + self._zero_mm[0],
+                x_mm + self._zero_mm[1],
+                self._drive_fault,
+                contact_n,
+                stiffness_n_per_mm,
+                location_mm,
+                self._homing,
+            ),
         )
 
     def _before_step(self, now_s: float) -> None:
@@ -255,18 +257,23 @@ class SimDriver(Driver):
         "sim_time_s",
         "drive_fault_code",
         "injections",
-        *(f"active_{kind}" for kind in INJECTION_KINDS),
+        *(name for name, _ in _ACTIVE_FIELDS),
     )
 
     def health(self) -> dict[str, float]:
+        """The loop copies these every 50 ticks: with no injection (a run's common case)
+        none is looked for, which cost that tick tens of µs."""
         now_s = self._sim_time_s()
+        injecting = bool(self._faults or self._injected)
         return {
             "sim_time_s": now_s,
             "drive_fault_code": float(self._drive_fault),
             "injections": float(len(self._faults) + len(self._injected)),
             **{
-                f"active_{kind}": 0.0 if self._active(kind, now_s, tick=False) is None else 1.0
-                for kind in INJECTION_KINDS
+                name: 1.0
+                if injecting and self._active(kind, now_s, tick=False) is not None
+                else 0.0
+                for name, kind in _ACTIVE_FIELDS
             },
         }
 

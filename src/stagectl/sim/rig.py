@@ -31,6 +31,9 @@ from stagectl.jit import compile_loop, jitable, machine_code
 from stagectl.sim.sensor import force_ring, sensor_read
 from stagectl.sim.stage import StageParams, StageState, stage_at_rest, stage_step
 
+#: RigReading's fields in a plain tuple (SimRig.advance)
+RigTuple = tuple[float, int, float, float, float, float, float]
+
 
 class RigReading(NamedTuple):
     """What one step of the rig leaves for the backend to read."""
@@ -77,7 +80,7 @@ def _step_and_sense(
     feed_velocity_mm_per_s: float,
     first_period: int,
     periods: int,
-) -> tuple[float, int, float, float, float, float, float]:
+) -> RigTuple:
     h = held[0]
     p, ring = h.params, h.ring
     st = _advance(p, h.state, ring, target_mm, feed_velocity_mm_per_s, first_period, periods)
@@ -157,13 +160,17 @@ class SimRig:
     ) -> RigReading:
         """``periods`` control periods (0: none) with the Z target and the X velocity
         held, then the sensors and the truth: the backend's read in one call."""
-        reading = RigReading._make(
-            self._step_and_sense(
-                self._held, target_mm, feed_velocity_mm_per_s, self.periods + 1, periods
-            )
+        return RigReading._make(self.advance(target_mm, feed_velocity_mm_per_s, periods))
+
+    def advance(self, target_mm: float, feed_velocity_mm_per_s: float, periods: int) -> RigTuple:
+        """:meth:`step_and_sense`'s reading as a plain tuple, RigReading's fields in order:
+        for the control loop's tick, where RigReading._make (a Python call) cost 2-3 µs
+        after the loop's sleep."""
+        raw = self._step_and_sense(
+            self._held, target_mm, feed_velocity_mm_per_s, self.periods + 1, periods
         )
         self.periods += periods
-        return reading
+        return raw
 
     def step(self, target_mm: float, feed_velocity_mm_per_s: float, periods: int = 1) -> None:
         """``periods`` control periods with the Z target and the X velocity held."""

@@ -347,7 +347,7 @@ class CanDriver(Driver):
         return None if self._homing is None else self._homing.problem
 
     # -- per tick -------------------------------------------------------------
-    def _read(self, time_ns: int) -> StageReading:
+    def read(self, time_ns: int) -> StageReading:
         now = time.monotonic_ns()
         if self._heartbeat is not None:
             self._heartbeat.kick()  # the loop ticks: the host is alive
