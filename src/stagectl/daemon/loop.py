@@ -1,8 +1,9 @@
 """The control process: read → update → write on absolute deadlines.
 
 Everything this process does per tick is in :func:`run_loop`: wait for the
-deadline, poll the command pipe without blocking, read the driver, step the
-supervisor, write the driver, and append one row to the shared-memory ring.
+deadline, read the command pipe without blocking (when the parent's count of its
+messages has moved), read the driver, step the supervisor, write the driver, and
+append one row to the shared-memory ring.
 No encoding, no file or socket I/O, no logging on that path.
 
 One shutdown path (:class:`Shutdown`) runs at most once, whatever ended the

@@ -12,8 +12,8 @@ threads) for that long. It is compiled, or loaded from numba's cache, when
 the rig is made, never on the first tick. ``STAGECTL_NO_JIT=1`` keeps it
 interpreted.
 
-The rig keeps its parameters and state in a one-element box (a numba typed
-list) that the compiled step reads and writes in place, and one call both
+The rig keeps its parameters and state in a one-element box (stagectl/boxes.py)
+that the compiled step reads and writes in place, and one call both
 advances the stage and reads its sensors: handing numba the parameters' 61
 fields and the state's 18 on every call, and boxing the new state back,
 cost the control process 10 of its 12 µs per tick here; through the boxes
