@@ -160,3 +160,21 @@ def test_the_loop_runs_interpreted_too() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "IN_CONTACT" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "row",
+    [
+        np.zeros(len(ROW), dtype=np.float32),
+        np.zeros((2, len(ROW))),
+        np.zeros(3),
+        np.zeros(2 * len(ROW))[::2],
+    ],
+    ids=["float32", "2-d", "short", "strided"],
+)
+def test_a_row_the_steady_tick_was_not_compiled_for_is_refused(row: np.ndarray) -> None:
+    """Its machine code writes the row without a type check: the supervisor checks it."""
+    sup = supervisor.Supervisor(parse_config(demo(0.3)))
+    with pytest.raises(TypeError, match="float64 vector"):
+        sup.record_into(row)
+    sup.record_into(np.zeros(len(ROW)))  # the loop's own

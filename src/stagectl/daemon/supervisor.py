@@ -157,7 +157,15 @@ class Supervisor:
 
     def record_into(self, row: np.ndarray) -> None:
         """The loop's row (at least len(STATE_NAMES) long), rewritten every tick: a
-        steady tick writes its recorded fields there in the step's own compiled call."""
+        steady tick writes its recorded fields there in the step's own compiled call.
+        The steady tick's machine code takes the row unchecked (jit.machine_code), so
+        anything but the float64 row it was compiled for is refused here."""
+        ok = row.dtype == np.float64 and row.ndim == 1 and row.flags.c_contiguous
+        if not ok or row.shape[0] < len(STATE_NAMES):
+            raise TypeError(
+                f"the loop's row must be a contiguous float64 vector of at least"
+                f" {len(STATE_NAMES)}, not {row.dtype} {row.shape}"
+            )
         self._row = row
 
     def write_row(self, row: np.ndarray, r: StageReading, command_mm: float) -> None:
