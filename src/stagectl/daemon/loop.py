@@ -212,8 +212,7 @@ def run_loop(
         woke = clock.wait_until(deadline)
         lateness = woke - deadline
         missed = lateness // period_ns  # whole periods lost before we woke
-        if missed or overruns.streak:  # (a call less on a tick on time)
-            overruns.tick(missed)
+        overruns.tick(missed)
         if missed:
             deadline += missed * period_ns  # skip, do not burst to catch up
         posted = shared[posted_slot]

@@ -170,11 +170,9 @@ class Supervisor:
 
     def write_row(self, row: np.ndarray, r: StageReading, command_mm: float) -> None:
         """This tick's recorded fields into ``row`` (its first len(STATE_NAMES)), by
-        `stagectl sim`'s own writer, compiled; nothing to do where this tick's steady
-        step wrote them already. Each value of the type it was compiled for: another
-        type would compile it again, on a tick."""
-        if self.row_written and row is self._row:
-            return
+        `stagectl sim`'s own writer, compiled; the loop asks only where this tick's
+        steady step has not (``row_written``). Each value of the type it was compiled
+        for: another type would compile it again, on a tick."""
         write_boxed_state_row(
             row,
             float(self.run_time_s),

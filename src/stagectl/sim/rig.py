@@ -123,19 +123,16 @@ class SimRig:
         self._held = box(Held(params, stage_at_rest(params, start_mm), self.ring, noise))
         self.period_s = params.period_s  # a stiffness step changes the parameters, not this
         self.periods = 0
-        # Compile (or load) now, on a box of its own (stepping is pure otherwise), of
-        # the very types of every later call: a first call with other types would
-        # compile, or load, a specialisation on the tick. The accessors too, which a
-        # backend uses on its tick (an injected stiffness step sets the parameters):
-        # compiled on their first call, they held the CAN emulator's first SYNC 0.7 s
-        # (the host's PDO timeout) in a fresh checkout.
+        # Compile (or load) now, never on the tick: the step's machine code, called
+        # without numba's dispatch (jit.machine_code), with these types on every call;
+        # and the accessors, which a backend uses on its tick (an injected stiffness step
+        # sets the parameters), on a box of their own: compiled on their first call, they
+        # held the CAN emulator's first SYNC 0.7 s (the host's PDO timeout) in a fresh
+        # checkout.
+        self._step_and_sense = machine_code(step_and_sense, self._held, 0.0, 0.0, 1, 1)
         scratch = box(Held(params, stage_at_rest(params, start_mm), self.ring.copy(), noise))
-        step_and_sense(scratch, start_mm, 0.0, 1, 1)
         with_params(scratch, params_of(scratch))
         state_of(scratch)
-        # the step's machine code, called without numba's dispatch (jit.machine_code):
-        # with these types on every call
-        self._step_and_sense = machine_code(step_and_sense, self._held, 0.0, 0.0, 1, 1)
 
     @property
     def params(self) -> StageParams:
