@@ -12,7 +12,7 @@ import pytest
 from conftest import CONFIGS, config_dict, run_cli, write_toml
 from stagectl.config import parse_config
 from stagectl.headless.run import simulate
-from stagectl.headless.scenarios import run_scenarios, scenarios_of
+from stagectl.headless.scenarios import run_one, run_scenarios, scenarios_of
 from stagectl.recording.reader import read_run
 from stagectl.report.metrics import run_metrics
 from stagectl.study.methods import METHOD_NAMES
@@ -73,6 +73,14 @@ def test_a_scenario_gives_the_numbers_of_its_run(name: str, tmp_path: Path) -> N
             assert out.settling_s[k] == pytest.approx(settling, abs=2e-6)
         assert out.peak_force_n[k] == max(s["max_force_n"] for s in report["stages"])
         assert out.contact_time_s[k] == pytest.approx(report["contact_time_s"], abs=2e-6)
+
+
+def test_a_batch_of_scenarios_compiles_its_kernel_once() -> None:
+    """The warm-up tick and the scenarios call the kernel with the same argument
+    types: numba compiles (or loads) one machine code for both, not two."""
+    cfg = parse_config(GRID["adaptive+ilc"])
+    run_scenarios(scenarios_of([cfg], [cfg]), np.zeros(2, int), np.zeros(2, int))
+    assert len(run_one.signatures) == 1, run_one.signatures
 
 
 def test_the_grid_covers_what_it_says() -> None:

@@ -91,10 +91,15 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from stagectl.daemon.serve import Attach
     from stagectl.daemon.serve import main as serve_main
-    from stagectl.web.server import attach_web
 
-    return serve_main(args.config, attach=attach_web, ports=(args.port, args.api_port))
+    def web() -> Attach:
+        from stagectl.web.server import attach_web
+
+        return attach_web
+
+    return serve_main(args.config, front_end=web, ports=(args.port, args.api_port))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

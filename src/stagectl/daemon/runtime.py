@@ -19,10 +19,9 @@ from types import TracebackType
 
 from stagectl.config.schema import RunConfig
 from stagectl.config.secrets import public_config
-from stagectl.daemon import cpus
+from stagectl.daemon import control_process, cpus
 from stagectl.daemon.bridge import StageBridge
 from stagectl.daemon.events import Fault, Source
-from stagectl.daemon.loop import control_main
 from stagectl.daemon.messages import Failed, Finished, Ready
 from stagectl.daemon.recorder import Recorder
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
@@ -112,8 +111,12 @@ class DaemonRuntime:
         )
         self.process: BaseProcess | _ControlThread
         if clock is None:
-            self.process = ctx.Process(target=control_main, name="stagectl-control", args=args)
+            self.process = ctx.Process(
+                target=control_process.main, name="stagectl-control", args=args
+            )
         else:
+            from stagectl.daemon.loop import control_main
+
             self.process = _ControlThread(
                 target=control_main, name="stagectl-control", args=(*args, clock), daemon=True
             )
@@ -153,9 +156,15 @@ class DaemonRuntime:
         self.say(f"error: {message}; stopping the stage")
         self.bridge.report_fault(Fault.RECORDING)
 
-    def start(self) -> Ready:
-        """Spawn the control process and wait until its loop runs; start recording."""
+    def start(self, while_booting: Callable[[], None] | None = None) -> Ready:
+        """Spawn the control process and wait until its loop runs; start recording.
+
+        ``while_booting`` runs between the spawn and the wait: the control process
+        spends a second importing its modules and loading its compiled tick, in which
+        this process can import its own front end on the other core."""
         self.process.start()
+        if while_booting is not None:
+            while_booting()
         if not self._replies.poll(START_TIMEOUT_S):
             raise RuntimeError("the control process did not start")
         match self._replies.recv():

@@ -78,15 +78,18 @@ def _say(message: str) -> None:
 
 
 Attach = Callable[[DaemonRuntime], Callable[[], None]]
+#: what imports a front end and gives its attach (called while the control process boots)
+FrontEnd = Callable[[], Attach]
 
 
 def serve(
     config_path: str | None,
     say: Callable[[str], None] = _say,
-    attach: Attach | None = None,
+    front_end: FrontEnd | None = None,
     ports: tuple[int | None, int | None] = (None, None),
 ) -> int:
-    """Run the daemon until a signal; ``attach`` adds a front end (the web layer)."""
+    """Run the daemon until a signal; ``front_end`` gives what adds a front end (the
+    web layer), imported while the control process boots rather than before it."""
     source = "command line" if config_path is None else config_path
     if config_path is None:
         cfg = embedded_default()
@@ -123,8 +126,14 @@ def serve(
         say(f"{signal.Signals(signum).name}: retracting and stopping")
         bridge.shutdown(Source.SIGNAL)
 
+    attach: Attach | None = None
+
+    def load_front_end() -> None:
+        nonlocal attach
+        attach = None if front_end is None else front_end()
+
     try:
-        hello = runtime.start()
+        hello = runtime.start(while_booting=load_front_end)
         for line in bridge.startup_lines:
             say(line)
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -252,11 +261,11 @@ def _stuck(bridge: StageBridge) -> str:
 
 def main(
     config_path: str | None,
-    attach: Attach | None = None,
+    front_end: FrontEnd | None = None,
     ports: tuple[int | None, int | None] = (None, None),
 ) -> int:
     try:
-        return serve(config_path, attach=attach, ports=ports)
+        return serve(config_path, front_end=front_end, ports=ports)
     except ResourceBusy as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

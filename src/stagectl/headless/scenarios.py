@@ -85,9 +85,13 @@ def _run_one(
     sched: Schedule,
     noise: np.ndarray,
     row: np.ndarray,
-    ticks: int = -1,
+    ticks: int,
 ) -> None:
-    """One scenario to the schedule's end; its results into ``row`` (RESULT_FIELDS).
+    """One scenario, ``ticks`` ticks of it or (-1) to the schedule's end; its results
+    into ``row`` (RESULT_FIELDS).
+
+    ``ticks`` has no default: a call that left it out would be typed apart from one
+    that gave it (numba's omitted argument), and compiled a second time, some 20 s.
 
     Compiled, and called once per scenario from Python: its NamedTuples come in as
     arguments, so the compiled tick borrows their arrays. (Taken from a numba typed
@@ -209,6 +213,7 @@ def run_scenarios(
                 sched,
                 noise,
                 out[k],
+                -1,
             )
 
     cuts = np.linspace(0, n, max(1, threads) + 1).astype(int).tolist()
