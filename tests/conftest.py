@@ -135,15 +135,32 @@ def _on_the_real_clock(item: pytest.Item) -> bool:
         if getattr(func, "__name__", "") in SIMULATED_TIME:
             continue
         seen.add(func)
+        starts, calls = _read_source(func)
+        if starts:
+            return True
+        todo += calls
+    return False
+
+
+#: a function's _read_source answer, once per collection: a helper shared by many tests
+#: (a fixture, a parametrized test) was read from its file again for each of them, some
+#: 4000 reads of 1000 tests, 1.5 s of every worker's collection
+_SOURCES: dict[object, tuple[bool, list[object]]] = {}
+
+
+def _read_source(func: Any) -> tuple[bool, list[object]]:
+    """Whether ``func``'s source names something on the machine's clock (REAL_CLOCK),
+    and the callables of its module that it calls by name."""
+    if func not in _SOURCES:
         try:
             source = inspect.getsource(func)
         except (OSError, TypeError):
-            continue
-        if REAL_CLOCK.search(source):
-            return True
-        names = getattr(func, "__globals__", {})
-        todo += [names[n] for n in re.findall(r"\b(\w+)\(", source) if callable(names.get(n))]
-    return False
+            _SOURCES[func] = (False, [])
+        else:
+            names = getattr(func, "__globals__", {})
+            calls = [names[n] for n in re.findall(r"\b(\w+)\(", source) if callable(names.get(n))]
+            _SOURCES[func] = (bool(REAL_CLOCK.search(source)), calls)
+    return _SOURCES[func]
 
 
 def _launches_chromium(item: pytest.Item) -> bool:
