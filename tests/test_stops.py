@@ -197,3 +197,30 @@ def test_a_stop_the_drives_do_not_take_exits_1_and_is_recorded(tmp_path: Path) -
     faults = [e["name"] for e in log.events if e["kind"] == "fault"]
     assert faults == ["drive_fault", "stop_failed"]
     assert log.complete
+
+
+@pytest.mark.realtime  # a real control process, spawned as `stagectl serve` spawns it
+def test_a_front_end_that_cannot_load_stops_the_daemon_it_started_and_says_why(
+    tmp_path: Path,
+) -> None:
+    """The web layer is imported while the control process boots. If it cannot be,
+    the daemon still starts recording first, then stops the stage, finishes the
+    recording and exits 1 naming the error, leaving no process behind."""
+    import multiprocessing as mp
+
+    from stagectl.daemon.serve import Attach, serve
+
+    def broken() -> Attach:
+        raise ImportError("no module named 'stagectl.web.server'")
+
+    said: list[str] = []
+    config = write_toml(tmp_path / "serve.toml", live_demo(tmp_path / "runs", 2.0, True))
+    code = serve(str(config), say=said.append, front_end=broken)
+    text = "\n".join(said)
+    assert code == 1, text
+    assert "error: ImportError: no module named 'stagectl.web.server'" in text
+    assert "recorded " in text and said[-1].startswith("stopped"), text
+    assert "check the stage" not in text and "safe state" not in text, text
+    [run] = sorted((tmp_path / "runs").glob("*.mcap"))
+    assert read_run(run).events  # the recording was finished: it reads back
+    assert not mp.active_children()  # the control process is gone
