@@ -15,7 +15,6 @@ import on two cores. Prints the medians and the ready/floor ratio.
 from __future__ import annotations
 
 import argparse
-import re
 import signal
 import subprocess
 import sys
@@ -37,36 +36,21 @@ def _floor() -> float:
 
 
 def _serve(config: Path) -> dict[str, float]:
+    from daemon_process import Daemon
+
     started = time.perf_counter()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "stagectl", "serve", "--config", str(config)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=config.parent,
-    )
-    assert proc.stdout is not None
-    marks: dict[str, float] = {}
-    api = None
-    for line in proc.stdout:
-        now = time.perf_counter() - started
-        if line.startswith("stagectl serve:"):
-            marks["loop_s"] = now
-        found = re.search(r"(http://127\.0\.0\.1:\d+)/api/status", line)
-        if found:
-            api = found.group(1)
-        if "run started" in line:
-            marks["run_s"] = now
-            break
-    assert api is not None and "run_s" in marks, "the daemon did not start"
+    daemon = Daemon(config.parent, "--config", str(config))
+    daemon.wait_for(r"stagectl serve: .* backend at", timeout=60)
+    marks = {"loop_s": time.perf_counter() - started}
+    api = daemon.api_url()
+    daemon.wait_for("run started")
+    marks["run_s"] = time.perf_counter() - started
     with httpx.Client(base_url=api, timeout=10.0) as client:
         while client.get("/api/status").status_code != 200:
             time.sleep(0.01)  # pacing: a condition's poll
     marks["api_s"] = time.perf_counter() - started
     asked = time.perf_counter()
-    proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=30)
-    assert proc.returncode == 0, proc.returncode
+    assert daemon.stop(signal.SIGINT, timeout=30) == 0
     marks["stop_s"] = time.perf_counter() - asked
     return marks
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import compileall
 import contextlib
 import copy
+import functools
 import gc
 import inspect
 import io
@@ -142,25 +143,17 @@ def _on_the_real_clock(item: pytest.Item) -> bool:
     return False
 
 
-#: a function's _read_source answer, once per collection: a helper shared by many tests
-#: (a fixture, a parametrized test) was read from its file again for each of them, some
-#: 4000 reads of 1000 tests, 1.5 s of every worker's collection
-_SOURCES: dict[object, tuple[bool, list[object]]] = {}
-
-
+@functools.cache  # a helper many tests reach (a fixture, a parametrized test) is read once
 def _read_source(func: Any) -> tuple[bool, list[object]]:
     """Whether ``func``'s source names something on the machine's clock (REAL_CLOCK),
     and the callables of its module that it calls by name."""
-    if func not in _SOURCES:
-        try:
-            source = inspect.getsource(func)
-        except (OSError, TypeError):
-            _SOURCES[func] = (False, [])
-        else:
-            names = getattr(func, "__globals__", {})
-            calls = [names[n] for n in re.findall(r"\b(\w+)\(", source) if callable(names.get(n))]
-            _SOURCES[func] = (bool(REAL_CLOCK.search(source)), calls)
-    return _SOURCES[func]
+    try:
+        source = inspect.getsource(func)
+    except (OSError, TypeError):
+        return False, []
+    names = getattr(func, "__globals__", {})
+    calls = [names[n] for n in re.findall(r"\b(\w+)\(", source) if callable(names.get(n))]
+    return bool(REAL_CLOCK.search(source)), calls
 
 
 def _launches_chromium(item: pytest.Item) -> bool:

@@ -161,10 +161,16 @@ class DaemonRuntime:
 
         ``while_booting`` runs between the spawn and the wait: the control process
         spends a second importing its modules and loading its compiled tick, in which
-        this process can import its own front end on the other core."""
+        this process can import its own front end on the other core. What it raises
+        is raised once the control process runs and the recorder with it: a daemon
+        that then stops on it records its stop, as one that failed after its start."""
         self.process.start()
+        booting_failed: Exception | None = None
         if while_booting is not None:
-            while_booting()
+            try:
+                while_booting()
+            except Exception as exc:  # noqa: BLE001 - raised below, once recording
+                booting_failed = exc
         if not self._replies.poll(START_TIMEOUT_S):
             raise RuntimeError("the control process did not start")
         match self._replies.recv():
@@ -174,6 +180,8 @@ class DaemonRuntime:
                 self.bridge.health_fields = hello.health_fields
                 self.bridge.startup_lines = startup_lines(hello)
                 self.recorder.start()
+                if booting_failed is not None:
+                    raise booting_failed
                 return hello
             case Failed(error=error):
                 raise RuntimeError(f"the control process failed to start: {error}")

@@ -127,21 +127,13 @@ def serve(
         bridge.shutdown(Source.SIGNAL)
 
     attach: Attach | None = None
-    front_end_failed: Exception | None = None
 
     def load_front_end() -> None:
-        # kept until the control process has started and the recorder runs: a front
-        # end that cannot load then stops a daemon that records, as after its start
-        nonlocal attach, front_end_failed
-        try:
-            attach = None if front_end is None else front_end()
-        except Exception as exc:  # noqa: BLE001 - raised again below
-            front_end_failed = exc
+        nonlocal attach
+        attach = None if front_end is None else front_end()
 
     try:
         hello = runtime.start(while_booting=load_front_end)
-        if front_end_failed is not None:
-            raise front_end_failed
         for line in bridge.startup_lines:
             say(line)
         for sig in (signal.SIGINT, signal.SIGTERM):
