@@ -15,7 +15,14 @@ from stagectl.daemon.commands import Command
 from stagectl.daemon.events import EventKind, Fault, Op, Source
 from stagectl.daemon.loop import Shutdown, machine_clock, run_loop
 from stagectl.daemon.supervisor import Supervisor
-from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.telemetry import (
+    EVENT_FIELDS,
+    ROW,
+    ROW_FIELDS,
+    Ring,
+    StatusBlock,
+    put_tick_status,
+)
 from stagectl.daemon.timing import MONOTONIC, Overruns, SimulatedClock, make_realtime
 from stagectl.hardware.interface import DriverError, StageReading
 from stagectl.hardware.sim import SimDriver
@@ -252,6 +259,9 @@ class _ReadFailsOnce(SimDriver):
 
     reads = 0
 
+    def plant(self, time_ns: int) -> None:
+        return None  # every tick reads through read(), as a CAN backend's does
+
     def read(self, time_ns: int) -> StageReading:
         self.reads += 1
         if self.reads == 300:
@@ -312,17 +322,17 @@ def test_a_stop_that_went_out_reports_nothing() -> None:
 
 
 def test_a_ticks_status_lands_in_the_fields_it_names() -> None:
-    """put_tick writes by position: its parameters are FIELDS, in their order, and each
+    """put_tick_status writes by position: its parameters are FIELDS, in their order, and each
     value is read back under its own name (a field added to one and not the other, or
     moved, reads another field's value)."""
     import inspect
 
-    params = list(inspect.signature(StatusBlock.put_tick).parameters)[1:]
+    params = list(inspect.signature(put_tick_status).parameters)[1:]
     assert params == list(StatusBlock.FIELDS)
     status = StatusBlock(None, 2, create=True)
     try:
         values = {name: float(i + 1) for i, name in enumerate(params)}
-        status.put_tick(**values)
+        put_tick_status(status.values, **values)
         assert {name: status.field(name) for name in params} == values
     finally:
         status.close()

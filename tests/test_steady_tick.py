@@ -44,25 +44,35 @@ def _both(
     run's first contact) and, ``mostly``, one before it (each next stage), among
     mostly steady ticks."""
     found: Counter[int] = Counter()
-    compile_code = supervisor.compile_steady_tick
+    seen_on: Counter[str] = Counter()  # the steady ticks called, of each kind
 
-    def compiling(*made_for: Any) -> Any:
-        code = compile_code(*made_for)
+    def compiling(compile_code: Any) -> Any:
+        def compiled(*made_for: Any) -> Any:
+            code = compile_code(*made_for)
 
-        def counting(*args: Any) -> Any:
-            t = code(*args)
-            found[steady.SteadyTick._make(t).found] += 1
-            return t
+            def counting(*args: Any) -> Any:
+                t = code(*args)
+                found[steady.SteadyTick._make(t).found] += 1
+                seen_on[compile_code.__name__] += 1
+                return t
 
-        return counting
+            return counting
+
+        return compiled
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(supervisor, "compile_steady_tick", compiling)
+        for kind in ("compile_steady_tick", "compile_plant_tick"):
+            mp.setattr(supervisor, kind, compiling(getattr(supervisor, kind)))
         daemon = drive(copy.deepcopy(data), ticks, at)
         assert found[steady.STEPPED] > 0, found
         if mostly:
             handed_back = found[steady.BEFORE] + found[steady.STEPPED]
             assert found[steady.BEFORE] > 0 and found[steady.STEADY] > 10 * handed_back, found
+        # the sim backend's stage is a compiled plant: its steady ticks read it in their
+        # call, until the config's first fault (the driver reads it from then on)
+        assert seen_on["compile_plant_tick"] > 0, seen_on
+        if not data.get("sim", {}).get("faults"):
+            assert seen_on["compile_steady_tick"] == 0, seen_on
         stepped = found[steady.STEADY] + found[steady.STEPPED]
         mp.setattr(supervisor.Supervisor, "record_into", lambda self, row: None)
         itself = drive(copy.deepcopy(data), ticks, at)

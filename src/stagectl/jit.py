@@ -24,8 +24,9 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 #: Packages whose functions compiled loops may call (their sources key the cache).
 NUMERIC_PACKAGES = ("core", "sim", "headless")
-#: Modules outside them that compile a kernel of their own: the supervisor's steady tick.
-NUMERIC_MODULES = ("daemon/steady.py",)
+#: Modules outside them that compile a kernel of their own (the supervisor's steady
+#: tick), or give one a compiled body (the sim backend's plant)
+NUMERIC_MODULES = ("daemon/steady.py", "hardware/sim_plant.py")
 
 JIT_DISABLED = os.environ.get("STAGECTL_NO_JIT", "") not in ("", "0")
 

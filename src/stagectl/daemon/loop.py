@@ -3,8 +3,13 @@
 Everything this process does per tick is in :func:`run_loop`: wait for the
 deadline, read the command pipe without blocking (when the parent's count of its
 messages has moved), read the driver, step the supervisor, write the driver, and
-append one row to the shared-memory ring.
+append one row to the shared-memory ring and the tick's status.
 No encoding, no file or socket I/O, no logging on that path.
+
+Where the backend's stage is a compiled plant (the simulated stage: Driver.plant)
+and the tick may be steady, the read, the step, the write, the row and the status
+are one compiled call (Supervisor.step_plant): after the loop's sleep, the
+interpreter's part of a tick costs it more than the tick's arithmetic.
 
 One shutdown path (:class:`Shutdown`) runs at most once, whatever ended the
 loop: a finished run after a shutdown command, the parent dying, or an
@@ -41,7 +46,21 @@ from stagectl.daemon.messages import (
     Ready,
 )
 from stagectl.daemon.supervisor import Supervisor, TickOutput
-from stagectl.daemon.telemetry import EVENT_FIELDS, ROW, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.telemetry import (
+    EVENT_FIELDS,
+    FAULT,
+    FORCE_SAMPLE,
+    LATENESS_NS,
+    OVERRUN_STREAK,
+    OVERRUNS,
+    ROW_FIELDS,
+    RUN_ACTIVE,
+    RUN_ID,
+    TIME_NS,
+    Ring,
+    StatusBlock,
+    put_tick_status,
+)
 from stagectl.daemon.timing import (
     MONOTONIC,
     LoopClock,
@@ -59,15 +78,6 @@ from stagectl.logs import route_logs
 PARENT_CHECK_TICKS = 50
 CONTROL_NAME = "stagectl-loop"  # the control process's name (at most 15 characters)
 SWITCH_INTERVAL_S = 0.001
-# The loop's own columns of a row, after the recorded State fields.
-TIME_NS = ROW["time_ns"]
-LATENESS_NS = ROW["lateness_ns"]
-OVERRUNS = ROW["overruns"]
-OVERRUN_STREAK = ROW["overrun_streak"]
-FAULT = ROW["fault"]
-FORCE_SAMPLE = ROW["force_sample"]
-RUN_ID = ROW["run_id"]
-RUN_ACTIVE = ROW["run_active"]
 
 
 class Shutdown:
@@ -194,7 +204,10 @@ def run_loop(
     _health(status, driver)  # the status has the backend's figures before the first tick
     last_fault = sup.fault
     stop_reported = False
-    last_read: StageReading | None = None
+    plant_of = driver.plant  # the backend's compiled plant, while a tick may step it
+    plant = driver.compiled_plant()
+    if plant is not None:  # (the control process has, before Ready)
+        sup.attach_plant(plant, driver.plant_reading, ring, status)
     row = np.zeros(len(ROW_FIELDS))  # the tick's row, written in place each tick
     sup.record_into(row)  # a steady tick writes its recorded fields in its own call
     table_edits = -1  # the operators' edits of the stage table the status has: none yet
@@ -224,71 +237,83 @@ def run_loop(
                 except (EOFError, OSError):
                     sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
                     break
-        judge = True
-        try:
-            reading = last_read = driver.read(deadline)
-        except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
-            sup.raise_fault(Fault.DRIVER_ERROR)
-            _note(notes, deadline, "read", exc)
-            # Nothing was read: the last reading stands in (where the axes were, for
-            # holding them), and is not judged, so one error is one fault.
-            judge = False
-            reading = (
-                StageReading(deadline, nan, -1, nan, nan, 0)
-                if last_read is None
-                else last_read._replace(time_ns=deadline)
+        plant = plant_of(deadline)
+        out: TickOutput | None
+        if plant is not None and not sup.events and sup.may_step_steady():
+            # read, stepped, written and published in one compiled call, where steady
+            out = sup.step_plant(plant, deadline, lateness, overruns, ticks + 1)
+            reading = None if out is None else sup.last_reading()
+        else:
+            judge = True
+            try:
+                reading = driver.read(deadline)
+            except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
+                sup.raise_fault(Fault.DRIVER_ERROR)
+                _note(notes, deadline, "read", exc)
+                # Nothing was read: the last reading stands in (where the axes were, for
+                # holding them), and is not judged, so one error is one fault.
+                judge = False
+                last = sup.last_reading()
+                reading = (
+                    StageReading(deadline, nan, -1, nan, nan, 0)
+                    if last is None
+                    else last._replace(time_ns=deadline)
+                )
+            out = sup.step(reading, overruns.streak, judge)
+        if out is not None:  # a tick the plant's call did not write and publish
+            assert reading is not None
+            try:
+                stop_problem = apply_output(driver, out, deadline)
+            except Exception as exc:  # noqa: BLE001
+                sup.raise_fault(Fault.DRIVER_ERROR)
+                _note(notes, deadline, "write", exc)
+                stop_problem = driver.safe_stop()
+            if out.reactivate:
+                stop_reported = False  # enabled again: a stop that fails now is news again
+            if stop_problem is not None and not stop_reported:
+                stop_reported = True  # the driver says it again each tick it is asked
+                sup.raise_fault(Fault.STOP_FAILED)
+                _note(notes, deadline, "stop", stop_problem)
+            if sup.fault is not last_fault:
+                last_fault = sup.fault
+                if sup.fault is Fault.HOMING_FAILED:
+                    why = driver.homing_problem() or "homing was stopped before it finished"
+                    _note(notes, deadline, "homing", DriverError(why))
+                _health(status, driver)  # the counters at the fault, before the recorder sees it
+            # A tick's events go out before its row (the recorder relies on that order).
+            for e in sup.events:
+                events.push(e)  # an Event is a row of EVENT_FIELDS
+            sup.events.clear()
+            if not sup.row_written:  # a steady tick wrote it in its own call
+                sup.write_row(row, reading, out.command.z_target_mm)
+            row[TIME_NS] = deadline
+            row[LATENESS_NS] = lateness
+            row[OVERRUNS] = overruns.total
+            row[OVERRUN_STREAK] = overruns.streak
+            row[FAULT] = int(sup.fault)
+            row[FORCE_SAMPLE] = reading.force_sample
+            row[RUN_ID] = sup.run_id
+            row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
+            ring.push(row)
+            # (an operator's edit is a command: no tick the plant's call publishes has one)
+            if sup.table_edits != table_edits:  # an operator's edit, or the first tick
+                table_edits = sup.table_edits
+                _put_table(status, sup)
+            # this tick's status
+            put_tick_status(
+                shared,
+                sup.state,
+                sup.fault,
+                sup.stage,
+                1.0 if sup.run_active else 0.0,
+                overruns.total,
+                overruns.longest,
+                1.0 if sup.finished else 0.0,
+                ticks + 1,
+                1.0 if sup.homed else 0.0,
+                deadline,  # last: the bridge's sign that this tick's status is whole
             )
-        out = sup.step(reading, overruns.streak, judge)
-        try:
-            stop_problem = apply_output(driver, out, deadline)
-        except Exception as exc:  # noqa: BLE001
-            sup.raise_fault(Fault.DRIVER_ERROR)
-            _note(notes, deadline, "write", exc)
-            stop_problem = driver.safe_stop()
-        if out.reactivate:
-            stop_reported = False  # enabled again: a stop that fails now is news again
-        if stop_problem is not None and not stop_reported:
-            stop_reported = True  # the driver says it again each tick it is asked
-            sup.raise_fault(Fault.STOP_FAILED)
-            _note(notes, deadline, "stop", stop_problem)
-        if sup.fault is not last_fault:
-            last_fault = sup.fault
-            if sup.fault is Fault.HOMING_FAILED:
-                why = driver.homing_problem() or "homing was stopped before it finished"
-                _note(notes, deadline, "homing", DriverError(why))
-            _health(status, driver)  # the counters at the fault, before the recorder sees it
-        # A tick's events go out before its row (the recorder relies on that order).
-        for e in sup.events:
-            events.push(e)  # an Event is a row of EVENT_FIELDS
-        sup.events.clear()
-        if not sup.row_written:  # a steady tick wrote it in its own call
-            sup.write_row(row, reading, out.command.z_target_mm)
-        row[TIME_NS] = deadline
-        row[LATENESS_NS] = lateness
-        row[OVERRUNS] = overruns.total
-        row[OVERRUN_STREAK] = overruns.streak
-        row[FAULT] = int(sup.fault)
-        row[FORCE_SAMPLE] = reading.force_sample
-        row[RUN_ID] = sup.run_id
-        row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
-        ring.push(row)
         ticks += 1
-        if sup.table_edits != table_edits:  # an operator's edit, or the first tick
-            table_edits = sup.table_edits
-            _put_table(status, sup)
-        # this tick's status, in the loop itself (a call less a tick)
-        status.put_tick(
-            sup.state,
-            sup.fault,
-            sup.stage,
-            1.0 if sup.run_active else 0.0,
-            overruns.total,
-            overruns.longest,
-            1.0 if sup.finished else 0.0,
-            ticks,
-            1.0 if sup.homed else 0.0,
-            deadline,  # last: the bridge's sign that this tick's status is whole
-        )
         if sup.finished or (max_ticks is not None and ticks >= max_ticks):
             return
         if ticks % PARENT_CHECK_TICKS == 0:
@@ -350,6 +375,9 @@ def control_main(
         driver = create_driver(cfg)
         shutdown = Shutdown(driver)
         driver.configure()
+        plant = driver.compiled_plant()
+        if plant is not None:  # its steady tick compiled, or loaded, before any tick
+            sup.attach_plant(plant, driver.plant_reading, ring, status)
         driver.activate()
         behind = driver.falls_behind()  # said before the run, not met as a fault in it
         started = cfg.daemon.autostart and behind is None

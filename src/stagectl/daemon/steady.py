@@ -21,6 +21,11 @@ recorded row in one call. What it finds decides what the supervisor does next:
   made or lost, the estimator frozen, a limit): the supervisor goes on from the
   step's outcome as it would after its own step;
 - ``STEADY``: the tick is done and its row written.
+
+On a backend whose stage is a compiled plant (Driver.plant: the simulated
+stage), :func:`plant_tick` reads the plant first and, where the tick is steady,
+writes it and publishes the tick (the row into the ring, the status), all in the
+same call: a steady tick is then one call from the interpreter.
 """
 
 from __future__ import annotations
@@ -36,6 +41,22 @@ from stagectl.core.controller import controller_step
 from stagectl.core.controller_box import Held
 from stagectl.core.schedule import stage_at, stage_settings
 from stagectl.daemon.events import Fault
+from stagectl.daemon.telemetry import (
+    FAULT,
+    FORCE_SAMPLE,
+    LATENESS_NS,
+    OVERRUN_STREAK,
+    OVERRUNS,
+    ROW_FIELDS,
+    RUN_ACTIVE,
+    RUN_ID,
+    TIME_NS,
+    Ring,
+    StatusBlock,
+    push_row,
+    put_tick_status,
+)
+from stagectl.hardware.interface import Plant, plant_read, plant_write
 from stagectl.jit import compile_loop, jitable_inline, machine_code
 from stagectl.recording.schema import STATE_NAMES
 from stagectl.recording.state_row import write_state_row
@@ -257,4 +278,86 @@ def compile_steady_tick(held: Any, lim: SafetyLimits) -> Callable[..., SteadyTic
         steady_tick,
         held, row, lim, True, 0, 0, -1, 0, 0, 0.0, 0.0, False, 0, 0.0, 0.0, nan, 0.0, 0.0,
         nan, nan, nan, 0,
+    )  # fmt: skip
+
+
+def _plant_tick(
+    plant: Plant,
+    held: Any,
+    row: np.ndarray,
+    lim: SafetyLimits,
+    approach: bool,
+    stage: int,
+    stage_tick: int,
+    last_sample: int,
+    stale_ticks: int,
+    lost_ticks: int,
+    command_mm: float,
+    velocity_mm_per_s: float,
+    in_contact: bool,
+    overrun_streak: int,
+    t_s: float,
+    run_state: float,
+    time_ns: int,
+    lateness_ns: int,
+    overruns: int,
+    overrun_streak_max: int,
+    fault: int,
+    run_id: int,
+    run_active: float,
+    ticks: int,
+    ring_rows: np.ndarray,
+    ring_count: np.ndarray,
+    status: np.ndarray,
+) -> SteadyTickTuple:
+    """:func:`steady_tick` on a backend's compiled plant (Driver.plant): the plant read
+    at ``time_ns`` in the same call; where the tick is steady, the plant written and
+    the tick published (the loop's columns of ``row``, the row into the ring, the
+    tick's status: what the control loop does after a tick, daemon/loop.py), this
+    being its ``ticks``-th. BEFORE and STEPPED leave the plant read, neither written nor
+    published: the tick goes on from the interpreter with that reading
+    (Driver.plant_reading) and writes through the driver, as a tick that read through
+    it."""
+    force_n, force_sample, position_mm, feed_position_mm, force_true_n, stiffness, location = (
+        plant_read(plant, time_ns)
+    )
+    found = steady_tick(
+        held, row, lim, approach, stage, stage_tick, last_sample, stale_ticks, lost_ticks,
+        command_mm, velocity_mm_per_s, in_contact, overrun_streak, t_s, run_state, force_n,
+        position_mm, feed_position_mm, force_true_n, stiffness, location, force_sample,
+    )  # fmt: skip
+    if found[0] != STEADY:
+        return found
+    plant_write(plant, found[5], found[9])  # x_c and the stage's feed
+    row[TIME_NS] = time_ns
+    row[LATENESS_NS] = lateness_ns
+    row[OVERRUNS] = overruns
+    row[OVERRUN_STREAK] = overrun_streak
+    row[FAULT] = fault
+    row[FORCE_SAMPLE] = force_sample
+    row[RUN_ID] = run_id
+    row[RUN_ACTIVE] = run_active
+    push_row(ring_rows, ring_count, row)
+    # steady: controlling, homed, not finished; time_ns last (the bridge's sign)
+    put_tick_status(
+        status, run_state, fault, stage, run_active, overruns, overrun_streak_max, 0.0, ticks,
+        1.0, time_ns,
+    )  # fmt: skip
+    return found
+
+
+plant_tick = compile_loop(_plant_tick)
+
+
+def compile_plant_tick(
+    plant: Plant, held: Any, lim: SafetyLimits, ring: Ring, status: StatusBlock
+) -> Callable[..., SteadyTickTuple]:
+    """:func:`plant_tick`'s machine code for ``plant`` and ``held``'s controller, as
+    :func:`compile_steady_tick`'s: with the argument types of the call on every tick."""
+    row = np.zeros(len(ROW_FIELDS))
+    rows, count = ring.arrays
+    return machine_code(
+        plant_tick,
+        plant, held, row, lim, True, 0, 0, -1, 0, 0, 0.0, 0.0, False, 0, 0.0, 0.0, 0, 0, 0, 0,
+        0, 0, 0.0, 0, rows, count, status.values,
     )  # fmt: skip

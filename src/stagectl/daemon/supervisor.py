@@ -17,6 +17,7 @@ trusted, stops where it is) and the run ends.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -67,12 +68,16 @@ from stagectl.daemon.steady import (
     BEFORE,
     STEADY,
     SafetyLimits,
+    SteadyTickTuple,
     command_fault,
+    compile_plant_tick,
     compile_steady_tick,
     reading_fault,
 )
+from stagectl.daemon.telemetry import Ring, StatusBlock
+from stagectl.daemon.timing import Overruns
 from stagectl.hardware.fault_codes import fault_class
-from stagectl.hardware.interface import Homing, StageCommand, StageReading
+from stagectl.hardware.interface import Homing, Plant, StageCommand, StageReading
 from stagectl.recording.schema import STATE_NAMES
 from stagectl.recording.state_row import write_boxed_state_row
 
@@ -130,7 +135,9 @@ class Supervisor:
         self._stale_ticks = 0
         self._lost_ticks = 0
         self._time_ns = 0
-        self._reading: StageReading | None = None
+        self._read: StageReading | None = None  # the last tick's reading (_reading)
+        # the last tick read the plant in its compiled call: its reading is the plant's
+        self._read_in_plant = False
         self._reactivate = False
         self._ended_now = False  # the run ended in this tick (the driver is told)
         self.homed = True  # the latest reading's word; the first reading sets it
@@ -154,6 +161,54 @@ class Supervisor:
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
         self._steady_tick = compile_steady_tick(self.controller.held, self.safety)  # not on a tick
+        # the steady tick on a backend's plant (attach_plant), and that plant's reading
+        self._plant_tick: Callable[..., SteadyTickTuple] | None = None
+        self._plant: Plant | None = None
+        self._plant_reading: Callable[[], StageReading] | None = None
+        self._published_to: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def attach_plant(
+        self,
+        plant: Plant,
+        reading_of: Callable[[], StageReading],
+        ring: Ring,
+        status: StatusBlock,
+    ) -> None:
+        """Step steady ticks on the backend's compiled ``plant`` (Driver.compiled_plant),
+        and publish them into the loop's ``ring`` and ``status``, in one compiled call
+        (step_plant): compiled, or loaded from the cache, now. ``reading_of``: the
+        plant's last reading (Driver.plant_reading), for a tick that goes on from the
+        interpreter and for whatever reads the last reading later."""
+        if plant is self._plant:
+            return
+        self._plant_tick = compile_plant_tick(
+            plant, self.controller.held, self.safety, ring, status
+        )
+        self._plant, self._plant_reading = plant, reading_of
+        self._published_to = (*ring.arrays, status.values)
+
+    @property
+    def has_plant(self) -> bool:
+        return self._plant is not None
+
+    def last_reading(self) -> StageReading | None:
+        """The last tick's reading (None before the first)."""
+        return self._reading
+
+    @property
+    def last_force_sample(self) -> int:
+        """The force sample number of the last judged reading (the sensor watchdog's)."""
+        return self._last_sample
+
+    @property
+    def _reading(self) -> StageReading | None:
+        """The last tick's reading (made from the plant's, where the tick read it in its
+        compiled call, when something asks)."""
+        if self._read_in_plant:
+            assert self._plant_reading is not None
+            self._read_in_plant = False
+            self._read = self._plant_reading()
+        return self._read
 
     def record_into(self, row: np.ndarray) -> None:
         """The loop's row (at least len(STATE_NAMES) long), rewritten every tick: a
@@ -509,41 +564,94 @@ class Supervisor:
         return Fault(command_fault(self.safety, new_mm, self._command_mm, self._velocity))
 
     # -- the tick ----------------------------------------------------------
-    def step(self, r: StageReading, overrun_streak: int = 0, judge: bool = True) -> TickOutput:
-        """One tick on reading ``r``. ``judge=False``: the backend failed to read and
-        ``r`` stands in for the reading (the last one, at this tick's time); the loop has
-        raised driver_error for it, so it is not judged again as a sensor's failure."""
-        self._time_ns = r.time_ns
-        self._reading = r
-        self.homed = r.homing == Homing.HOMED
-        self._ended_now = False
-        self.row_written = False
-        # may this tick be a steady one (daemon/steady.py)? Controlling, unpaused, homed,
-        # nothing pending, no shutdown, no Reset and nothing stopped in place. (Here, not
-        # in a method: each call on the tick costs µs after the loop's sleep.)
+    def may_step_steady(self) -> bool:
+        """May this tick be a steady one (daemon/steady.py), whatever it reads?
+        Controlling, nothing pending, no shutdown, no Reset and nothing stopped in place,
+        no move under way. (The reading must show the axes homed and no drive fault.)"""
         st = self.state
-        out = (
-            self._steady(r, overrun_streak)
-            if judge
-            and (st is RunState.IN_CONTACT or st is RunState.APPROACH)
+        return (
+            (st is RunState.IN_CONTACT or st is RunState.APPROACH)
             and self._row is not None
-            and self.homed
-            and not r.drive_fault
             and not self.pending
             and not self._shutdown
             and not self._reactivate
             and not self._stop_in_place
             and self.move is None
             and self._hold_mm is not None
-            else None
         )
+
+    def step(self, r: StageReading, overrun_streak: int = 0, judge: bool = True) -> TickOutput:
+        """One tick on reading ``r``. ``judge=False``: the backend failed to read and
+        ``r`` stands in for the reading (the last one, at this tick's time); the loop has
+        raised driver_error for it, so it is not judged again as a sensor's failure."""
+        self._begin_tick(r)
+        steady = judge and self.homed and not r.drive_fault and self.may_step_steady()
+        out = self._steady(r, overrun_streak) if steady else None
         if out is None:
             out = self._step(r, overrun_streak, judge)
+        return self._end_tick(out, r.time_ns)
+
+    def step_plant(
+        self, plant: Plant, time_ns: int, lateness_ns: int, overruns: Overruns, ticks: int
+    ) -> TickOutput | None:
+        """One tick that reads the backend's compiled plant (attach_plant; the driver
+        gives it, Driver.plant, only while its read is the physics alone: homed, no
+        drive fault) in the steady tick's own call, for a tick :meth:`may_step_steady`
+        allows and that has no event. None: the tick was steady, and that call wrote
+        the plant and published the tick as the ``ticks``-th (its row in the ring, its
+        status): the tick is done. Otherwise the tick goes on as :meth:`step` on that
+        reading, and the loop writes and publishes it."""
+        assert self._plant_tick is not None and self._published_to is not None
+        s = self.state
+        t_s = (time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
+        rows, count, status = self._published_to
+        streak = overruns.streak
+        (
+            found, stage_tick, last_sample, stale_ticks, lost_ticks, x_c, in_contact,
+            touched, frozen, _feed, velocity,
+        ) = self._plant_tick(
+            plant, self.controller.held, self._row, self.safety, s is RunState.APPROACH,
+            self.stage, self.stage_tick, self._last_sample, self._stale_ticks,
+            self._lost_ticks, self._command_mm, self._velocity, self.in_contact,
+            streak, t_s, s, time_ns, lateness_ns, overruns.total, overruns.longest,
+            self.fault, self.run_id, 1.0 if self.run_active else 0.0, ticks, rows, count,
+            status,
+        )  # fmt: skip
+        if found != STEADY:
+            assert self._plant_reading is not None
+            r = self._plant_reading()  # read in the call; the rest of the tick is ours
+            self._begin_tick(r)
+            if found == BEFORE:
+                out = self._step(r, streak, True)
+            else:
+                out = self._stepped(
+                    r, s, last_sample, stale_ticks, x_c, in_contact, touched, frozen
+                )
+            return self._end_tick(out, time_ns)
+        # the step's prelude and end, as _begin_tick's and _end_tick's for a reading that
+        # is homed and healthy, in a tick that ends no run
+        self._time_ns = time_ns
+        self._read_in_plant = True  # made from the plant's when asked (_reading)
+        self.homed = True
+        self._ended_now = False
+        self._steadied(stage_tick, last_sample, stale_ticks, lost_ticks, x_c, touched, velocity)
+        self._home_request = False
+        self.run_time_s = t_s
+        return None
+
+    def _begin_tick(self, r: StageReading) -> None:
+        self._time_ns = r.time_ns
+        self._read, self._read_in_plant = r, False
+        self.homed = r.homing == Homing.HOMED
+        self._ended_now = False
+        self.row_written = False
+
+    def _end_tick(self, out: TickOutput, time_ns: int) -> TickOutput:
         if self._ended_now:
             out = out._replace(run_ended=True)  # once a run, not on every tick
         self._home_request = False  # sent with this tick's output, or dropped with its state
         # one clock for states and events: the time since Start, ARMED and pauses included
-        self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
+        self.run_time_s = (time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
         return out
 
     def _steady(self, r: StageReading, overrun_streak: int) -> TickOutput | None:
@@ -568,20 +676,49 @@ class Supervisor:
         )  # fmt: skip
         if found == BEFORE:
             return None
-        self._last_sample, self._stale_ticks = last_sample, stale_ticks  # it was judged
         if found != STEADY:  # stepped, and what came of it is for the supervisor to handle
-            outcome = StepOutcome(x_c, in_contact, touched, frozen)
-            target, feed = self._after_step(r, self.stage, outcome, False)
-            return self._finish(r, s, target, feed, False)
+            return self._stepped(r, s, last_sample, stale_ticks, x_c, in_contact, touched, frozen)
+        self._steadied(stage_tick, last_sample, stale_ticks, lost_ticks, x_c, touched, velocity)
+        # the records made by tuple.__new__, without their Python __new__ (a call each)
+        command = tuple.__new__(StageCommand, (x_c, feed))
+        return tuple.__new__(TickOutput, (command, False, False, False, False))
+
+    def _stepped(
+        self,
+        r: StageReading,
+        s: RunState,
+        last_sample: int,
+        stale_ticks: int,
+        x_c: float,
+        in_contact: bool,
+        touched: bool,
+        frozen: bool,
+    ) -> TickOutput:
+        """A steady tick's call stepped the controller, and what came of it is not steady
+        (STEPPED): the supervisor goes on from the step's outcome."""
+        self._last_sample, self._stale_ticks = last_sample, stale_ticks  # it was judged
+        outcome = StepOutcome(x_c, in_contact, touched, frozen)
+        target, feed = self._after_step(r, self.stage, outcome, False)
+        return self._finish(r, s, target, feed, False)
+
+    def _steadied(
+        self,
+        stage_tick: int,
+        last_sample: int,
+        stale_ticks: int,
+        lost_ticks: int,
+        x_c: float,
+        touched: bool,
+        velocity: float,
+    ) -> None:
+        """A steady tick's call did the tick (STEADY): its counters kept, its row written."""
+        self._last_sample, self._stale_ticks = last_sample, stale_ticks  # it was judged
         self.stage_tick, self._lost_ticks = stage_tick, lost_ticks
         self._touched = touched
         self._controller_mm = x_c
         self._velocity, self._command_mm = velocity, x_c
         self._hold_mm = x_c
         self.row_written = True  # in self._row, by the same call
-        # the records made by tuple.__new__, without their Python __new__ (a call each)
-        command = tuple.__new__(StageCommand, (x_c, feed))
-        return tuple.__new__(TickOutput, (command, False, False, False, False))
 
     def _step(self, r: StageReading, overrun_streak: int, judge: bool) -> TickOutput:
         if self._hold_mm is None:

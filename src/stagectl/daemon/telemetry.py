@@ -19,6 +19,7 @@ import numpy as np
 
 from stagectl.daemon.events import Event
 from stagectl.hardware.interface import MAX_HEALTH_FIELDS
+from stagectl.jit import jitable_inline
 from stagectl.recording.schema import STATE_NAMES
 
 #: Columns of a state row: the recorded State fields, then the loop's own.
@@ -34,6 +35,57 @@ LOOP_FIELDS = (
 )
 ROW_FIELDS = STATE_NAMES + LOOP_FIELDS
 ROW = {name: i for i, name in enumerate(ROW_FIELDS)}
+
+
+#: the loop's columns of a row, by number (compiled code reads these)
+TIME_NS = ROW["time_ns"]
+LATENESS_NS = ROW["lateness_ns"]
+OVERRUNS = ROW["overruns"]
+OVERRUN_STREAK = ROW["overrun_streak"]
+FAULT = ROW["fault"]
+FORCE_SAMPLE = ROW["force_sample"]
+RUN_ID = ROW["run_id"]
+RUN_ACTIVE = ROW["run_active"]
+
+
+@jitable_inline
+def push_row(rows: np.ndarray, count: np.ndarray, row: np.ndarray | Sequence[float]) -> None:
+    """A ring's push (its rows and its count): the row, then the count, so that a
+    reader that sees the count sees the row whole. Interpreted and compiled alike."""
+    n = count[0]
+    slot = rows[n % rows.shape[0]]
+    slot[:] = row
+    count[0] = n + 1
+
+
+@jitable_inline
+def put_tick_status(
+    v: np.ndarray,
+    run_state: float,
+    fault: float,
+    stage: float,
+    run_active: float,
+    overruns: float,
+    overrun_streak_max: float,
+    finished: float,
+    ticks: float,
+    homed: float,
+    tick_ns: float,
+) -> None:
+    """The loop's fields of one tick into a StatusBlock's ``values``, ``tick_ns`` last
+    (the bridge's sign that the rest is this tick's), interpreted and compiled alike.
+    By position, FIELDS' order (every field is the loop's): a write by name
+    (StatusBlock.put) costs the tick 1 µs."""
+    v[0] = run_state
+    v[1] = fault
+    v[2] = stage
+    v[3] = run_active
+    v[4] = overruns
+    v[5] = overrun_streak_max
+    v[6] = finished
+    v[7] = ticks
+    v[8] = homed
+    v[9] = tick_ns
 
 
 #: Columns of an event row: the supervisor's Event record, field for field.
@@ -71,9 +123,12 @@ class Ring:
         return int(self._count[0])
 
     def push(self, row: tuple[float, ...] | list[float] | np.ndarray) -> None:
-        n = int(self._count[0])
-        self._rows[n % self.capacity] = row
-        self._count[0] = n + 1
+        push_row(self._rows, self._count, row)
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rows and the count, for a compiled producer (push_row)."""
+        return self._rows, self._count
 
     def read(self, since: int) -> Block:
         """Rows with sequence numbers ≥ ``since`` that are still in the ring."""
@@ -146,34 +201,6 @@ class StatusBlock:
 
     def field(self, name: str) -> float:
         return float(self.values[self.FIELDS.index(name)])
-
-    def put_tick(
-        self,
-        run_state: float,
-        fault: float,
-        stage: float,
-        run_active: float,
-        overruns: float,
-        overrun_streak_max: float,
-        finished: float,
-        ticks: float,
-        homed: float,
-        tick_ns: float,
-    ) -> None:
-        """The loop's fields of one tick, ``tick_ns`` last (the bridge's sign that the
-        rest is this tick's). By position, FIELDS' order (every field is the loop's): a
-        write by name (:meth:`put`) costs the tick 1 µs."""
-        v = self.values
-        v[0] = run_state
-        v[1] = fault
-        v[2] = stage
-        v[3] = run_active
-        v[4] = overruns
-        v[5] = overrun_streak_max
-        v[6] = finished
-        v[7] = ticks
-        v[8] = homed
-        v[9] = tick_ns
 
     def put(self, **values: float) -> None:
         """Set fields by name (a misspelt name is an error, not a silent slot)."""

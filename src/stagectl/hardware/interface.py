@@ -63,6 +63,25 @@ class StageCommand(NamedTuple):
 
 MAX_HEALTH_FIELDS = 16
 
+#: A backend's stage as its compiled code holds it (Driver.plant): opaque to control.
+Plant = object
+#: What plant_read gives: force_n, force_sample, position_mm, feed_position_mm,
+#: force_true_n, stiffness_true_n_per_mm, location_true_mm (StageReading's, in order)
+PlantTuple = tuple[float, int, float, float, float, float, float]
+
+
+def plant_read(plant: Plant, time_ns: int) -> PlantTuple:
+    """Compiled code's :meth:`Driver.read` of a plant (Driver.plant): the stage at
+    ``time_ns``, its drive healthy and its axes homed. The backend that gives the plant
+    gives this function's compiled body, for its plant's type (a numba overload):
+    control code calls it without importing the backend. Not callable interpreted."""
+    raise NotImplementedError("plant_read is compiled code's: see Driver.plant")
+
+
+def plant_write(plant: Plant, z_target_mm: float, feed_velocity_mm_per_s: float) -> None:
+    """Compiled code's :meth:`Driver.write` of a plant (Driver.plant)."""
+    raise NotImplementedError("plant_write is compiled code's: see Driver.plant")
+
 
 class Driver(ABC):
     """Base class of every backend."""
@@ -178,6 +197,26 @@ class Driver(ABC):
 
     def _end_run(self) -> None:  # noqa: B027 - optional hook: nothing injected to end
         pass
+
+    def compiled_plant(self) -> Plant | None:
+        """The stage as a compiled plant (see :meth:`plant`), to compile a tick against,
+        whether or not a tick may step it now; None: the backend has none. After
+        :meth:`configure`."""
+        return None
+
+    def plant(self, time_ns: int) -> Plant | None:
+        """The stage as a compiled plant, if a tick at ``time_ns`` may read and write it
+        through :func:`plant_read` and :func:`plant_write` from compiled code, instead
+        of :meth:`read` and :meth:`write`; None if not. Only a stage that lives in this
+        process has one (the simulated stage: hardware/sim_plant.py), and only while
+        its read and write are nothing but the physics: no injection acting, no
+        homing, no drive fault, active and not stopped. Asked on every tick."""
+        return None
+
+    def plant_reading(self) -> StageReading:
+        """The reading the plant's last :func:`plant_read` gave, as :meth:`read` gives
+        it (for a tick that reads it from the interpreter after all)."""
+        raise DriverError(f"backend {self.backend!r} has no compiled plant")
 
     def inject(self, kind: str, **params: float) -> None:
         """Fault injection, where a backend supports it (the simulator does)."""

@@ -26,21 +26,51 @@ import numpy as np
 
 from stagectl.config.build import sensor_noise, stage_params
 from stagectl.config.schema import INJECTION_KINDS, FaultInjection, RunConfig
+from stagectl.hardware import sim_plant as sp
 from stagectl.hardware.fault_codes import EMCY_POSITION_FEEDBACK
 from stagectl.hardware.interface import (
     Driver,
     DriverError,
     Homing,
+    Lifecycle,
     StageCommand,
     StageReading,
 )
+from stagectl.jit import HAVE_NUMBA, JIT_DISABLED
 from stagectl.sim.homing import HomingRun
 from stagectl.sim.rig import SimRig
 from stagectl.sim.stage import StageParams
 
+#: the plant is stepped by compiled code only: interpreted, the driver reads and writes
+_COMPILED = HAVE_NUMBA and not JIT_DISABLED
 DRIVE_FAULT_INJECTED = EMCY_POSITION_FEEDBACK  # as a drive would report its encoder
 #: the health field of each injection kind: whether one of that kind acts now
 _ACTIVE_FIELDS = tuple((f"active_{kind}", kind) for kind in INJECTION_KINDS)
+
+
+class _Slot:
+    """A SimDriver attribute kept in its plant's arrays (hardware/sim_plant.py), which
+    the daemon's compiled tick reads and writes as well: a float of ``values``."""
+
+    array = "_values"
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+    def __get__(self, driver: SimDriver, owner: type | None = None) -> float:
+        return float(getattr(driver, self.array)[self.index])
+
+    def __set__(self, driver: SimDriver, value: float) -> None:
+        getattr(driver, self.array)[self.index] = value
+
+
+class _CountSlot(_Slot):
+    """An integer of the plant's ``counts``."""
+
+    array = "_counts"
+
+    def __get__(self, driver: SimDriver, owner: type | None = None) -> int:
+        return int(getattr(driver, self.array)[self.index])
 
 
 def _with_stiffness_steps(p: StageParams, faults: list[FaultInjection]) -> StageParams:
@@ -70,35 +100,43 @@ def _with_stiffness_steps(p: StageParams, faults: list[FaultInjection]) -> Stage
 class SimDriver(Driver):
     backend = "sim"
 
+    # What a read and a write change, in the plant's arrays (both paths use them).
+    _target_mm = _Slot(sp.TARGET_MM)
+    _feed_mm_per_s = _Slot(sp.FEED_MM_PER_S)
+    _zero_z_mm = _Slot(sp.ZERO_Z_MM)  # what each axis reads minus where it is: 0 once homed
+    _zero_x_mm = _Slot(sp.ZERO_X_MM)  # (or with absolute encoders)
+    _now_s = _Slot(sp.NOW_S)  # the stage's time at the last read
+    _last_force = _Slot(sp.FORCE_N)
+    _last_sample = _CountSlot(sp.FORCE_SAMPLE)
+    _last_ns = _CountSlot(sp.LAST_NS)
+
     def __init__(self, cfg: RunConfig) -> None:
         super().__init__()
         self._cfg = cfg
+        self._values, self._counts = sp.plant_arrays()
+        self._plant: sp.SimPlant | None = None  # once the rig is made
         # The config's faults fire once, at at_s of the stage's clock (from the first
         # read: the first run's time when it starts at once, as in `stagectl sim`);
         # those injected while it runs (the dashboard's, the API's) last for their run.
         self._faults: list[FaultInjection] = list(cfg.sim.faults)
+        # when the first of them acts on a read (a stiffness step acts in the physics)
+        self._first_fault_s = min(
+            (f.at_s for f in self._faults if f.kind != "stiffness_step"), default=math.inf
+        )
         self._injected: list[FaultInjection] = []
         self._stalled: set[int] = set()  # the loop stalls that have blocked, by id
         self._acted: set[int] = set()  # the injections a tick has seen act, by id
         self._t0_ns: int | None = None
-        self._last_ns = 0
-        self._now_s = 0.0  # the stage's time at the last read
-        self._tick = 0
         self._target_mm = cfg.run.start_position_mm
-        self._feed_mm_per_s = 0.0
         self._drive_fault = 0
-        self._last_force = 0.0
-        self._last_sample = -1
         self._z_stalled = False
-        # What each axis reads minus where it is: 0 once homed (or with absolute encoders).
-        self._zero_mm = [0.0, 0.0]
         self._homing = Homing.HOMED
         self._homing_runs: list[HomingRun] = []
         self._homing_problem: str | None = None
         if cfg.sim.zero_unknown:
             rng = np.random.default_rng([cfg.run.seed, 0x40E])  # a zero of its own, repeatable
             reach = cfg.sim.zero_offset_max_mm
-            self._zero_mm = [float(v) for v in rng.uniform(-reach, reach, 2)]
+            self._zero_z_mm, self._zero_x_mm = (float(v) for v in rng.uniform(-reach, reach, 2))
             self._homing = Homing.UNHOMED
 
     # -- lifecycle -------------------------------------------------------
@@ -108,6 +146,7 @@ class SimDriver(Driver):
         self._configured_params = params  # what an injected stiffness step returns to
         self._rig = SimRig(params, cfg.run.start_position_mm, sensor_noise(cfg))
         self._period_ns = round(1e9 / cfg.run.rate_hz)
+        self._plant = sp.make_plant(self._rig, self._period_ns, self._values, self._counts)
 
     def _activate(self) -> None:
         # The clock runs on from the first read: a Reset enables the drives again, it does
@@ -155,13 +194,13 @@ class SimDriver(Driver):
             self._target_mm = z_run.step(dt, float(st.z.position_mm))
             if not z_run.done:
                 return
-        self._zero_mm[0] = 0.0  # at the switch (or on it from the start): Z reads the truth
+        self._zero_z_mm = 0.0  # at the switch (or on it from the start): Z reads the truth
         self._target_mm = z_run.target
         before = x_run.target
         x_run.step(dt, float(st.feed_mm))
         self._feed_mm_per_s = 0.0 if x_run.done else (x_run.target - before) / dt
         if x_run.done:
-            self._zero_mm[1] = 0.0
+            self._zero_x_mm = 0.0
             self._homing_runs = []
             self._homing = Homing.HOMED
 
@@ -182,7 +221,7 @@ class SimDriver(Driver):
     def read(self, time_ns: int) -> StageReading:
         # in one function: each call on the tick costs µs after the loop's sleep
         if self._t0_ns is None:  # the first read starts the stage's clock
-            self._t0_ns = self._last_ns = time_ns
+            self._t0_ns = self._last_ns = self._counts[sp.T0_NS] = time_ns
         now_s = self._now_s = (time_ns - self._t0_ns) / 1e9
         injecting = bool(self._faults or self._injected)  # the common case: nothing is
         if injecting:
@@ -206,14 +245,51 @@ class SimDriver(Driver):
                 time_ns,
                 force,
                 sample,
-                z_mm + self._zero_mm[0],
-                x_mm + self._zero_mm[1],
+                z_mm + self._zero_z_mm,
+                x_mm + self._zero_x_mm,
                 self._drive_fault,
                 contact_n,
                 stiffness_n_per_mm,
                 location_mm,
                 self._homing,
             ),
+        )
+
+    def compiled_plant(self) -> sp.SimPlant | None:
+        return self._plant if _COMPILED else None
+
+    def plant(self, time_ns: int) -> sp.SimPlant | None:
+        # Its read and write are the physics alone: the stage's clock started, before
+        # the config's first fault (a stiffness step is the physics'), nothing injected
+        # in this run, no homing, no drive fault, no stalled axis, active and not
+        # stopped (write's own condition).
+        plain = (
+            _COMPILED
+            and self._t0_ns is not None
+            and (time_ns - self._t0_ns) / 1e9 < self._first_fault_s
+            and not self._injected
+            and not self._homing_runs
+            and not self._drive_fault
+            and not self._z_stalled
+            and self._homing is Homing.HOMED
+            and self._lifecycle is Lifecycle.ACTIVE
+            and not self._stopped
+        )
+        return self._plant if plain else None
+
+    def plant_reading(self) -> StageReading:
+        v, c = self._values, self._counts
+        return StageReading(
+            int(c[sp.TIME_NS]),
+            float(v[sp.FORCE_N]),
+            int(c[sp.FORCE_SAMPLE]),
+            float(v[sp.POSITION_MM]),
+            float(v[sp.FEED_POSITION_MM]),
+            self._drive_fault,
+            float(v[sp.FORCE_TRUE_N]),
+            float(v[sp.STIFFNESS_N_PER_MM]),
+            float(v[sp.LOCATION_MM]),
+            self._homing,
         )
 
     def _before_step(self, now_s: float) -> None:
@@ -245,7 +321,7 @@ class SimDriver(Driver):
         if self._drive_fault or self._homing_runs:
             return  # a faulted drive holds; a homing one runs its own search
         if not self._z_stalled:
-            self._target_mm = float(command.z_target_mm) - self._zero_mm[0]
+            self._target_mm = float(command.z_target_mm) - self._zero_z_mm
         self._feed_mm_per_s = float(command.feed_velocity_mm_per_s)
 
     # -- status and injection ---------------------------------------------

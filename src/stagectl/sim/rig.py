@@ -122,7 +122,9 @@ class SimRig:
         self.noise = noise
         self._held = box(Held(params, stage_at_rest(params, start_mm), self.ring, noise))
         self.period_s = params.period_s  # a stiffness step changes the parameters, not this
-        self.periods = 0
+        # the periods advanced, in an array: a compiled caller advances the rig too
+        # (the sim backend's steady tick, hardware/sim_plant.py) and counts them here
+        self.period_count = np.zeros(1, dtype=np.int64)
         # Compile (or load) now, never on the tick: the step's machine code, called
         # without numba's dispatch (jit.machine_code), with these types on every call;
         # and the accessors, which a backend uses on its tick (an injected stiffness step
@@ -133,6 +135,16 @@ class SimRig:
         scratch = box(Held(params, stage_at_rest(params, start_mm), self.ring.copy(), noise))
         with_params(scratch, params_of(scratch))
         state_of(scratch)
+
+    @property
+    def periods(self) -> int:
+        """The control periods advanced since the rig was made."""
+        return int(self.period_count[0])
+
+    @property
+    def held(self) -> object:
+        """The rig's box, for a compiled caller that steps it (hardware/sim_plant.py)."""
+        return self._held
 
     @property
     def params(self) -> StageParams:
@@ -163,10 +175,11 @@ class SimRig:
         """:meth:`step_and_sense`'s reading as a plain tuple, RigReading's fields in order:
         for the control loop's tick, where RigReading._make (a Python call) cost 2-3 µs
         after the loop's sleep."""
+        count = self.period_count
         raw = self._step_and_sense(
-            self._held, target_mm, feed_velocity_mm_per_s, self.periods + 1, periods
+            self._held, target_mm, feed_velocity_mm_per_s, int(count[0]) + 1, periods
         )
-        self.periods += periods
+        count[0] += periods
         return raw
 
     def step(self, target_mm: float, feed_velocity_mm_per_s: float, periods: int = 1) -> None:
