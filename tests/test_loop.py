@@ -269,6 +269,36 @@ class _ReadFailsOnce(SimDriver):
         return super().read(time_ns)
 
 
+def test_after_ticks_on_the_plant_the_last_reading_is_the_last_ticks(rings) -> None:  # type: ignore[no-untyped-def]
+    """Steady ticks read the sim's stage in their compiled call and leave no reading in
+    Python: what asks for the last one afterwards (a refusal's reason, the exit's safety
+    check) gets the last tick's, as its row recorded it, and the driver goes on from
+    there when a tick reads through it again."""
+    calls: list[int] = []
+    stepped = Supervisor.step_plant
+
+    def counted(self, *args):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return stepped(self, *args)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Supervisor, "step_plant", counted)
+        sup, driver, rows, _ = _loop(demo(0.5), 700, rings, SimulatedClock())
+    assert len(calls) > 500 and sup.row_written  # the last tick was steady, on the plant
+    last = sup.last_reading()
+    assert last is not None
+    row = rows[-1]
+    assert last.time_ns == row[ROW["time_ns"]]
+    assert last.force_n == row[ROW["force_n"]] and last.force_sample == row[ROW["force_sample"]]
+    assert last.position_mm == row[ROW["position_mm"]]
+    assert last.feed_position_mm == row[ROW["feed_position_mm"]]
+    assert last.force_true_n == row[ROW["force_true_n"]]
+    # the driver's own read continues the same stage: one period on, the same physics
+    again = driver.read(int(row[ROW["time_ns"]]) + 1_000_000)
+    assert again.force_sample == last.force_sample + 1
+    assert abs(again.position_mm - last.position_mm) < 1e-3
+
+
 def test_one_driver_error_is_one_fault(rings) -> None:  # type: ignore[no-untyped-def]
     """A read that raised is a driver_error, and nothing else: the loop's stand-in for
     the reading it did not get claims no drive fault and no sensor failure."""

@@ -187,18 +187,9 @@ class Supervisor:
         self._plant, self._plant_reading = plant, reading_of
         self._published_to = (*ring.arrays, status.values)
 
-    @property
-    def has_plant(self) -> bool:
-        return self._plant is not None
-
     def last_reading(self) -> StageReading | None:
         """The last tick's reading (None before the first)."""
         return self._reading
-
-    @property
-    def last_force_sample(self) -> int:
-        """The force sample number of the last judged reading (the sensor watchdog's)."""
-        return self._last_sample
 
     @property
     def _reading(self) -> StageReading | None:
