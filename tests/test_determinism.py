@@ -53,6 +53,9 @@ def test_the_kernel_cache_is_keyed_on_every_source_a_kernel_reads(tmp_path: Path
     # the supervisor's steady tick, outside the numeric packages, and the fault numbers
     # it freezes in
     assert {"daemon/steady.py", "daemon/events.py"} <= read
+    # the sim backend's plant, whose body the plant tick compiles in, and the row's and
+    # the status's layout it publishes by
+    assert {"hardware/sim_plant.py", "hardware/interface.py", "daemon/telemetry.py"} <= read
     assert not any(name.startswith("web/") for name in read)
     assert jit._cache_dir(copy) == jit._cache_dir(root)  # the same sources, the same cache
     metrics = copy / "report" / "metrics.py"

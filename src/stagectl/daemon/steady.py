@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from stagectl.boxes import box
 from stagectl.config.schema import RunConfig
 from stagectl.core.controller import controller_step
 from stagectl.core.controller_box import Held
@@ -47,7 +48,6 @@ from stagectl.daemon.telemetry import (
     LATENESS_NS,
     OVERRUN_STREAK,
     OVERRUNS,
-    ROW_FIELDS,
     RUN_ACTIVE,
     RUN_ID,
     TIME_NS,
@@ -281,11 +281,22 @@ def compile_steady_tick(held: Any, lim: SafetyLimits) -> Callable[..., SteadyTic
     )  # fmt: skip
 
 
+class PlantTickContext(NamedTuple):
+    """What :func:`plant_tick` works on that stays put from tick to tick, in one box
+    (stagectl/boxes.py): handed over field by field, its arrays and NamedTuples cost
+    the call more than the tick's own numbers."""
+
+    plant: Plant  # the backend's (Driver.compiled_plant)
+    held: Any  # the controller's box
+    row: np.ndarray  # the loop's row (ROW_FIELDS)
+    lim: SafetyLimits
+    ring_rows: np.ndarray  # the state ring's (Ring.arrays)
+    ring_count: np.ndarray
+    status: np.ndarray  # the status block's values
+
+
 def _plant_tick(
-    plant: Plant,
-    held: Any,
-    row: np.ndarray,
-    lim: SafetyLimits,
+    context: Any,
     approach: bool,
     stage: int,
     stage_tick: int,
@@ -306,25 +317,25 @@ def _plant_tick(
     run_id: int,
     run_active: float,
     ticks: int,
-    ring_rows: np.ndarray,
-    ring_count: np.ndarray,
-    status: np.ndarray,
 ) -> SteadyTickTuple:
-    """:func:`steady_tick` on a backend's compiled plant (Driver.plant): the plant read
-    at ``time_ns`` in the same call; where the tick is steady, the plant written and
-    the tick published (the loop's columns of ``row``, the row into the ring, the
-    tick's status: what the control loop does after a tick, daemon/loop.py), this
-    being its ``ticks``-th. BEFORE and STEPPED leave the plant read, neither written nor
-    published: the tick goes on from the interpreter with that reading
-    (Driver.plant_reading) and writes through the driver, as a tick that read through
-    it."""
+    """:func:`steady_tick` on a backend's compiled plant (Driver.plant; ``context``: a
+    box of PlantTickContext): the plant read at ``time_ns`` in the same call; where the
+    tick is steady, the plant written and the tick published (the loop's columns of
+    the row, the row into the ring, the tick's status: what the control loop does
+    after a tick, daemon/loop.py), this being its ``ticks``-th. BEFORE and STEPPED leave
+    the plant read, neither written nor published: the tick goes on from the
+    interpreter with that reading (Driver.plant_reading) and writes through the driver,
+    as a tick that read through it."""
+    c = context[0]
+    plant, row = c.plant, c.row
     force_n, force_sample, position_mm, feed_position_mm, force_true_n, stiffness, location = (
         plant_read(plant, time_ns)
     )
     found = steady_tick(
-        held, row, lim, approach, stage, stage_tick, last_sample, stale_ticks, lost_ticks,
-        command_mm, velocity_mm_per_s, in_contact, overrun_streak, t_s, run_state, force_n,
-        position_mm, feed_position_mm, force_true_n, stiffness, location, force_sample,
+        c.held, row, c.lim, approach, stage, stage_tick, last_sample, stale_ticks,
+        lost_ticks, command_mm, velocity_mm_per_s, in_contact, overrun_streak, t_s,
+        run_state, force_n, position_mm, feed_position_mm, force_true_n, stiffness,
+        location, force_sample,
     )  # fmt: skip
     if found[0] != STEADY:
         return found
@@ -337,11 +348,11 @@ def _plant_tick(
     row[FORCE_SAMPLE] = force_sample
     row[RUN_ID] = run_id
     row[RUN_ACTIVE] = run_active
-    push_row(ring_rows, ring_count, row)
+    push_row(c.ring_rows, c.ring_count, row)
     # steady: controlling, homed, not finished; time_ns last (the bridge's sign)
     put_tick_status(
-        status, run_state, fault, stage, run_active, overruns, overrun_streak_max, 0.0, ticks,
-        1.0, time_ns,
+        c.status, run_state, fault, stage, run_active, overruns, overrun_streak_max, 0.0,
+        ticks, 1.0, time_ns,
     )  # fmt: skip
     return found
 
@@ -349,15 +360,19 @@ def _plant_tick(
 plant_tick = compile_loop(_plant_tick)
 
 
-def compile_plant_tick(
-    plant: Plant, held: Any, lim: SafetyLimits, ring: Ring, status: StatusBlock
-) -> Callable[..., SteadyTickTuple]:
-    """:func:`plant_tick`'s machine code for ``plant`` and ``held``'s controller, as
-    :func:`compile_steady_tick`'s: with the argument types of the call on every tick."""
-    row = np.zeros(len(ROW_FIELDS))
+def plant_tick_context(
+    plant: Plant, held: Any, row: np.ndarray, lim: SafetyLimits, ring: Ring, status: StatusBlock
+) -> Any:
+    """The box :func:`plant_tick` takes (PlantTickContext's), for these."""
     rows, count = ring.arrays
+    return box(PlantTickContext(plant, held, row, lim, rows, count, status.values))
+
+
+def compile_plant_tick(context: Any) -> Callable[..., SteadyTickTuple]:
+    """:func:`plant_tick`'s machine code for a ``context``'s types (plant_tick_context),
+    as :func:`compile_steady_tick`'s: with the argument types of the call on every
+    tick."""
     return machine_code(
         plant_tick,
-        plant, held, row, lim, True, 0, 0, -1, 0, 0, 0.0, 0.0, False, 0, 0.0, 0.0, 0, 0, 0, 0,
-        0, 0, 0.0, 0, rows, count, status.values,
+        context, True, 0, 0, -1, 0, 0, 0.0, 0.0, False, 0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0.0, 0,
     )  # fmt: skip

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -72,9 +72,10 @@ from stagectl.daemon.steady import (
     command_fault,
     compile_plant_tick,
     compile_steady_tick,
+    plant_tick_context,
     reading_fault,
 )
-from stagectl.daemon.telemetry import Ring, StatusBlock
+from stagectl.daemon.telemetry import ROW_FIELDS, Ring, StatusBlock
 from stagectl.daemon.timing import Overruns
 from stagectl.hardware.fault_codes import fault_class
 from stagectl.hardware.interface import Homing, Plant, StageCommand, StageReading
@@ -161,11 +162,12 @@ class Supervisor:
         nan = math.nan
         self.write_row(np.zeros(len(STATE_NAMES)), StageReading(0, nan, -1, nan, nan, 0), nan)
         self._steady_tick = compile_steady_tick(self.controller.held, self.safety)  # not on a tick
-        # the steady tick on a backend's plant (attach_plant), and that plant's reading
+        # the steady tick on a backend's plant (attach_plant): its machine code, what it
+        # works on (a box), and that plant's reading
         self._plant_tick: Callable[..., SteadyTickTuple] | None = None
         self._plant: Plant | None = None
+        self._plant_context: Any = None
         self._plant_reading: Callable[[], StageReading] | None = None
-        self._published_to: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def attach_plant(
         self,
@@ -174,18 +176,24 @@ class Supervisor:
         ring: Ring,
         status: StatusBlock,
     ) -> None:
-        """Step steady ticks on the backend's compiled ``plant`` (Driver.compiled_plant),
-        and publish them into the loop's ``ring`` and ``status``, in one compiled call
-        (step_plant): compiled, or loaded from the cache, now. ``reading_of``: the
-        plant's last reading (Driver.plant_reading), for a tick that goes on from the
+        """Step steady ticks on the backend's compiled ``plant`` (Driver.compiled_plant)
+        and publish them into the loop's ``ring`` and ``status`` (and its row: after
+        :meth:`record_into`), in one compiled call (step_plant): compiled, or loaded from
+        the cache, on the first attach of a plant (the control process attaches before
+        its first tick, and the loop again with its row). ``reading_of``: the plant's
+        last reading (Driver.plant_reading), for a tick that goes on from the
         interpreter and for whatever reads the last reading later."""
-        if plant is self._plant:
-            return
-        self._plant_tick = compile_plant_tick(
-            plant, self.controller.held, self.safety, ring, status
-        )
-        self._plant, self._plant_reading = plant, reading_of
-        self._published_to = (*ring.arrays, status.values)
+        row = self._row if self._row is not None else np.zeros(len(ROW_FIELDS))
+        context = plant_tick_context(plant, self.controller.held, row, self.safety, ring, status)
+        if plant is not self._plant:
+            self._plant_tick = compile_plant_tick(context)
+        self._plant, self._plant_context, self._plant_reading = plant, context, reading_of
+
+    def detach_plant(self) -> None:
+        """The loop has ended: its last reading taken from the plant, and the ring's and
+        the status's memory no longer held (their blocks close after this)."""
+        self._reading  # noqa: B018 - made from the plant's now, while it is there
+        self._plant = self._plant_context = self._plant_tick = None
 
     def last_reading(self) -> StageReading | None:
         """The last tick's reading (None before the first)."""
@@ -592,21 +600,19 @@ class Supervisor:
         the plant and published the tick as the ``ticks``-th (its row in the ring, its
         status): the tick is done. Otherwise the tick goes on as :meth:`step` on that
         reading, and the loop writes and publishes it."""
-        assert self._plant_tick is not None and self._published_to is not None
+        assert self._plant_tick is not None and plant is self._plant
         s = self.state
         t_s = (time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
-        rows, count, status = self._published_to
         streak = overruns.streak
         (
             found, stage_tick, last_sample, stale_ticks, lost_ticks, x_c, in_contact,
             touched, frozen, _feed, velocity,
         ) = self._plant_tick(
-            plant, self.controller.held, self._row, self.safety, s is RunState.APPROACH,
-            self.stage, self.stage_tick, self._last_sample, self._stale_ticks,
-            self._lost_ticks, self._command_mm, self._velocity, self.in_contact,
-            streak, t_s, s, time_ns, lateness_ns, overruns.total, overruns.longest,
-            self.fault, self.run_id, 1.0 if self.run_active else 0.0, ticks, rows, count,
-            status,
+            self._plant_context, s is RunState.APPROACH, self.stage, self.stage_tick,
+            self._last_sample, self._stale_ticks, self._lost_ticks, self._command_mm,
+            self._velocity, self.in_contact, streak, t_s, s, time_ns, lateness_ns,
+            overruns.total, overruns.longest, self.fault, self.run_id,
+            1.0 if self.run_active else 0.0, ticks,
         )  # fmt: skip
         if found != STEADY:
             assert self._plant_reading is not None
