@@ -583,12 +583,23 @@ class Supervisor:
         """One tick on reading ``r``. ``judge=False``: the backend failed to read and
         ``r`` stands in for the reading (the last one, at this tick's time); the loop has
         raised driver_error for it, so it is not judged again as a sensor's failure."""
-        self._begin_tick(r)
+        # _begin_tick's and _end_tick's, written out: a backend without a compiled plant
+        # steps every tick here, and each call costs its tick µs after the loop's sleep
+        self._time_ns = r.time_ns
+        self._read, self._read_in_plant = r, False
+        self.homed = r.homing == Homing.HOMED
+        self._ended_now = False
+        self.row_written = False
         steady = judge and self.homed and not r.drive_fault and self.may_step_steady()
         out = self._steady(r, overrun_streak) if steady else None
         if out is None:
             out = self._step(r, overrun_streak, judge)
-        return self._end_tick(out, r.time_ns)
+        if self._ended_now:
+            out = out._replace(run_ended=True)  # once a run, not on every tick
+        self._home_request = False  # sent with this tick's output, or dropped with its state
+        # one clock for states and events: the time since Start, ARMED and pauses included
+        self.run_time_s = (r.time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
+        return out
 
     def step_plant(
         self, plant: Plant, time_ns: int, lateness_ns: int, overruns: Overruns, ticks: int
@@ -631,7 +642,14 @@ class Supervisor:
         self._read_in_plant = True  # made from the plant's when asked (_reading)
         self.homed = True
         self._ended_now = False
-        self._steadied(stage_tick, last_sample, stale_ticks, lost_ticks, x_c, touched, velocity)
+        # _steadied's, written out (a call less on the tick)
+        self._last_sample, self._stale_ticks = last_sample, stale_ticks
+        self.stage_tick, self._lost_ticks = stage_tick, lost_ticks
+        self._touched = touched
+        self._controller_mm = x_c
+        self._velocity, self._command_mm = velocity, x_c
+        self._hold_mm = x_c
+        self.row_written = True
         self._home_request = False
         self.run_time_s = t_s
         return None

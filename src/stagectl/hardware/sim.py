@@ -73,6 +73,15 @@ class _CountSlot(_Slot):
         return int(getattr(driver, self.array)[self.index])
 
 
+def _plain_until(t0_ns: int, first_fault_s: float) -> int:
+    """The time before which a read is the physics alone: a millisecond before the
+    first fault's time (the read's own test, ``(t - t0) / 1e9 >= at_s``, in floats:
+    stopping short of it never steps the plant on a tick the fault acts on)."""
+    if math.isinf(first_fault_s):
+        return 1 << 62
+    return t0_ns + int(first_fault_s * 1e9) - 1_000_000
+
+
 def _with_stiffness_steps(p: StageParams, faults: list[FaultInjection]) -> StageParams:
     """Fold injected stiffness steps into the environment's time steps."""
     steps = [f for f in faults if f.kind == "stiffness_step"]
@@ -123,6 +132,7 @@ class SimDriver(Driver):
         self._first_fault_s = min(
             (f.at_s for f in self._faults if f.kind != "stiffness_step"), default=math.inf
         )
+        self._plain_until_ns = -1  # the plant may be stepped before this time: not yet
         self._injected: list[FaultInjection] = []
         self._stalled: set[int] = set()  # the loop stalls that have blocked, by id
         self._acted: set[int] = set()  # the injections a tick has seen act, by id
@@ -222,6 +232,8 @@ class SimDriver(Driver):
         # in one function: each call on the tick costs µs after the loop's sleep
         if self._t0_ns is None:  # the first read starts the stage's clock
             self._t0_ns = self._last_ns = self._counts[sp.T0_NS] = time_ns
+            if _COMPILED:
+                self._plain_until_ns = _plain_until(time_ns, self._first_fault_s)
         now_s = self._now_s = (time_ns - self._t0_ns) / 1e9
         injecting = bool(self._faults or self._injected)  # the common case: nothing is
         if injecting:
@@ -264,9 +276,7 @@ class SimDriver(Driver):
         # in this run, no homing, no drive fault, no stalled axis, active and not
         # stopped (write's own condition).
         plain = (
-            _COMPILED
-            and self._t0_ns is not None
-            and (time_ns - self._t0_ns) / 1e9 < self._first_fault_s
+            time_ns < self._plain_until_ns
             and not self._injected
             and not self._homing_runs
             and not self._drive_fault
