@@ -221,111 +221,107 @@ def run_loop(
     shared = status.values
     posted_slot = status.posted_index
     seen = -1.0
-    try:
-        while True:
-            woke = clock.wait_until(deadline)
-            lateness = woke - deadline
-            missed = lateness // period_ns  # whole periods lost before we woke
-            overruns.tick(missed)
-            if missed:
-                deadline += missed * period_ns  # skip, do not burst to catch up
-            posted = shared[posted_slot]
-            if posted != seen or ticks % PARENT_CHECK_TICKS == 0:
-                seen = posted
-                while waiting.poll(0):  # a message, or the parent's end of the pipe closed
-                    try:
-                        _handle(commands.recv(), sup, driver)
-                    except (EOFError, OSError):
-                        sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
-                        break
-            plant = plant_of(deadline)
-            out: TickOutput | None
-            if plant is not None and not sup.events and sup.may_step_steady():
-                # read, stepped, written and published in one compiled call, where steady
-                out = sup.step_plant(plant, deadline, lateness, overruns, ticks + 1)
-                reading = None if out is None else sup.last_reading()
-            else:
-                judge = True
+    while True:
+        woke = clock.wait_until(deadline)
+        lateness = woke - deadline
+        missed = lateness // period_ns  # whole periods lost before we woke
+        overruns.tick(missed)
+        if missed:
+            deadline += missed * period_ns  # skip, do not burst to catch up
+        posted = shared[posted_slot]
+        if posted != seen or ticks % PARENT_CHECK_TICKS == 0:
+            seen = posted
+            while waiting.poll(0):  # a message, or the parent's end of the pipe closed
                 try:
-                    reading = driver.read(deadline)
-                except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
-                    sup.raise_fault(Fault.DRIVER_ERROR)
-                    _note(notes, deadline, "read", exc)
-                    # Nothing was read: the last reading stands in (where the axes were, for
-                    # holding them), and is not judged, so one error is one fault.
-                    judge = False
-                    last = sup.last_reading()
-                    reading = (
-                        StageReading(deadline, nan, -1, nan, nan, 0)
-                        if last is None
-                        else last._replace(time_ns=deadline)
-                    )
-                out = sup.step(reading, overruns.streak, judge)
-            if out is not None:  # a tick the plant's call did not write and publish
-                assert reading is not None
-                try:
-                    stop_problem = apply_output(driver, out, deadline)
-                except Exception as exc:  # noqa: BLE001
-                    sup.raise_fault(Fault.DRIVER_ERROR)
-                    _note(notes, deadline, "write", exc)
-                    stop_problem = driver.safe_stop()
-                if out.reactivate:
-                    stop_reported = False  # enabled again: a stop that fails now is news again
-                if stop_problem is not None and not stop_reported:
-                    stop_reported = True  # the driver says it again each tick it is asked
-                    sup.raise_fault(Fault.STOP_FAILED)
-                    _note(notes, deadline, "stop", stop_problem)
-                if sup.fault is not last_fault:
-                    last_fault = sup.fault
-                    if sup.fault is Fault.HOMING_FAILED:
-                        why = driver.homing_problem() or "homing was stopped before it finished"
-                        _note(notes, deadline, "homing", DriverError(why))
-                    # the counters at the fault, before the recorder sees it
-                    _health(status, driver)
-                # A tick's events go out before its row (the recorder relies on that order).
-                for e in sup.events:
-                    events.push(e)  # an Event is a row of EVENT_FIELDS
-                sup.events.clear()
-                if not sup.row_written:  # a steady tick wrote it in its own call
-                    sup.write_row(row, reading, out.command.z_target_mm)
-                row[TIME_NS] = deadline
-                row[LATENESS_NS] = lateness
-                row[OVERRUNS] = overruns.total
-                row[OVERRUN_STREAK] = overruns.streak
-                row[FAULT] = int(sup.fault)
-                row[FORCE_SAMPLE] = reading.force_sample
-                row[RUN_ID] = sup.run_id
-                row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
-                ring.push(row)
-                # (an operator's edit is a command: no tick the plant's call publishes has one)
-                if sup.table_edits != table_edits:  # an operator's edit, or the first tick
-                    table_edits = sup.table_edits
-                    _put_table(status, sup)
-                # this tick's status
-                put_tick_status(
-                    shared,
-                    sup.state,
-                    sup.fault,
-                    sup.stage,
-                    1.0 if sup.run_active else 0.0,
-                    overruns.total,
-                    overruns.longest,
-                    1.0 if sup.finished else 0.0,
-                    ticks + 1,
-                    1.0 if sup.homed else 0.0,
-                    deadline,  # last: the bridge's sign that this tick's status is whole
+                    _handle(commands.recv(), sup, driver)
+                except (EOFError, OSError):
+                    sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
+                    break
+        plant = plant_of(deadline)
+        out: TickOutput | None
+        if plant is not None and not sup.events and sup.may_step_steady():
+            # read, stepped, written and published in one compiled call, where steady
+            out = sup.step_plant(plant, deadline, lateness, overruns, ticks + 1)
+            reading = None if out is None else sup.last_reading()
+        else:
+            judge = True
+            try:
+                reading = driver.read(deadline)
+            except Exception as exc:  # noqa: BLE001 - a backend error is a fault, not a crash
+                sup.raise_fault(Fault.DRIVER_ERROR)
+                _note(notes, deadline, "read", exc)
+                # Nothing was read: the last reading stands in (where the axes were, for
+                # holding them), and is not judged, so one error is one fault.
+                judge = False
+                last = sup.last_reading()
+                reading = (
+                    StageReading(deadline, nan, -1, nan, nan, 0)
+                    if last is None
+                    else last._replace(time_ns=deadline)
                 )
-            ticks += 1
-            if sup.finished or (max_ticks is not None and ticks >= max_ticks):
-                return
-            if ticks % PARENT_CHECK_TICKS == 0:
+            out = sup.step(reading, overruns.streak, judge)
+        if out is not None:  # a tick the plant's call did not write and publish
+            assert reading is not None
+            try:
+                stop_problem = apply_output(driver, out, deadline)
+            except Exception as exc:  # noqa: BLE001
+                sup.raise_fault(Fault.DRIVER_ERROR)
+                _note(notes, deadline, "write", exc)
+                stop_problem = driver.safe_stop()
+            if out.reactivate:
+                stop_reported = False  # enabled again: a stop that fails now is news again
+            if stop_problem is not None and not stop_reported:
+                stop_reported = True  # the driver says it again each tick it is asked
+                sup.raise_fault(Fault.STOP_FAILED)
+                _note(notes, deadline, "stop", stop_problem)
+            if sup.fault is not last_fault:
+                last_fault = sup.fault
+                if sup.fault is Fault.HOMING_FAILED:
+                    why = driver.homing_problem() or "homing was stopped before it finished"
+                    _note(notes, deadline, "homing", DriverError(why))
+                # the counters at the fault, before the recorder sees it
                 _health(status, driver)
-                if parent_pid is not None and os.getppid() != parent_pid:
-                    sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))  # orphaned: retract and stop
-            deadline += period_ns
-
-    finally:
-        sup.detach_plant()  # the ring's and the status's memory let go
+            # A tick's events go out before its row (the recorder relies on that order).
+            for e in sup.events:
+                events.push(e)  # an Event is a row of EVENT_FIELDS
+            sup.events.clear()
+            if not sup.row_written:  # a steady tick wrote it in its own call
+                sup.write_row(row, reading, out.command.z_target_mm)
+            row[TIME_NS] = deadline
+            row[LATENESS_NS] = lateness
+            row[OVERRUNS] = overruns.total
+            row[OVERRUN_STREAK] = overruns.streak
+            row[FAULT] = int(sup.fault)
+            row[FORCE_SAMPLE] = reading.force_sample
+            row[RUN_ID] = sup.run_id
+            row[RUN_ACTIVE] = 1.0 if sup.run_active else 0.0
+            ring.push(row)
+            # (an operator's edit is a command: no tick the plant's call publishes has one)
+            if sup.table_edits != table_edits:  # an operator's edit, or the first tick
+                table_edits = sup.table_edits
+                _put_table(status, sup)
+            # this tick's status
+            put_tick_status(
+                shared,
+                sup.state,
+                sup.fault,
+                sup.stage,
+                1.0 if sup.run_active else 0.0,
+                overruns.total,
+                overruns.longest,
+                1.0 if sup.finished else 0.0,
+                ticks + 1,
+                1.0 if sup.homed else 0.0,
+                deadline,  # last: the bridge's sign that this tick's status is whole
+            )
+        ticks += 1
+        if sup.finished or (max_ticks is not None and ticks >= max_ticks):
+            return
+        if ticks % PARENT_CHECK_TICKS == 0:
+            _health(status, driver)
+            if parent_pid is not None and os.getppid() != parent_pid:
+                sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))  # orphaned: retract and stop
+        deadline += period_ns
 
 
 def _record_stop_failed(sup: Supervisor, events: Ring) -> None:

@@ -189,12 +189,6 @@ class Supervisor:
             self._plant_tick = compile_plant_tick(context)
         self._plant, self._plant_context, self._plant_reading = plant, context, reading_of
 
-    def detach_plant(self) -> None:
-        """The loop has ended: its last reading taken from the plant, and the ring's and
-        the status's memory no longer held (their blocks close after this)."""
-        self._reading  # noqa: B018 - made from the plant's now, while it is there
-        self._plant = self._plant_context = self._plant_tick = None
-
     def last_reading(self) -> StageReading | None:
         """The last tick's reading (None before the first)."""
         return self._reading
