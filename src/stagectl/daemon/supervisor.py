@@ -636,7 +636,7 @@ class Supervisor:
         self._read_in_plant = True  # made from the plant's when asked (_reading)
         self.homed = True
         self._ended_now = False
-        # _steadied's, written out (a call less on the tick)
+        # _steady's bookkeeping of a steady tick (in each: a call less on the tick)
         self._last_sample, self._stale_ticks = last_sample, stale_ticks
         self.stage_tick, self._lost_ticks = stage_tick, lost_ticks
         self._touched = touched
@@ -687,7 +687,13 @@ class Supervisor:
             return None
         if found != STEADY:  # stepped, and what came of it is for the supervisor to handle
             return self._stepped(r, s, last_sample, stale_ticks, x_c, in_contact, touched, frozen)
-        self._steadied(stage_tick, last_sample, stale_ticks, lost_ticks, x_c, touched, velocity)
+        self._last_sample, self._stale_ticks = last_sample, stale_ticks  # it was judged
+        self.stage_tick, self._lost_ticks = stage_tick, lost_ticks
+        self._touched = touched
+        self._controller_mm = x_c
+        self._velocity, self._command_mm = velocity, x_c
+        self._hold_mm = x_c
+        self.row_written = True  # in self._row, by the same call
         # the records made by tuple.__new__, without their Python __new__ (a call each)
         command = tuple.__new__(StageCommand, (x_c, feed))
         return tuple.__new__(TickOutput, (command, False, False, False, False))
@@ -709,25 +715,6 @@ class Supervisor:
         outcome = StepOutcome(x_c, in_contact, touched, frozen)
         target, feed = self._after_step(r, self.stage, outcome, False)
         return self._finish(r, s, target, feed, False)
-
-    def _steadied(
-        self,
-        stage_tick: int,
-        last_sample: int,
-        stale_ticks: int,
-        lost_ticks: int,
-        x_c: float,
-        touched: bool,
-        velocity: float,
-    ) -> None:
-        """A steady tick's call did the tick (STEADY): its counters kept, its row written."""
-        self._last_sample, self._stale_ticks = last_sample, stale_ticks  # it was judged
-        self.stage_tick, self._lost_ticks = stage_tick, lost_ticks
-        self._touched = touched
-        self._controller_mm = x_c
-        self._velocity, self._command_mm = velocity, x_c
-        self._hold_mm = x_c
-        self.row_written = True  # in self._row, by the same call
 
     def _step(self, r: StageReading, overrun_streak: int, judge: bool) -> TickOutput:
         if self._hold_mm is None:
