@@ -50,6 +50,26 @@ def test_what_a_run_injected_ends_with_the_run() -> None:
     assert d.health()["injections"] == 0.0
 
 
+def test_an_axis_stalled_in_a_run_follows_its_target_again_after_it() -> None:
+    """A stall injected into a run, ended with the run mid-stall: Z follows its target
+    again (it used to stay frozen for good once nothing else was injected), and the
+    stage is offered to the compiled tick again."""
+    d = _driver()
+    _ticks(d, 0, 100)
+    d.inject("axis_stall", duration_s=60.0)
+    d.read(100 * PERIOD_NS)
+    held = d.read(101 * PERIOD_NS).position_mm
+    d.write(101 * PERIOD_NS, StageCommand(held + 0.01, 0.0))
+    # stalled: it holds where it was (settling by a fraction of the 10 µm it was sent)
+    assert abs(d.read(200 * PERIOD_NS).position_mm - held) < 1e-3
+    d.end_run()
+    for i in range(201, 600):
+        d.write(i * PERIOD_NS, StageCommand(held + 0.01, 0.0))
+        last = d.read((i + 1) * PERIOD_NS).position_mm
+    assert last - held > 0.005  # it went most of the way it was sent (pressing the plate)
+    assert d.plant(601 * PERIOD_NS) is not None
+
+
 def test_what_was_injected_does_not_outlive_a_reset() -> None:
     d = _driver()
     _ticks(d, 0, 100)

@@ -198,18 +198,20 @@ def run_loop(
 ) -> None:
     period_ns = round(1e9 / cfg.run.rate_hz)
     overruns = Overruns()
-    deadline = clock.now_ns() + period_ns
-    ticks = 0
-    nan = float("nan")
-    _health(status, driver)  # the status has the backend's figures before the first tick
-    last_fault = sup.fault
-    stop_reported = False
-    plant_of = driver.plant  # the backend's compiled plant, while a tick may step it
     row = np.zeros(len(ROW_FIELDS))  # the tick's row, written in place each tick
     sup.record_into(row)  # a steady tick writes its recorded fields in its own call
     plant = driver.compiled_plant()
     if plant is not None:  # with this row (compiled by the control process before Ready)
         sup.attach_plant(plant, driver.plant_reading, ring, status)
+    # the backend's compiled plant, while a tick may step it; None: it has none (CAN),
+    # and its ticks ask nothing more than they did
+    plant_of = None if plant is None else driver.plant
+    deadline = clock.now_ns() + period_ns  # after the attach: a compile is no overrun
+    ticks = 0
+    nan = float("nan")
+    _health(status, driver)  # the status has the backend's figures before the first tick
+    last_fault = sup.fault
+    stop_reported = False
     table_edits = -1  # the operators' edits of the stage table the status has: none yet
     # One poll object for the loop's life: Connection.poll(0) builds a selector on every
     # call (2 µs a tick here, against 0.3 µs for this).
@@ -237,7 +239,7 @@ def run_loop(
                 except (EOFError, OSError):
                     sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
                     break
-        plant = plant_of(deadline)
+        plant = None if plant_of is None else plant_of(deadline)
         out: TickOutput | None
         if plant is not None and not sup.events and sup.may_step_steady():
             # read, stepped, written and published in one compiled call, where steady

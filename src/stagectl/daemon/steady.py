@@ -349,7 +349,10 @@ def _plant_tick(
     row[RUN_ID] = run_id
     row[RUN_ACTIVE] = run_active
     push_row(c.ring_rows, c.ring_count, row)
-    # steady: controlling, homed, not finished; time_ns last (the bridge's sign)
+    # steady: controlling, homed, not finished; time_ns last (the bridge's sign). The
+    # compiler may order stores to one array's slots as it likes; a steady tick
+    # changes only the counts and the time there, so a reader that meets the time
+    # before the counts meets this tick's state, fault and stage all the same.
     put_tick_status(
         c.status, run_state, fault, stage, run_active, overruns, overrun_streak_max, 0.0,
         ticks, 1.0, time_ns,

@@ -185,8 +185,8 @@ class Supervisor:
         interpreter and for whatever reads the last reading later."""
         row = self._row if self._row is not None else np.zeros(len(ROW_FIELDS))
         context = plant_tick_context(plant, self.controller.held, row, self.safety, ring, status)
-        if plant is not self._plant:
-            self._plant_tick = compile_plant_tick(context)
+        # for this context's very types (a second attach finds its machine code compiled)
+        self._plant_tick = compile_plant_tick(context)
         self._plant, self._plant_context, self._plant_reading = plant, context, reading_of
 
     def last_reading(self) -> StageReading | None:

@@ -50,8 +50,9 @@ RUN_ACTIVE = ROW["run_active"]
 
 @jitable_inline
 def push_row(rows: np.ndarray, count: np.ndarray, row: np.ndarray | Sequence[float]) -> None:
-    """A ring's push (its rows and its count): the row, then the count, so that a
-    reader that sees the count sees the row whole. Interpreted and compiled alike."""
+    """Ring.push for compiled code (a ring's rows and its count): the row, then the
+    count, so that a reader that sees the count sees the row whole (the two are
+    separate arrays to the compiler, which keeps their stores in order)."""
     n = count[0]
     slot = rows[n % rows.shape[0]]
     slot[:] = row
@@ -123,7 +124,10 @@ class Ring:
         return int(self._count[0])
 
     def push(self, row: tuple[float, ...] | list[float] | np.ndarray) -> None:
-        push_row(self._rows, self._count, row)
+        # push_row's, written out (a call less on the tick of a backend with no plant)
+        n = int(self._count[0])
+        self._rows[n % self.capacity] = row
+        self._count[0] = n + 1
 
     @property
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:

@@ -379,6 +379,9 @@ class SimDriver(Driver):
             self._rig.params = self._configured_params
         self._acted -= {id(f) for f in self._injected}  # an id outlives its object
         self._injected = []
+        # an injected stall ends too (a configured one acting now stalls it again at the
+        # next read; nothing else would, once nothing is injected)
+        self._z_stalled = False
 
     def _reset_fault(self) -> None:
         self._forget_injected()

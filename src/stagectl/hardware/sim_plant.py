@@ -8,12 +8,13 @@ those Python calls, the reading's tuple and the rig's own call cost the tick
 more CPU than its physics and control together (benchmarks/tick_cost.py).
 
 The driver keeps what its read and write change (the Z target, the feed, the
-clock, the last sample and the reading) in the plant's two arrays, which its
+zeros, the clock, the last force and sample) in the plant's two arrays, which its
 interpreted read and write use too, so either path leaves the stage where the
-other goes on. :func:`read_plant` is :meth:`SimDriver.read
-<stagectl.hardware.sim.SimDriver.read>` with nothing injected and nothing
-homing, step for step; the daemon against `stagectl sim` tests hold the two to
-the same bits.
+other goes on; the compiled read leaves its whole reading there besides, for
+Driver.plant_reading (right after it: the interpreted read does not).
+:func:`read_plant` is :meth:`SimDriver.read <stagectl.hardware.sim.SimDriver.read>`
+with nothing injected and nothing homing, step for step; the steady tick's tests
+(the plant's path against the driver's) hold the two to the same bits.
 """
 
 from __future__ import annotations
