@@ -239,11 +239,11 @@ def run_loop(
                 except (EOFError, OSError):
                     sup.submit(Command(Op.SHUTDOWN, Source.DAEMON))
                     break
-        plant = None if plant_of is None else plant_of(deadline)
         out: TickOutput | None
-        if plant is not None and not sup.events and sup.may_step_steady():
+        on_plant = plant_of is not None and plant_of(deadline) is not None
+        if on_plant and not sup.events and sup.may_step_steady():
             # read, stepped, written and published in one compiled call, where steady
-            out = sup.step_plant(plant, deadline, lateness, overruns, ticks + 1)
+            out = sup.step_plant(deadline, lateness, overruns, ticks + 1)
             reading = None if out is None else sup.last_reading()
         else:
             judge = True

@@ -165,7 +165,6 @@ class Supervisor:
         # the steady tick on a backend's plant (attach_plant): its machine code, what it
         # works on (a box), and that plant's reading
         self._plant_tick: Callable[..., SteadyTickTuple] | None = None
-        self._plant: Plant | None = None
         self._plant_context: Any = None
         self._plant_reading: Callable[[], StageReading] | None = None
 
@@ -187,7 +186,7 @@ class Supervisor:
         context = plant_tick_context(plant, self.controller.held, row, self.safety, ring, status)
         # for this context's very types (a second attach finds its machine code compiled)
         self._plant_tick = compile_plant_tick(context)
-        self._plant, self._plant_context, self._plant_reading = plant, context, reading_of
+        self._plant_context, self._plant_reading = context, reading_of
 
     def last_reading(self) -> StageReading | None:
         """The last tick's reading (None before the first)."""
@@ -596,16 +595,16 @@ class Supervisor:
         return out
 
     def step_plant(
-        self, plant: Plant, time_ns: int, lateness_ns: int, overruns: Overruns, ticks: int
+        self, time_ns: int, lateness_ns: int, overruns: Overruns, ticks: int
     ) -> TickOutput | None:
-        """One tick that reads the backend's compiled plant (attach_plant; the driver
-        gives it, Driver.plant, only while its read is the physics alone: homed, no
-        drive fault) in the steady tick's own call, for a tick :meth:`may_step_steady`
+        """One tick that reads the backend's compiled plant (attach_plant) in the steady
+        tick's own call: for a tick whose driver offers it (Driver.plant, only while its
+        read is the physics alone: homed, no drive fault), that :meth:`may_step_steady`
         allows and that has no event. None: the tick was steady, and that call wrote
         the plant and published the tick as the ``ticks``-th (its row in the ring, its
         status): the tick is done. Otherwise the tick goes on as :meth:`step` on that
         reading, and the loop writes and publishes it."""
-        assert self._plant_tick is not None and plant is self._plant
+        assert self._plant_tick is not None  # attach_plant's
         s = self.state
         t_s = (time_ns - self._run_start_ns) / 1e9 if self.run_id else 0.0
         streak = overruns.streak

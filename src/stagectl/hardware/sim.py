@@ -123,7 +123,6 @@ class SimDriver(Driver):
         super().__init__()
         self._cfg = cfg
         self._values, self._counts = sp.plant_arrays()
-        self._plant: sp.SimPlant | None = None  # once the rig is made
         # The config's faults fire once, at at_s of the stage's clock (from the first
         # read: the first run's time when it starts at once, as in `stagectl sim`);
         # those injected while it runs (the dashboard's, the API's) last for their run.
@@ -156,7 +155,10 @@ class SimDriver(Driver):
         self._configured_params = params  # what an injected stiffness step returns to
         self._rig = SimRig(params, cfg.run.start_position_mm, sensor_noise(cfg))
         self._period_ns = round(1e9 / cfg.run.rate_hz)
-        self._plant = sp.make_plant(self._rig, self._period_ns, self._values, self._counts)
+        self._plant: sp.SimPlant = sp.make_plant(
+            self._rig, self._period_ns, self._values, self._counts
+        )
+        self._read_plant = sp.compile_read(self._plant)  # not on a tick
 
     def _activate(self) -> None:
         # The clock runs on from the first read: a Reset enables the drives again, it does
@@ -234,22 +236,21 @@ class SimDriver(Driver):
             self._t0_ns = self._last_ns = self._counts[sp.T0_NS] = time_ns
             if _COMPILED:
                 self._plain_until_ns = _plain_until(time_ns, self._first_fault_s)
-        now_s = self._now_s = (time_ns - self._t0_ns) / 1e9
         injecting = bool(self._faults or self._injected)  # the common case: nothing is
         if injecting:
-            self._before_step(now_s)
+            # the last reading, as sensed: the plant's read below replaces it in the arrays
+            last = self._last_force, self._last_sample
+            self._before_step((time_ns - self._t0_ns) / 1e9)  # the read's own clock
         if self._homing_runs:
             self._homing_step(max(1, round((time_ns - self._last_ns) / self._period_ns)))
-        # the physics to time_ns with the last target held: a period per elapsed tick
-        periods = max(0, round((time_ns - self._last_ns) / self._period_ns))
-        # RigReading's fields, by name (SimRig.advance: no record made on the tick)
-        force, sample, z_mm, x_mm, contact_n, stiffness_n_per_mm, location_mm = self._rig.advance(
-            self._target_mm, self._feed_mm_per_s, periods
+        # the physics to time_ns with the last target held, and the sensors: the plant's
+        # read, the compiled tick's own (its clock, its reading kept in the arrays)
+        force, sample, position_mm, feed_position_mm, contact_n, stiffness_n_per_mm, location_mm = (
+            self._read_plant(self._plant, time_ns)
         )
-        self._last_ns += periods * self._period_ns
         if injecting:
-            force, sample = self._sensed(now_s, force, sample)
-        self._last_force, self._last_sample = force, sample
+            force, sample = self._sensed(self._now_s, force, sample, last)
+            self._last_force, self._last_sample = force, sample  # as sensed
         # StageReading's fields in order, by tuple.__new__: its Python __new__ is a call
         return tuple.__new__(
             StageReading,
@@ -257,8 +258,8 @@ class SimDriver(Driver):
                 time_ns,
                 force,
                 sample,
-                z_mm + self._zero_z_mm,
-                x_mm + self._zero_x_mm,
+                position_mm,
+                feed_position_mm,
                 self._drive_fault,
                 contact_n,
                 stiffness_n_per_mm,
@@ -316,10 +317,13 @@ class SimDriver(Driver):
             self._target_mm = float(self._rig.state.z.position_mm)  # it holds where it is
         self._z_stalled = stalled
 
-    def _sensed(self, now_s: float, force: float, sample: int) -> tuple[float, int]:
-        """The sensor's reading as the injections acting now leave it."""
+    def _sensed(
+        self, now_s: float, force: float, sample: int, last: tuple[float, int]
+    ) -> tuple[float, int]:
+        """The sensor's reading as the injections acting now leave it; ``last``: the
+        last tick's, as sensed."""
         if self._active("sensor_dropout", now_s) is not None:
-            force, sample = self._last_force, self._last_sample  # no fresh sample arrives
+            force, sample = last  # no fresh sample arrives
         spike = self._active("force_spike", now_s)
         if spike is not None:
             force = spike.value

@@ -8,23 +8,21 @@ those Python calls, the reading's tuple and the rig's own call cost the tick
 more CPU than its physics and control together (benchmarks/tick_cost.py).
 
 The driver keeps what its read and write change (the Z target, the feed, the
-zeros, the clock, the last force and sample) in the plant's two arrays, which its
-interpreted read and write use too, so either path leaves the stage where the
-other goes on; the compiled read leaves its whole reading there besides, for
-Driver.plant_reading (right after it: the interpreted read does not).
-:func:`read_plant` is :meth:`SimDriver.read <stagectl.hardware.sim.SimDriver.read>`
-with nothing injected and nothing homing, step for step; the steady tick's tests
-(the plant's path against the driver's) hold the two to the same bits.
+zeros, the clock, the last reading) in the plant's two arrays, and its own read
+(:meth:`SimDriver.read <stagectl.hardware.sim.SimDriver.read>`) is
+:func:`read_plant` too, between what the injections and the homing do before and
+after it: one read of the physics, whichever path a tick takes.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from stagectl.hardware.interface import PlantTuple, plant_read, plant_write
-from stagectl.jit import HAVE_NUMBA, JIT_DISABLED, jitable_inline
+from stagectl.jit import HAVE_NUMBA, JIT_DISABLED, compile_loop, jitable_inline, machine_code
 from stagectl.sim.rig import SimRig, step_and_sense
 
 # the plant's float slots (SimPlant.values)
@@ -104,6 +102,19 @@ def read_plant(plant: SimPlant, time_ns: int) -> PlantTuple:
         stiffness_n_per_mm,
         location_mm,
     )
+
+
+def _read_plant_alone(plant: SimPlant, time_ns: int) -> PlantTuple:
+    return read_plant(plant, time_ns)
+
+
+_read_plant_loop = compile_loop(_read_plant_alone)
+
+
+def compile_read(plant: SimPlant) -> Callable[[SimPlant, int], PlantTuple]:
+    """:func:`read_plant` compiled alone, for the driver's own read from the
+    interpreter: its machine code (jit.machine_code), compiled or loaded now."""
+    return machine_code(_read_plant_loop, plant, 0)
 
 
 @jitable_inline

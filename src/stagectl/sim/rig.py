@@ -168,19 +168,13 @@ class SimRig:
         self, target_mm: float, feed_velocity_mm_per_s: float, periods: int
     ) -> RigReading:
         """``periods`` control periods (0: none) with the Z target and the X velocity
-        held, then the sensors and the truth: the backend's read in one call."""
-        return RigReading._make(self.advance(target_mm, feed_velocity_mm_per_s, periods))
-
-    def advance(self, target_mm: float, feed_velocity_mm_per_s: float, periods: int) -> RigTuple:
-        """:meth:`step_and_sense`'s reading as a plain tuple, RigReading's fields in order:
-        for the control loop's tick, where RigReading._make (a Python call) cost 2-3 µs
-        after the loop's sleep."""
+        held, then the sensors and the truth: a backend's read in one call."""
         count = self.period_count
         raw = self._step_and_sense(
             self._held, target_mm, feed_velocity_mm_per_s, int(count[0]) + 1, periods
         )
         count[0] += periods
-        return raw
+        return RigReading._make(raw)
 
     def step(self, target_mm: float, feed_velocity_mm_per_s: float, periods: int = 1) -> None:
         """``periods`` control periods with the Z target and the X velocity held."""
