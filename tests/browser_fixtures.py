@@ -18,7 +18,7 @@ from playwright.sync_api import Browser, BrowserContext, Page, expect, sync_play
 from browser_support import field, launch_chromium
 from conftest import write_toml
 from daemon_process import Daemon
-from stage_support import live_demo
+from stage_support import live_demo, on_the_plate
 
 TOKEN = "browser-test-token-0123456789"
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "browser"
@@ -83,7 +83,20 @@ def serving(
 
 @pytest.fixture
 def served(tmp_path: Path) -> Iterator[Served]:
+    """A daemon of the test's own, in a run: for a test that acts on the stage."""
     with serving(tmp_path, live_demo(tmp_path / "runs", 30.0, autostart=True)) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def watched(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """A daemon in a run that outlasts its module (150 s a stage, kept on its plate),
+    which the module's tests that only look share: each opens pages and reads, none
+    acts on the stage. (A `stagectl serve` costs a test some 4 s of its three
+    processes' start; the page's own viewing choices are the browser's, not the
+    daemon's.)"""
+    tmp: Path = tmp_path_factory.mktemp("watched")
+    with serving(tmp, on_the_plate(live_demo(tmp / "runs", 150.0, autostart=True))) as s:
         yield s
 
 

@@ -29,6 +29,7 @@ from stagectl.daemon.events import EventKind, Fault, Op, Source
 from stagectl.daemon.loop import Shutdown, run_loop
 from stagectl.daemon.supervisor import Supervisor
 from stagectl.daemon.telemetry import EVENT_FIELDS, ROW_FIELDS, Ring, StatusBlock
+from stagectl.daemon.timing import MONOTONIC, LoopClock
 from stagectl.hardware.interface import Driver
 from stagectl.hardware.registry import create_driver
 
@@ -137,10 +138,10 @@ class LoopRig:
             self.close()
             raise
 
-    def run(self, ticks: int) -> None:
+    def run(self, ticks: int, clock: LoopClock = MONOTONIC) -> None:
         args = (self.ring, self.events, self.status, self.recv, None)
         with scheduled_as_the_control_process(self.cfg.daemon.realtime_priority):
-            run_loop(self.cfg, self.driver, self.sup, *args, max_ticks=ticks)
+            run_loop(self.cfg, self.driver, self.sup, *args, max_ticks=ticks, clock=clock)
 
     def until(self, state: RunState, seconds: float) -> None:
         """Tenths of a second of loop until the supervisor is in ``state``."""
@@ -156,12 +157,14 @@ class LoopRig:
             shm.unlink()
 
 
-def run_can(data: dict, ticks: int) -> CanRun:  # type: ignore[type-arg]
-    """Bring the rig up, run the recipe for ``ticks``, and go down the shutdown path."""
+def run_can(data: dict, ticks: int, clock: LoopClock = MONOTONIC) -> CanRun:  # type: ignore[type-arg]
+    """Bring the rig up, run the recipe for ``ticks``, and go down the shutdown path.
+    ``clock``: the machine's, as the daemon runs; a backend whose stage follows the
+    loop's time (the sim backend) may run on a simulated one."""
     rig = LoopRig(data, capacity=ticks + 16)
     try:
         rig.sup.submit(Command(Op.START, Source.CLI))
-        rig.run(ticks)
+        rig.run(ticks, clock)
         driver = rig.driver
         health = driver.health()
         assert tuple(health) == driver.HEALTH_FIELDS  # one value per named field, in order

@@ -140,7 +140,9 @@ def test_each_baseline_is_selectable_mid_run_through_the_bridge(
     from stagectl.daemon.telemetry import ROW
 
     data = live_demo(tmp_path / "runs", 6.0, autostart=False)
-    with simulated_runtime(parse_config(data)) as rt:
+    # at most 3x the machine's pace: stage 1 still lasts 2 s of wall time, in which
+    # the switch at 2 s of its run lands with room to spare
+    with simulated_runtime(parse_config(data), speed=3.0) as rt:
         b = rt.bridge
         until(lambda: b.status().ticks > 10)
         b.start()

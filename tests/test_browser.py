@@ -25,68 +25,6 @@ from stage_support import live_demo
 from stagectl.recording.reader import read_run
 
 
-def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, served: Served) -> None:
-    page = open_page(browser, served.dashboard)
-    first = sample_t(page)
-    until(lambda: sample_t(page) > first + 0.5, 10, "the page following the stage")
-    expect(page.get_by_text("IN_CONTACT").first).to_be_visible(timeout=10_000)
-    expect(page.get_by_text("Force", exact=True)).to_be_visible()
-    expect(page.get_by_text("Z position", exact=True)).to_be_visible()
-    assert page.locator("canvas").count() >= 3  # viser's WebGL canvas and two uPlot charts
-    # This VM's Chromium draws WebGL in software: the page says so and shows the drawing.
-    expect(page.get_by_text(re.compile(r"WebGL renderer: .*SwiftShader.*no GPU"))).to_be_visible(
-        timeout=15_000
-    )
-    expect(field(page, "stage view")).to_have_value("drawing")
-    # and its WebGL canvas at half resolution, in viser's own setting
-    dpr = "window.__viserTestpoints.devSettings.get().fixedDpr"
-    page.wait_for_function(f"{dpr} === 0.5", timeout=10_000)
-    drawing = page.locator("[data-stagectl=drawing]")
-    expect(drawing).to_be_visible()
-    expect(drawing.locator("[data-stagectl=contact]")).to_have_count(1)  # in contact
-    force = drawing.locator("[data-stagectl=force] text")
-    expect(force).to_have_text(re.compile(r"f = 1\d\.\d N|f = 2\d\.\d N"))
-    shot(page, "live")
-    page.close()
-
-
-#: What a browser with a GPU answers for WEBGL_debug_renderer_info's renderer.
-#: The one thing this machine cannot have is the GPU, so the page is given its name.
-GPU_RENDERER_JS = """
-const getParameter = WebGLRenderingContext.prototype.getParameter;
-WebGLRenderingContext.prototype.getParameter = function (p) {
-  if (p === 0x9246) return "ANGLE (NVIDIA, NVIDIA GeForce RTX 3060 Direct3D11 vs_5_0 ps_5_0)";
-  return getParameter.call(this, p);
-};
-"""
-
-
-def test_a_browser_with_a_gpu_is_given_the_webgl_view_and_keeps_its_users_choice(
-    chromium: Browser, served: Served
-) -> None:
-    context = chromium.new_context(viewport={"width": 1280, "height": 900})
-    context.add_init_script(GPU_RENDERER_JS)
-    try:
-        page = open_page(context, served.dashboard)
-        # the server's probe ran in the page, read the renderer, and the server chose 3D
-        # (a fresh page on a loaded VM drew its first data after 15 s once, the probe's
-        # answer with it: the wait is for the page, not a measure of it)
-        expect(page.get_by_text(re.compile(r"WebGL renderer: .*NVIDIA.*\(GPU\)"))).to_be_visible(
-            timeout=30_000
-        )
-        expect(field(page, "stage view")).to_have_value("3D (WebGL)")
-        expect(page.locator("[data-stagectl=drawing]")).to_be_hidden()
-        # a GPU keeps viser's adaptive resolution
-        assert page.evaluate("window.__viserTestpoints.devSettings.get().fixedDpr") is None
-        choose_view(page, "drawing")  # the user's choice stands
-        expect(page.locator("[data-stagectl=drawing]")).to_be_visible()
-        time.sleep(1.0)  # pacing: an observation window, in which the choice stands
-        expect(field(page, "stage view")).to_have_value("drawing")
-        page.close()
-    finally:
-        context.close()
-
-
 def test_an_operator_toggles_ilc_on_stage_2_and_the_mcap_records_it(
     browser: BrowserContext, served: Served
 ) -> None:
@@ -145,38 +83,6 @@ def test_an_operator_picks_a_baseline_then_jogs_between_runs(
     ops = [(e["name"], e["source"]) for e in lines if e["kind"] == "operator"]
     assert ("set_generator", "dashboard") in ops and ("jog_x", "dashboard") in ops
     assert ("jog_z", "dashboard") in ops
-
-
-def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, served: Served) -> None:
-    page = open_page(browser, served.dashboard)
-    # a daemon only this machine reaches: the E-STOP is every viewer's (its click is
-    # tested in test_dashboard_auth, on a daemon of its own); nothing else is
-    expect(page.get_by_text("the E-STOP works; the other controls need the token")).to_be_visible()
-    expect(field(page, "token")).to_have_attribute("type", "password")  # not shown as typed
-    estop = page.get_by_role("button", name="E-STOP")
-    expect(estop).to_be_visible()
-    expect(estop).to_be_enabled()
-    expect(page.get_by_label("ILC (stage 2)")).to_be_disabled()
-    stop = page.get_by_role("button", name="Stop", exact=True)
-    expect(stop).to_be_disabled()
-    stop.click(force=True)  # a click on a disabled control does nothing
-    page.get_by_label("ILC (stage 2)").click(force=True)
-    # The stage view is display only: a viewer may choose the WebGL scene
-    view = page.locator("canvas").first
-    before = view.screenshot()
-    choose_view(page, "3D (WebGL)")
-    # the server answers the choice; a loaded machine took longer than 5 s once
-    expect(page.locator("[data-stagectl=drawing]")).to_be_hidden(timeout=20_000)
-    until(lambda: view.screenshot() != before, 20, "the scene (tool, plate, arrow) drawn")
-    choose_view(page, "off")
-    unlock(page, "not-the-token-at-all")
-    expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
-    expect(stop).to_be_disabled()
-    ticks = served.status()["ticks"]  # 200 ticks on, what a click had sent would have run
-    st = served.until(lambda st: st["ticks"] >= ticks + 200)
-    assert st["state"] not in ("ESTOP", "FAULT") and st["stages"][1]["ilc"] is True
-    shot(page, "viewer")
-    page.close()
 
 
 def test_e_stop_in_the_browser_reaches_estop(browser: BrowserContext, served: Served) -> None:
@@ -287,3 +193,99 @@ def test_replay_follows_the_slider(
         proc.terminate()
         assert proc.wait(10) == 0
         log.close()
+
+
+# The tests that only look, last: they share one daemon (watched), which then runs
+# beside no other test's.
+def test_the_dashboard_shows_live_values_changing(browser: BrowserContext, watched: Served) -> None:
+    page = open_page(browser, watched.dashboard)
+    first = sample_t(page)
+    until(lambda: sample_t(page) > first + 0.5, 10, "the page following the stage")
+    expect(page.get_by_text("IN_CONTACT").first).to_be_visible(timeout=10_000)
+    expect(page.get_by_text("Force", exact=True)).to_be_visible()
+    expect(page.get_by_text("Z position", exact=True)).to_be_visible()
+    assert page.locator("canvas").count() >= 3  # viser's WebGL canvas and two uPlot charts
+    # This VM's Chromium draws WebGL in software: the page says so and shows the drawing.
+    expect(page.get_by_text(re.compile(r"WebGL renderer: .*SwiftShader.*no GPU"))).to_be_visible(
+        timeout=15_000
+    )
+    expect(field(page, "stage view")).to_have_value("drawing")
+    # and its WebGL canvas at half resolution, in viser's own setting
+    dpr = "window.__viserTestpoints.devSettings.get().fixedDpr"
+    page.wait_for_function(f"{dpr} === 0.5", timeout=10_000)
+    drawing = page.locator("[data-stagectl=drawing]")
+    expect(drawing).to_be_visible()
+    expect(drawing.locator("[data-stagectl=contact]")).to_have_count(1)  # in contact
+    force = drawing.locator("[data-stagectl=force] text")
+    expect(force).to_have_text(re.compile(r"f = 1\d\.\d N|f = 2\d\.\d N"))
+    shot(page, "live")
+    page.close()
+
+
+#: What a browser with a GPU answers for WEBGL_debug_renderer_info's renderer.
+#: The one thing this machine cannot have is the GPU, so the page is given its name.
+GPU_RENDERER_JS = """
+const getParameter = WebGLRenderingContext.prototype.getParameter;
+WebGLRenderingContext.prototype.getParameter = function (p) {
+  if (p === 0x9246) return "ANGLE (NVIDIA, NVIDIA GeForce RTX 3060 Direct3D11 vs_5_0 ps_5_0)";
+  return getParameter.call(this, p);
+};
+"""
+
+
+def test_a_browser_with_a_gpu_is_given_the_webgl_view_and_keeps_its_users_choice(
+    chromium: Browser, watched: Served
+) -> None:
+    context = chromium.new_context(viewport={"width": 1280, "height": 900})
+    context.add_init_script(GPU_RENDERER_JS)
+    try:
+        page = open_page(context, watched.dashboard)
+        # the server's probe ran in the page, read the renderer, and the server chose 3D
+        # (a fresh page on a loaded VM drew its first data after 15 s once, the probe's
+        # answer with it: the wait is for the page, not a measure of it)
+        expect(page.get_by_text(re.compile(r"WebGL renderer: .*NVIDIA.*\(GPU\)"))).to_be_visible(
+            timeout=30_000
+        )
+        expect(field(page, "stage view")).to_have_value("3D (WebGL)")
+        expect(page.locator("[data-stagectl=drawing]")).to_be_hidden()
+        # a GPU keeps viser's adaptive resolution
+        assert page.evaluate("window.__viserTestpoints.devSettings.get().fixedDpr") is None
+        choose_view(page, "drawing")  # the user's choice stands
+        expect(page.locator("[data-stagectl=drawing]")).to_be_visible()
+        time.sleep(1.0)  # pacing: an observation window, in which the choice stands
+        expect(field(page, "stage view")).to_have_value("drawing")
+        page.close()
+    finally:
+        context.close()
+
+
+def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, watched: Served) -> None:
+    page = open_page(browser, watched.dashboard)
+    # a daemon only this machine reaches: the E-STOP is every viewer's (its click is
+    # tested in test_dashboard_auth, on a daemon of its own); nothing else is
+    expect(page.get_by_text("the E-STOP works; the other controls need the token")).to_be_visible()
+    expect(field(page, "token")).to_have_attribute("type", "password")  # not shown as typed
+    estop = page.get_by_role("button", name="E-STOP")
+    expect(estop).to_be_visible()
+    expect(estop).to_be_enabled()
+    expect(page.get_by_label("ILC (stage 2)")).to_be_disabled()
+    stop = page.get_by_role("button", name="Stop", exact=True)
+    expect(stop).to_be_disabled()
+    stop.click(force=True)  # a click on a disabled control does nothing
+    page.get_by_label("ILC (stage 2)").click(force=True)
+    # The stage view is display only: a viewer may choose the WebGL scene
+    view = page.locator("canvas").first
+    before = view.screenshot()
+    choose_view(page, "3D (WebGL)")
+    # the server answers the choice; a loaded machine took longer than 5 s once
+    expect(page.locator("[data-stagectl=drawing]")).to_be_hidden(timeout=20_000)
+    until(lambda: view.screenshot() != before, 20, "the scene (tool, plate, arrow) drawn")
+    choose_view(page, "off")
+    unlock(page, "not-the-token-at-all")
+    expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)
+    expect(stop).to_be_disabled()
+    ticks = watched.status()["ticks"]  # 200 ticks on, what a click had sent would have run
+    st = watched.until(lambda st: st["ticks"] >= ticks + 200)
+    assert st["state"] not in ("ESTOP", "FAULT") and st["stages"][1]["ilc"] is True
+    shot(page, "viewer")
+    page.close()

@@ -12,6 +12,7 @@ from stagectl.config import parse_config
 from stagectl.core.run_state import RunState
 from stagectl.daemon.events import Fault
 from stagectl.daemon.telemetry import ROW
+from stagectl.daemon.timing import SimulatedClock
 from stagectl.hardware.can.busload import Frame, bus_load, frame_bits
 from stagectl.hardware.can.scaling import AxisScale
 from stagectl.hardware.can_emulator.ati import CALIBRATION
@@ -239,7 +240,7 @@ def test_the_recipe_gives_the_sim_backends_forces_over_can() -> None:
     ticks = 4 * 2 * RATE_HZ
     over_can = run_can(data, ticks)
     sim = dict(data, driver={"backend": "sim"})
-    on_sim = run_can(sim, ticks)
+    on_sim = run_can(sim, ticks, SimulatedClock())  # the reference: its stage is the loop's time
     assert over_can.sup.fault is Fault.NONE and on_sim.sup.fault is Fault.NONE
     can_means, sim_means = _stage_means(over_can, 4), _stage_means(on_sim, 4)
     print("per-stage mean force, CAN / sim:", can_means, sim_means)

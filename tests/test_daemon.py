@@ -38,7 +38,9 @@ def test_serve_runs_the_recipe_in_real_time_and_accounts_for_every_period(
     test_loop's (the same loop on simulated time, bit for bit); here the loop is judged
     by its own recorded clock, not by wall time: every period is a tick or a counted
     overrun, and the run's clock kept pace with the machine's."""
-    cfg = _config(tmp_path)
+    stage_s = 1.5
+    run_s = 4 * stage_s  # the demo's four stages
+    cfg = _config(tmp_path, stage_s)
     started = time.monotonic()
     d = Daemon(tmp_path, "--config", str(cfg))
     d.wait_for(r"run ended \(DONE\)", timeout=60)
@@ -55,14 +57,14 @@ def test_serve_runs_the_recipe_in_real_time_and_accounts_for_every_period(
     kinds = {(e["kind"], e["name"]) for e in log.events}
     assert {("run", "start"), ("run", "end"), ("contact", "contact"), ("state", "DONE")} <= kinds
     stats = log.topics[STATS_TOPIC]
-    assert 8 * 10 <= len(stats) <= 14 * 10 + 5  # 10 Hz over a ~10 s run
+    assert 0.8 * run_s * 10 <= len(stats) <= 1.4 * run_s * 10 + 5  # 10 Hz over the run
     period_s = 1.0 / 1000
     for before, window in pairwise(stats):
         missed = window["overruns"] - before["overruns"]
         span_s = window["t_s"] - before["t_s"]
         assert (window["ticks"] + missed) * period_s == pytest.approx(span_s, abs=1e-6), window
-    run_s = stats[-1]["t_s"] - stats[0]["t_s"]
-    assert 0.9 * (10.0 - 0.2) < run_s < wall_s  # a 10 s recipe, on the machine's own time
+    recorded_s = stats[-1]["t_s"] - stats[0]["t_s"]
+    assert 0.9 * (run_s - 0.2) < recorded_s < wall_s  # the recipe, on the machine's own time
     assert "lateness_p99_us" in stats[-1] and "histogram" in stats[-1]
     assert "recorded " + str(Path("runs")) in d.output() or str(files[0].name) in d.output()
 

@@ -33,7 +33,7 @@ from browser_fixtures import (
 )
 from browser_support import choose_view, field
 from conftest import until
-from stage_support import live_demo, on_the_plate
+from stage_support import live_demo
 from stagectl.web.dashboard.app import WORK_PANEL_PX
 
 FORCE_BLUE = (0x1F, 0x77, 0xB4)  # f's colour in the force chart
@@ -63,102 +63,6 @@ def _within_window(page: Page, locator: Any) -> bool:
         and box["y"] + box["height"] <= size["height"]
         and box["x"] + box["width"] <= size["width"]
     )
-
-
-@pytest.mark.parametrize("size", [(1600, 1000), (1280, 720)], ids=["1600x1000", "1280x720"])
-def test_the_essentials_are_on_screen_without_scrolling(
-    chromium: Browser, served: Served, size: tuple[int, int]
-) -> None:
-    page = page_at(chromium, served.dashboard, size)
-    try:
-        state = page.get_by_text(re.compile(r"^(IN_CONTACT|APPROACH|ARMED)$")).first
-        estop = page.get_by_role("button", name="E-STOP")
-        table = page.get_by_text("1-fixed-still", exact=True).first
-        force = page.locator(".uplot").first
-        for shown in (state, estop, force):
-            expect(shown).to_be_visible(timeout=20_000)
-        next_frames(page)
-        for what, locator in (("state", state), ("E-STOP", estop), ("force chart", force)):
-            assert _within_window(page, locator), what
-        drawing = page.locator("[data-stagectl=drawing]:visible").first
-        if size == (1600, 1000):
-            # the drawing moves once the browser has reported its renderer and canvas
-            expect(page.get_by_role("tab", name="Stage")).to_be_visible(timeout=15_000)
-            expect(drawing).to_be_visible(timeout=5_000)
-            assert _within_window(page, table), "stage table"
-            assert _within_window(page, drawing), _box(drawing)
-            # no GPU here: the drawing fills the canvas between the panels, which
-            # WebGL cannot use, instead of a corner of the side panel
-            box = _box(drawing)
-            assert box is not None and box["x"] > WORK_PANEL_PX and box["width"] > 400, box
-        assert page.get_by_text("Software WebGL rendering").count() == 0  # closed
-        shot(page, f"layout-{size[0]}x{size[1]}")
-        if size == (1600, 1000):
-            choose_view(page, "3D (WebGL)")  # the user's choice: the canvas is the scene's
-            try:
-                expect(page.get_by_role("tab", name="Stage")).to_be_hidden(timeout=20_000)
-            except AssertionError as exc:
-                log = served.daemon.output()[-3000:]  # reconnections, a callback's error
-                raise AssertionError(f"{exc}\ndaemon log:\n{log}") from None
-    finally:
-        page.context.close()
-
-
-def _grab(page: Page, locator: Any) -> bytes:
-    """A screenshot of the element's box, from the page: Playwright's element
-    screenshot first waits for two animation frames with the same box, and with
-    both CPUs busy a page's frames come so seldom that it timed out (40 s)."""
-    box = _box(locator)
-    assert box is not None, "the element has no box"
-    return page.screenshot(clip=box)
-
-
-def _drawn_then_moving(page: Page, chart: Any) -> bytes:
-    """The chart once it draws a force line, after which it moves on (within 10 s)."""
-    until(lambda: drawn_pixels(_grab(page, chart), FORCE_BLUE) > 200, 20, "a force line")
-    before = _grab(page, chart)
-    until(lambda: _grab(page, chart) != before, 10, "the chart moving on")
-    return before
-
-
-def _burn() -> None:
-    while True:
-        pass
-
-
-@pytest.fixture
-def long_run(tmp_path: Path) -> Iterator[Served]:
-    """A run that outlasts two page loads on a machine with both CPUs busy (each
-    load can take 40 s there): a chart that stops because the run ended proves nothing."""
-    data = on_the_plate(live_demo(tmp_path / "runs", 150.0, autostart=True))
-    with serving(tmp_path, data) as s:
-        yield s
-
-
-def test_charts_draw_on_fresh_pages_with_both_cpus_busy(
-    chromium: Browser, long_run: Served
-) -> None:
-    served = long_run
-    burners = [mp.get_context("fork").Process(target=_burn, daemon=True) for _ in range(2)]
-    for b in burners:
-        b.start()
-    try:
-        # Two loads: each costs both CPUs up to a minute in CI. That a window lost on
-        # a busy page comes back is tested on purpose, deterministically, below.
-        for load in range(2):
-            page = page_at(chromium, served.dashboard)
-            chart = page.locator(".uplot canvas").first
-            expect(chart).to_be_visible(timeout=20_000)
-            before = _drawn_then_moving(page, chart)
-            after = _grab(page, chart)
-            shot(page, f"charts-under-load-{load + 1}")
-            assert served.status()["run_active"], f"load {load + 1}: the run ended first"
-            assert before != after, f"load {load + 1}: the force chart stood still"
-            assert drawn_pixels(after, FORCE_BLUE) > 200, f"load {load + 1}: no force line"
-            page.context.close()
-    finally:
-        for b in burners:
-            b.terminate()
 
 
 @pytest.fixture
@@ -354,6 +258,117 @@ def test_a_page_opened_before_the_run_draws_the_run(chromium: Browser, idle: Ser
     page.context.close()
 
 
+def test_an_unhomed_stage_says_so_and_homes_from_its_button(
+    chromium: Browser, tmp_path: Path
+) -> None:
+    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
+    data["sim"] = {"zero_unknown": True, "homing_speed_mm_per_s": 0.5}
+    with serving(tmp_path, data, False) as s:
+        page = page_at(chromium, s.dashboard)
+        try:
+            expect(page.get_by_text("not homed").first).to_be_visible(timeout=20_000)
+            become_operator(page)
+            start = page.get_by_role("button", name="Start", exact=True)
+            home = page.get_by_role("button", name="Home", exact=True)
+            expect(home).to_be_enabled(timeout=10_000)
+            expect(start).to_be_disabled()  # nothing runs on axes that do not know their zero
+            shot(page, "unhomed")
+            home.click()
+            s.until(lambda st: st["homed"] and st["state"] == "IDLE", timeout=20)
+            expect(page.get_by_text("not homed")).to_have_count(0, timeout=10_000)
+            expect(start).to_be_enabled()
+        finally:
+            page.context.close()
+
+
+# The tests that only look, last: they share one daemon (watched), which then runs
+# beside no other test's.
+@pytest.mark.parametrize("size", [(1600, 1000), (1280, 720)], ids=["1600x1000", "1280x720"])
+def test_the_essentials_are_on_screen_without_scrolling(
+    chromium: Browser, watched: Served, size: tuple[int, int]
+) -> None:
+    page = page_at(chromium, watched.dashboard, size)
+    try:
+        state = page.get_by_text(re.compile(r"^(IN_CONTACT|APPROACH|ARMED)$")).first
+        estop = page.get_by_role("button", name="E-STOP")
+        table = page.get_by_text("1-fixed-still", exact=True).first
+        force = page.locator(".uplot").first
+        for shown in (state, estop, force):
+            expect(shown).to_be_visible(timeout=20_000)
+        next_frames(page)
+        for what, locator in (("state", state), ("E-STOP", estop), ("force chart", force)):
+            assert _within_window(page, locator), what
+        drawing = page.locator("[data-stagectl=drawing]:visible").first
+        if size == (1600, 1000):
+            # the drawing moves once the browser has reported its renderer and canvas
+            expect(page.get_by_role("tab", name="Stage")).to_be_visible(timeout=15_000)
+            expect(drawing).to_be_visible(timeout=5_000)
+            assert _within_window(page, table), "stage table"
+            assert _within_window(page, drawing), _box(drawing)
+            # no GPU here: the drawing fills the canvas between the panels, which
+            # WebGL cannot use, instead of a corner of the side panel
+            box = _box(drawing)
+            assert box is not None and box["x"] > WORK_PANEL_PX and box["width"] > 400, box
+        assert page.get_by_text("Software WebGL rendering").count() == 0  # closed
+        shot(page, f"layout-{size[0]}x{size[1]}")
+        if size == (1600, 1000):
+            choose_view(page, "3D (WebGL)")  # the user's choice: the canvas is the scene's
+            try:
+                expect(page.get_by_role("tab", name="Stage")).to_be_hidden(timeout=20_000)
+            except AssertionError as exc:
+                log = watched.daemon.output()[-3000:]  # reconnections, a callback's error
+                raise AssertionError(f"{exc}\ndaemon log:\n{log}") from None
+    finally:
+        page.context.close()
+
+
+def _grab(page: Page, locator: Any) -> bytes:
+    """A screenshot of the element's box, from the page: Playwright's element
+    screenshot first waits for two animation frames with the same box, and with
+    both CPUs busy a page's frames come so seldom that it timed out (40 s)."""
+    box = _box(locator)
+    assert box is not None, "the element has no box"
+    return page.screenshot(clip=box)
+
+
+def _drawn_then_moving(page: Page, chart: Any) -> bytes:
+    """The chart once it draws a force line, after which it moves on (within 10 s)."""
+    until(lambda: drawn_pixels(_grab(page, chart), FORCE_BLUE) > 200, 20, "a force line")
+    before = _grab(page, chart)
+    until(lambda: _grab(page, chart) != before, 10, "the chart moving on")
+    return before
+
+
+def _burn() -> None:
+    while True:
+        pass
+
+
+def test_charts_draw_on_fresh_pages_with_both_cpus_busy(chromium: Browser, watched: Served) -> None:
+    # watched's run outlasts two page loads with both CPUs busy (each can take 40 s
+    # there): a chart that stops because the run ended proves nothing
+    burners = [mp.get_context("fork").Process(target=_burn, daemon=True) for _ in range(2)]
+    for b in burners:
+        b.start()
+    try:
+        # Two loads: each costs both CPUs up to a minute in CI. That a window lost on
+        # a busy page comes back is tested on purpose, deterministically, below.
+        for load in range(2):
+            page = page_at(chromium, watched.dashboard)
+            chart = page.locator(".uplot canvas").first
+            expect(chart).to_be_visible(timeout=20_000)
+            before = _drawn_then_moving(page, chart)
+            after = _grab(page, chart)
+            shot(page, f"charts-under-load-{load + 1}")
+            assert watched.status()["run_active"], f"load {load + 1}: the run ended first"
+            assert before != after, f"load {load + 1}: the force chart stood still"
+            assert drawn_pixels(after, FORCE_BLUE) > 200, f"load {load + 1}: no force line"
+            page.context.close()
+    finally:
+        for b in burners:
+            b.terminate()
+
+
 WINDOWS = """() => Object.values(window.__viserTestpoints.uplots).map(e => {
   const c = e.chart; const xs = c.data[0];
   return {min: c.scales.x.min, max: c.scales.x.max, lo: xs[0], hi: xs[xs.length - 1],
@@ -388,14 +403,14 @@ def _guard_looks(page: Page, looks: int) -> None:
 
 
 def test_a_chart_whose_window_was_lost_or_fell_behind_finds_its_data_again(
-    chromium: Browser, served: Served
+    chromium: Browser, watched: Served
 ) -> None:
     """What a busy browser does to a chart now and then (viser's client computes its
     time window from a scale uPlot has not set yet), done on purpose: a window off the
     data, and one that ends short of the newest samples, come back to the data's whole
     span, and the line is drawn. A window the user zoomed to stays theirs; a double
     click gives the whole span back, and the guard keeps it whole from then on."""
-    page = page_at(chromium, served.dashboard)
+    page = page_at(chromium, watched.dashboard)
     chart = page.locator(".uplot canvas").first
     expect(chart).to_be_visible(timeout=20_000)
     until(lambda: drawn_pixels(chart.screenshot(), FORCE_BLUE) > 200, 20, "the force line")
@@ -445,26 +460,3 @@ def test_a_chart_whose_window_was_lost_or_fell_behind_finds_its_data_again(
     assert page.evaluate(behind, 0.7) == pytest.approx([0.7, 0.7])
     until(lambda: all(_whole(w) for w in _windows(page)), 3, "behind again, and mended")
     page.context.close()
-
-
-def test_an_unhomed_stage_says_so_and_homes_from_its_button(
-    chromium: Browser, tmp_path: Path
-) -> None:
-    data = live_demo(tmp_path / "runs", 3.0, autostart=False)
-    data["sim"] = {"zero_unknown": True, "homing_speed_mm_per_s": 0.5}
-    with serving(tmp_path, data, False) as s:
-        page = page_at(chromium, s.dashboard)
-        try:
-            expect(page.get_by_text("not homed").first).to_be_visible(timeout=20_000)
-            become_operator(page)
-            start = page.get_by_role("button", name="Start", exact=True)
-            home = page.get_by_role("button", name="Home", exact=True)
-            expect(home).to_be_enabled(timeout=10_000)
-            expect(start).to_be_disabled()  # nothing runs on axes that do not know their zero
-            shot(page, "unhomed")
-            home.click()
-            s.until(lambda st: st["homed"] and st["state"] == "IDLE", timeout=20)
-            expect(page.get_by_text("not homed")).to_have_count(0, timeout=10_000)
-            expect(start).to_be_enabled()
-        finally:
-            page.context.close()
