@@ -64,7 +64,9 @@ def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
     data["safety"]["overrun_streak_max"] = 1000
     data["sim"] = {"faults": [{"at_s": 5.0, "kind": "sensor_dropout", "duration_s": 1.0}]}
     cfg = parse_config(data)
-    with simulated_runtime(cfg) as rt:
+    # at most 3x the machine's pace: the commands below land in the 4 s of the run's
+    # contact before the dropout at 5 s, some 1.3 s of wall time
+    with simulated_runtime(cfg, speed=3.0) as rt:
         b = rt.bridge
         b.start(source=Source.API)
         _until(lambda: b.status().state == "IN_CONTACT")
