@@ -124,10 +124,7 @@ class Ring:
         return int(self._count[0])
 
     def push(self, row: tuple[float, ...] | list[float] | np.ndarray) -> None:
-        # push_row's, written out (a call less on the tick of a backend with no plant)
-        n = int(self._count[0])
-        self._rows[n % self.capacity] = row
-        self._count[0] = n + 1
+        push_row(self._rows, self._count, row)
 
     @property
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
