@@ -292,9 +292,10 @@ def test_a_slow_feed_over_stribeck_friction_sticks_and_slips() -> None:
 
 
 def test_a_plant_the_estimator_does_not_assume_runs_on_the_daemon(tmp_path: Any) -> None:
-    """configs/plant-rig.toml on the daemon's simulated backend (on simulated time, as
-    fast as the machine allows: nothing here acts at a moment of the run): it reaches
-    contact on its Hertz plate through the compliant tool, and records both forces."""
+    """configs/plant-rig.toml on the daemon's simulated backend (on simulated time, at
+    most 3x the machine's pace: the seconds of contact stay long enough for a poll to
+    see): it reaches contact on its Hertz plate through the compliant tool, and records
+    both forces."""
     from conftest import config_dict, until
     from stagectl.daemon.events import Source
     from stagectl.recording.reader import read_run
@@ -304,7 +305,7 @@ def test_a_plant_the_estimator_does_not_assume_runs_on_the_daemon(tmp_path: Any)
     data["safety"]["overrun_streak_max"] = 1000  # a loaded machine: not what this is about
     data["stages"][0]["duration_s"] = 4.0
     data["stages"][1]["duration_s"] = 2.0
-    with simulated_runtime(parse_config(data), speed=math.inf) as rt:
+    with simulated_runtime(parse_config(data), speed=3.0) as rt:
         b = rt.bridge
         b.start(source=Source.API)
         until(lambda: b.status().state == "IN_CONTACT", timeout=30)

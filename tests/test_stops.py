@@ -158,12 +158,13 @@ def test_sigint_after_a_retract_that_could_not_finish_exits_1(tmp_path: Path) ->
 
 def test_sigint_with_a_stalled_axis_exits_1_whatever_the_path(tmp_path: Path) -> None:
     """No fault before the signal: the shutdown's own retract cannot finish."""
+    stop_s = 2.0  # the path is the same whatever the stop timeout
     d = _serve(
         tmp_path,
         sim={"faults": [{"at_s": 2.0, "kind": "axis_stall", "duration_s": 60.0}]},
         safety={"contact_lost_s": 60.0, "tracking_error_max_mm": 5.0},
         web={"enabled": True, "port": 0, "api_port": 0},  # to read the run's clock
-        daemon={"stop_timeout_s": 2.0},  # the path is the same whatever its length
+        daemon={"stop_timeout_s": stop_s},
     )
     d.wait_for("run started")
     d.until_run_time(3.0, poll_s=0.5)  # the stall began at 2 s of the run
@@ -172,7 +173,7 @@ def test_sigint_with_a_stalled_axis_exits_1_whatever_the_path(tmp_path: Path) ->
     took_s = time.monotonic() - asked
     out = d.output()
     assert rc == 1 and "did not reach its safe state" in out, out
-    assert took_s < 2.0 + 2.0 + 2.0  # the stop timeout, the exit grace, a loaded machine
+    assert took_s < stop_s + 2.0 + 2.0  # the stop timeout, the exit grace, a loaded machine
 
 
 def test_a_stop_the_drives_do_not_take_exits_1_and_is_recorded(tmp_path: Path) -> None:
