@@ -18,7 +18,15 @@ from typing import Any
 import pytest
 from playwright.sync_api import Browser, BrowserContext, Page, expect
 
-from browser_fixtures import Served, become_operator, open_page, sample_t, shot, unlock
+from browser_fixtures import (
+    Served,
+    become_operator,
+    drawn_pixels,
+    open_page,
+    sample_t,
+    shot,
+    unlock,
+)
 from browser_support import choose_view, field
 from conftest import run_cli, until, write_toml
 from stage_support import live_demo
@@ -280,6 +288,8 @@ def test_a_viewer_without_the_token_cannot_act(browser: BrowserContext, watched:
     # the server answers the choice; a loaded machine took longer than 5 s once
     expect(page.locator("[data-stagectl=drawing]")).to_be_hidden(timeout=20_000)
     until(lambda: view.screenshot() != before, 20, "the scene (tool, plate, arrow) drawn")
+    # lit without viser's environment map: a face no light reached would be black
+    assert drawn_pixels(view.screenshot(), (0, 0, 0), tolerance=20) < 200, "a face drawn unlit"
     choose_view(page, "off")
     unlock(page, "not-the-token-at-all")
     expect(page.get_by_text("wrong token")).to_be_visible(timeout=10_000)

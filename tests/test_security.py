@@ -8,7 +8,9 @@ claiming to be someone else.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import socket
 import stat
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,6 +30,7 @@ from stagectl.config.web_schema import LOOPBACK_NAMES
 from stagectl.recording.reader import read_run
 from stagectl.web import cli_credential
 from stagectl.web.access import HostPolicy
+from stagectl.web.guard import Guard
 from stagectl.web.server import WebServer
 
 TOKEN = "security-test-token-0123456789abcdef"
@@ -168,6 +171,29 @@ def test_sockets_from_another_origin_are_refused_on_both_ports(served: Served) -
             subprotocols=[f"viser-v{viser.__version__}"] if port == served.dash_port else None,
         ) as ws:
             assert ws.recv(timeout=10)  # the dashboard's own page gets in, and data flows
+
+
+def test_the_dashboards_front_ends_what_it_relays_when_it_stops() -> None:
+    """The front (web/guard.py) before a server that never closes a connection, as
+    viser's does not while it waits for a close handshake: stopping the front ends
+    both sides of every relayed connection, so neither waits for the other."""
+    with socket.create_server(("127.0.0.1", 0)) as backend:
+        guard = Guard("127.0.0.1", 0, backend.getsockname()[1], HostPolicy.loopback("127.0.0.1"))
+        guard.start()
+        try:
+            browser = socket.create_connection(("127.0.0.1", guard.port), timeout=10)
+            head = f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{guard.port}\r\n\r\n".encode()
+            browser.sendall(head)
+            backend.settimeout(10)
+            server_side, _ = backend.accept()
+            server_side.settimeout(10)
+            assert server_side.recv(len(head), socket.MSG_WAITALL) == head  # relayed, held open
+        finally:
+            guard.stop()
+        with browser, server_side:
+            for end in (server_side, browser):  # each reads its end, not a timeout
+                with contextlib.suppress(ConnectionResetError):  # an abort is an end too
+                    assert end.recv(1) == b""
 
 
 def test_state_changes_from_another_origin_are_refused_even_with_the_token(

@@ -10,6 +10,11 @@ viser itself listens on an ephemeral loopback port nothing else is told of.
 Refusals are plain HTTP answers: 421 for a Host this daemon does not answer
 to, 403 for a WebSocket from another origin, 400/431 for a head that is not
 HTTP or too long.
+
+Stopping closes the connections it relays, both ends, before its loop stops:
+a relayed socket left open holds viser's server in its close handshake with a
+peer that no longer answers, and a daemon or a replay with a browser on its
+page took 6 s to exit that way (viser gives up waiting after that).
 """
 
 from __future__ import annotations
@@ -61,6 +66,8 @@ class Guard:
         self.policy = policy
         self._loop = asyncio.new_event_loop()
         self._server: asyncio.Server | None = None
+        #: the ends of every connection it relays now (the loop's thread alone touches it)
+        self._open: set[asyncio.StreamWriter] = set()
         try:
             self._server = self._loop.run_until_complete(
                 asyncio.start_server(self._serve, host, port, limit=HEAD_LIMIT_BYTES)
@@ -83,6 +90,8 @@ class Guard:
             if self._server is not None:
                 self._server.close()
                 await self._server.wait_closed()
+            for writer in list(self._open):
+                writer.transport.abort()  # the peer reads the end at once: no handshake to wait for
 
         if self._thread.is_alive():
             with contextlib.suppress(Exception):
@@ -104,6 +113,8 @@ class Guard:
         return None
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._open.add(writer)
+        up_writer: asyncio.StreamWriter | None = None
         try:
             try:
                 head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), HEAD_TIMEOUT_S)
@@ -123,9 +134,13 @@ class Guard:
             except OSError:
                 writer.write(_answer(502, "Bad Gateway", "the dashboard is not running"))
                 return
+            self._open.add(up_writer)
             up_writer.write(head)
             await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
         finally:
+            self._open.discard(writer)
+            if up_writer is not None:
+                self._open.discard(up_writer)
             with contextlib.suppress(Exception):
                 await writer.drain()
             writer.close()

@@ -21,6 +21,7 @@ TOOL_LENGTH = 0.6
 TOOL_TRAVEL_SHOWN = 1.5  # units above the surface; further away the tool is drawn here
 ARROW_FULL = 0.5  # arrow length at f = f_d
 ARROW_OFFSET = 0.09  # beside the tool, so the tool does not hide it
+SKY, GROUND, SKY_INTENSITY = (255, 255, 255), (110, 110, 120), 2.4  # the box's faces told apart
 VISIBLE = 0.004  # scene units: about a pixel in the default view; smaller moves are not sent
 
 
@@ -29,6 +30,15 @@ class StageScene:
         self.g = geometry
         g = geometry
         scene.set_up_direction("+z")
+        # Lit by a sky above and viser's lights, without viser's environment map
+        # and shadows: in software the map's first frame took Chromium 8 CPU-s and
+        # 5 s before the view showed at all (0.5 s without), and on a GPU a
+        # schematic of a box and a cylinder gains nothing from either.
+        scene.configure_environment_map(hdri=None)
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
+        scene.add_light_hemisphere(
+            "/sky", sky_color=SKY, ground_color=GROUND, intensity=SKY_INTENSITY, position=(0, 0, 1)
+        )
         length = (g.plate_max_mm - g.plate_min_mm) * X_UNITS_PER_MM
         centre = (g.plate_max_mm + g.plate_min_mm) / 2 * X_UNITS_PER_MM
         self.plate = scene.add_frame("/plate", show_axes=False)
