@@ -68,6 +68,7 @@ class Guard:
         self._server: asyncio.Server | None = None
         #: the ends of every connection it relays now (the loop's thread alone touches it)
         self._open: set[asyncio.StreamWriter] = set()
+        self._serving: set[asyncio.Task[None]] = set()  # each connection's _serve
         try:
             self._server = self._loop.run_until_complete(
                 asyncio.start_server(self._serve, host, port, limit=HEAD_LIMIT_BYTES)
@@ -92,6 +93,8 @@ class Guard:
                 await self._server.wait_closed()
             for writer in list(self._open):
                 writer.transport.abort()  # the peer reads the end at once: no handshake to wait for
+            if self._serving:  # each ends on its aborted ends; none is left for the loop's close
+                await asyncio.wait(set(self._serving), timeout=2.0)
 
         if self._thread.is_alive():
             with contextlib.suppress(Exception):
@@ -113,6 +116,10 @@ class Guard:
         return None
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        if task is not None:
+            self._serving.add(task)
+            task.add_done_callback(self._serving.discard)
         self._open.add(writer)
         up_writer: asyncio.StreamWriter | None = None
         try:
