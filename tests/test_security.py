@@ -174,7 +174,7 @@ def test_sockets_from_another_origin_are_refused_on_both_ports(served: Served) -
 
 
 def test_the_dashboards_front_ends_what_it_relays_when_it_stops() -> None:
-    """The front (web/guard.py) before a server that never closes a connection, as
+    """The front (stagectl.web.guard) before a server that never closes a connection, as
     viser's does not while it waits for a close handshake: stopping the front ends
     both sides of every relayed connection, so neither waits for the other."""
     with socket.create_server(("127.0.0.1", 0)) as backend:
